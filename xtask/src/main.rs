@@ -1,0 +1,66 @@
+//! `cargo xtask`: the project's front door. Each task lives in its own file and only parses
+//! arguments and calls into the libraries, so that tests and benches run the same code.
+
+mod bench;
+mod demo;
+mod eval;
+mod fetch_weights;
+mod plan;
+mod synth;
+mod train;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "cargo xtask", about = "SPACER project tasks", version)]
+struct Cli {
+    #[command(subcommand)]
+    task: Task,
+}
+
+#[derive(Subcommand)]
+enum Task {
+    /// Generate a synthetic training set (diamond-square masks, texture banks, scaled preferences).
+    Synth(synth::Args),
+    /// Train the SPACER model on a synthetic set, or evaluate a checkpoint (`--eval-only`).
+    Train(train::Args),
+    /// Run the paper's experiments on real labelled maps and write docs/results.
+    Eval(eval::Args),
+    /// Plan a path over a costmap with the angular-lattice A*.
+    Plan(plan::Args),
+    /// Benchmarks that print tables (synthesis, planning, training step against PyTorch).
+    Bench(bench::Args),
+    /// Resolve the frozen autoencoder weights (flag, env, cache, then download) and verify them.
+    FetchWeights(fetch_weights::Args),
+    /// The README's main job: costmap and planned path for the shipped example.
+    Demo(demo::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.task {
+        Task::Synth(args) => synth::run(args),
+        Task::Train(args) => train::run(args),
+        Task::Eval(args) => eval::run(args),
+        Task::Plan(args) => plan::run(args),
+        Task::Bench(args) => bench::run(args),
+        Task::FetchWeights(args) => fetch_weights::run(args),
+        Task::Demo(args) => demo::run(args),
+    }
+}
+
+/// The workspace root: the parent of xtask's manifest directory.
+#[allow(dead_code)]
+pub(crate) fn project_root() -> PathBuf {
+    let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    manifest.parent().map(PathBuf::from).unwrap_or(manifest)
+}
