@@ -104,6 +104,12 @@ pub enum Error {
         /// What is wrong.
         reason: String,
     },
+    /// The maximum-likelihood iteration did not converge.
+    #[error("maximum-likelihood inverse did not converge in {iterations} iterations; raise max_iterations or use least squares")]
+    NotConverged {
+        /// Iterations run.
+        iterations: usize,
+    },
     /// Reading or writing a file failed.
     #[error("{action} {path}: {source}")]
     Io {

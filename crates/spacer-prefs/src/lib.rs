@@ -8,9 +8,14 @@
 mod bradley_terry;
 mod context;
 mod error;
+mod inverse;
 mod patch;
 
 pub use bradley_terry::{BradleyTerry, MAX_STRENGTH, PAPER_BETA};
 pub use context::{PreferenceContext, ScaledPreference, CONTEXT_FORMAT_VERSION, MAX_CONTEXT_PAIRS};
 pub use error::{Error, Result};
+pub use inverse::{
+    infer_costs, CostEstimate, InferenceConfig, InferenceMethod, OrderingCycle, PairResidual,
+    PairWeighting,
+};
 pub use patch::Patch;
