@@ -1,0 +1,183 @@
+//! The public layers and free functions of the facade (`Conv2d`, `GroupNorm`, `relu`, `silu`, `upsample_nearest2x`), dispatching to the kernels.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use super::stock;
+
+/// Whether a layer's weights receive gradients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Grad {
+    /// Weights (and bias) are trained: backward computes their gradients and the input's.
+    Trainable,
+    /// Weights are constants (e.g. the frozen autoencoder): backward computes only the input
+    /// gradient and no work is spent on the weights.
+    Frozen,
+}
+
+/// Hyper-parameters of a square 2-D convolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Conv2dConfig {
+    /// Kernel side (1 or 3 on the fast path; any size on the stock path).
+    pub kernel: usize,
+    /// Stride in both spatial dimensions (1 or 2 on the fast path).
+    pub stride: usize,
+    /// Zero padding on every side.
+    pub padding: usize,
+    /// Whether the layer has a bias (`bias`, shape `(out_c,)`).
+    pub bias: bool,
+}
+
+impl Conv2dConfig {
+    /// A `kernel x kernel` convolution with stride 1, "same" padding (`kernel / 2`) and a bias.
+    pub fn same(kernel: usize) -> Self {
+        Self {
+            kernel,
+            stride: 1,
+            padding: kernel / 2,
+            bias: true,
+        }
+    }
+}
+
+/// 2-D convolution on NHWC tensors; weight OIHW `(out_c, in_c, k, k)` under `weight`, bias under `bias`.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    cfg: Conv2dConfig,
+    grad: Grad,
+    span: tracing::Span,
+}
+
+impl Conv2d {
+    /// Loads (or, from a `VarMap`, initialises: Kaiming normal weights, uniform bias like
+    /// PyTorch) a convolution from `vb`.
+    pub fn new(
+        vb: VarBuilder,
+        in_c: usize,
+        out_c: usize,
+        cfg: Conv2dConfig,
+        grad: Grad,
+    ) -> Result<Self> {
+        if cfg.kernel == 0 || cfg.stride == 0 {
+            candle_core::bail!("conv2d: kernel and stride must be at least 1, got {cfg:?}")
+        }
+        let k = cfg.kernel;
+        let weight = vb.get_with_hints(
+            (out_c, in_c, k, k),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
+        let bias = if cfg.bias {
+            let bound = 1.0 / ((in_c * k * k) as f64).sqrt();
+            Some(vb.get_with_hints(
+                out_c,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?)
+        } else {
+            None
+        };
+        let (weight, bias) = match grad {
+            Grad::Trainable => (weight, bias),
+            Grad::Frozen => (weight.detach(), bias.map(|b| b.detach())),
+        };
+        Ok(Self {
+            weight,
+            bias,
+            cfg,
+            grad,
+            span: tracing::span!(tracing::Level::TRACE, "conv2d"),
+        })
+    }
+
+    /// The OIHW weight.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias, if any.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
+    /// The layer's hyper-parameters.
+    pub fn config(&self) -> Conv2dConfig {
+        self.cfg
+    }
+
+    /// Whether the weights are trained.
+    pub fn grad(&self) -> Grad {
+        self.grad
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let _enter = self.span.enter();
+        stock::conv2d(
+            xs,
+            &self.weight,
+            self.bias.as_ref(),
+            self.cfg.stride,
+            self.cfg.padding,
+        )
+    }
+}
+
+/// Group normalisation over NHWC: channels split into `groups` contiguous groups, statistics over
+/// (height, width, channels of the group), then a per-channel affine `weight`, `bias`.
+#[derive(Debug, Clone)]
+pub struct GroupNorm {
+    weight: Tensor,
+    bias: Tensor,
+    groups: usize,
+    eps: f64,
+    span: tracing::Span,
+}
+
+impl GroupNorm {
+    /// Loads (or initialises to weight 1, bias 0) a group norm from `vb` (`weight`, `bias`, shape `(channels,)`).
+    pub fn new(vb: VarBuilder, groups: usize, channels: usize, eps: f64) -> Result<Self> {
+        if groups == 0 || !channels.is_multiple_of(groups) {
+            candle_core::bail!(
+                "group norm: {groups} groups must be at least 1 and divide {channels} channels"
+            )
+        }
+        let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
+        Ok(Self {
+            weight,
+            bias,
+            groups,
+            eps,
+            span: tracing::span!(tracing::Level::TRACE, "group_norm"),
+        })
+    }
+}
+
+impl Module for GroupNorm {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let _enter = self.span.enter();
+        stock::group_norm(xs, &self.weight, &self.bias, self.groups, self.eps)
+    }
+}
+
+/// `max(x, 0)`, elementwise.
+pub fn relu(xs: &Tensor) -> Result<Tensor> {
+    stock::relu(xs)
+}
+
+/// `x * sigmoid(x)`, elementwise.
+pub fn silu(xs: &Tensor) -> Result<Tensor> {
+    stock::silu(xs)
+}
+
+/// Nearest-neighbour upsampling of an NHWC tensor by 2 in height and width.
+pub fn upsample_nearest2x(xs: &Tensor) -> Result<Tensor> {
+    stock::upsample_nearest2x(xs)
+}

@@ -1,0 +1,11 @@
+//! The layer facade every network in this crate is built from: NHWC convolution, group norm, activations and upsampling, with a stock-candle and a fast implementation behind one API.
+//!
+//! All tensors are NHWC `(batch, height, width, channels)`, `f32`, on the CPU. Weights keep
+//! PyTorch's layout and names (`weight` OIHW, `bias`), so checkpoints load unchanged.
+
+mod layers;
+mod stock;
+mod threads;
+
+pub use layers::{relu, silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
+pub use threads::{flush_to_zero_enabled, init_threads, set_flush_to_zero};
