@@ -1,0 +1,122 @@
+//! Overlay images: a planned path drawn on the operator's image or on a grey rendering of the
+//! costmap.
+
+use std::io::Write;
+use std::path::Path;
+
+use image::{Rgb, RgbImage};
+
+use crate::grid::write_atomic;
+use crate::{CostGrid, Error, Result};
+
+const PATH_COLOUR: Rgb<u8> = Rgb([255, 40, 40]);
+const START_COLOUR: Rgb<u8> = Rgb([40, 220, 40]);
+const GOAL_COLOUR: Rgb<u8> = Rgb([40, 120, 255]);
+const IMPASSABLE_COLOUR: Rgb<u8> = Rgb([90, 0, 90]);
+
+/// The costmap as a grey image: black = cheapest passable cost, white = dearest, impassable
+/// cells purple.
+pub fn render_costmap(grid: &CostGrid) -> RgbImage {
+    let lo = grid.min_passable_cost().unwrap_or(0.0);
+    let hi = grid.max_passable_cost().unwrap_or(1.0);
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    let w = grid.width();
+    RgbImage::from_fn(grid.width() as u32, grid.height() as u32, |x, y| {
+        let c = grid.costs()[y as usize * w + x as usize];
+        if c.is_finite() {
+            let v = (((c - lo) / span) * 255.0).round().clamp(0.0, 255.0) as u8;
+            Rgb([v, v, v])
+        } else {
+            IMPASSABLE_COLOUR
+        }
+    })
+}
+
+/// Draws `path` (grid cells) over `background` (any size: cells are scaled to it) or, when
+/// `None`, over [`render_costmap`]. The line is about 1/200 of the image wide, with a green
+/// start and a blue goal disc.
+pub fn render_overlay(
+    grid: &CostGrid,
+    path: &[(usize, usize)],
+    background: Option<&RgbImage>,
+) -> RgbImage {
+    let mut img = match background {
+        Some(bg) => bg.clone(),
+        None => render_costmap(grid),
+    };
+    let sx = f64::from(img.width()) / grid.width() as f64;
+    let sy = f64::from(img.height()) / grid.height() as f64;
+    let to_px = |(x, y): (usize, usize)| ((x as f64 + 0.5) * sx, (y as f64 + 0.5) * sy);
+    let radius = (f64::from(img.width().max(img.height())) / 400.0).max(0.5);
+    for seg in path.windows(2) {
+        let (a, b) = (to_px(seg[0]), to_px(seg[1]));
+        let len = (b.0 - a.0).hypot(b.1 - a.1);
+        let n = (len / (radius * 0.5).max(0.5)).ceil().max(1.0) as usize;
+        for i in 0..=n {
+            let t = i as f64 / n as f64;
+            disc(
+                &mut img,
+                a.0 + (b.0 - a.0) * t,
+                a.1 + (b.1 - a.1) * t,
+                radius,
+                PATH_COLOUR,
+            );
+        }
+    }
+    if let (Some(&s), Some(&g)) = (path.first(), path.last()) {
+        let (p, q) = (to_px(s), to_px(g));
+        disc(&mut img, p.0, p.1, radius * 3.0, START_COLOUR);
+        disc(&mut img, q.0, q.1, radius * 3.0, GOAL_COLOUR);
+    }
+    img
+}
+
+fn disc(img: &mut RgbImage, cx: f64, cy: f64, r: f64, colour: Rgb<u8>) {
+    let (w, h) = (i64::from(img.width()), i64::from(img.height()));
+    let (x0, x1) = ((cx - r).floor() as i64, (cx + r).ceil() as i64);
+    let (y0, y1) = ((cy - r).floor() as i64, (cy + r).ceil() as i64);
+    for y in y0.max(0)..=y1.min(h - 1) {
+        for x in x0.max(0)..=x1.min(w - 1) {
+            let (dx, dy) = (x as f64 + 0.5 - cx, y as f64 + 0.5 - cy);
+            if dx * dx + dy * dy <= r * r + 0.25 {
+                img.put_pixel(x as u32, y as u32, colour);
+            }
+        }
+    }
+}
+
+/// Saves an RGB image as PNG atomically (temporary file + rename).
+pub fn save_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
+    let mut encoded = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut encoded),
+        image::ImageFormat::Png,
+    )
+    .map_err(|source| Error::Image {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    write_atomic(path, |f| f.write_all(&encoded))
+}
+
+/// Renders `path` over the image at `image` (or over the costmap when `None`) and saves the
+/// overlay PNG at `out` atomically.
+pub fn save_overlay(
+    grid: &CostGrid,
+    path: &[(usize, usize)],
+    image: Option<&Path>,
+    out: &Path,
+) -> Result<()> {
+    let background = match image {
+        Some(p) => Some(
+            image::open(p)
+                .map_err(|source| Error::Image {
+                    path: p.to_path_buf(),
+                    source,
+                })?
+                .to_rgb8(),
+        ),
+        None => None,
+    };
+    save_png_atomic(&render_overlay(grid, path, background.as_ref()), out)
+}
