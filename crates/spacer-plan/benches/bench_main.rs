@@ -15,12 +15,12 @@ const SEED: u64 = 2026;
 /// costs equal scikit-image's `route_through_array(fully_connected=True, geometric=True)` on
 /// the same maps (see `scripts/bench_skimage.sh`).
 const CASES: &[(usize, usize, f64)] = &[
-    (256, 8, 0.0),
-    (256, 40, 0.0),
-    (512, 8, 0.0),
-    (512, 40, 0.0),
-    (1024, 8, 0.0),
-    (1024, 40, 0.0),
+    (256, 8, 108.230405091384),
+    (256, 40, 107.602355935166),
+    (512, 8, 161.580688422528),
+    (512, 40, 159.830422625449),
+    (1024, 8, 272.001390390093),
+    (1024, 40, 267.027104239452),
 ];
 
 fn plan_cost(planner: &mut Planner, grid: &spacer_plan::CostGrid, size: usize) -> f64 {

@@ -33,7 +33,8 @@ pub fn render_costmap(grid: &CostGrid) -> RgbImage {
 }
 
 /// Draws `path` (grid cells) over `background` (any size: cells are scaled to it) or, when
-/// `None`, over [`render_costmap`]. The line is about 1/200 of the image wide, with a green
+/// `None`, over [`render_costmap`] enlarged by an integer factor to at least 512 pixels on the
+/// long side (small maps stay legible). The line is about 1/200 of the image wide, with a green
 /// start and a blue goal disc.
 pub fn render_overlay(
     grid: &CostGrid,
@@ -42,7 +43,21 @@ pub fn render_overlay(
 ) -> RgbImage {
     let mut img = match background {
         Some(bg) => bg.clone(),
-        None => render_costmap(grid),
+        None => {
+            let map = render_costmap(grid);
+            let long = grid.width().max(grid.height()) as u32;
+            let factor = 512u32.div_ceil(long.max(1)).max(1);
+            if factor > 1 {
+                image::imageops::resize(
+                    &map,
+                    map.width() * factor,
+                    map.height() * factor,
+                    image::imageops::FilterType::Nearest,
+                )
+            } else {
+                map
+            }
+        }
     };
     let sx = f64::from(img.width()) / grid.width() as f64;
     let sy = f64::from(img.height()) / grid.height() as f64;
@@ -119,4 +134,27 @@ pub fn save_overlay(
         None => None,
     };
     save_png_atomic(&render_overlay(grid, path, background.as_ref()), out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overlay_draws_path_and_endpoints() {
+        let grid = CostGrid::uniform(10, 10, 0.5, 1.0).expect("grid");
+        let img = render_overlay(&grid, &[(0, 0), (9, 9)], None);
+        assert_eq!(img.dimensions(), (520, 520));
+        // Middle of the diagonal is path red; the start disc is green, the goal disc blue.
+        assert_eq!(*img.get_pixel(260, 260), PATH_COLOUR);
+        assert_eq!(*img.get_pixel(26, 26), START_COLOUR);
+        assert_eq!(*img.get_pixel(494, 494), GOAL_COLOUR);
+        // Off the path the costmap shows through.
+        assert_eq!(*img.get_pixel(500, 20), Rgb([0, 0, 0]));
+        let bg = RgbImage::from_pixel(40, 20, Rgb([7, 7, 7]));
+        let on_bg = render_overlay(&grid, &[(0, 5), (9, 5)], Some(&bg));
+        assert_eq!(on_bg.dimensions(), (40, 20));
+        assert_eq!(*on_bg.get_pixel(20, 11), PATH_COLOUR);
+        assert_eq!(*on_bg.get_pixel(20, 2), Rgb([7, 7, 7]));
+    }
 }
