@@ -6,7 +6,7 @@
 //! each cell), so an edge cost is a short dot product with the cell costs. Heap entries are
 //! integer keys; nothing is allocated per expansion.
 
-use std::cmp::Ordering;
+use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 use std::time::Instant;
 
@@ -145,25 +145,18 @@ impl PlanOutcome {
     }
 }
 
-/// A heap entry: ordered by f, then h (deeper first), then state index, smallest first.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Entry {
-    f_bits: u64,
-    h_bits: u64,
-    state: u32,
+/// A heap key packed into one integer: `f` bits (high 64), the top 32 bits of `h` (ties: deeper
+/// states first), then the state index (low 32). Non-negative `f64`s order like their bits,
+/// so comparing keys compares `(f, h, state)`; the heap pops the smallest key.
+fn heap_key(f: f64, h: f64, state: u32) -> Reverse<u128> {
+    Reverse(
+        (u128::from(f.to_bits()) << 64) | (u128::from(h.to_bits() >> 32) << 32) | u128::from(state),
+    )
 }
 
-impl Ord for Entry {
-    fn cmp(&self, other: &Self) -> Ordering {
-        // BinaryHeap is a max-heap: reverse so the smallest key comes out first.
-        (other.f_bits, other.h_bits, other.state).cmp(&(self.f_bits, self.h_bits, self.state))
-    }
-}
-
-impl PartialOrd for Entry {
-    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
-        Some(self.cmp(other))
-    }
+/// The state index of a heap key.
+fn key_state(key: Reverse<u128>) -> usize {
+    (key.0 & 0xFFFF_FFFF) as usize
 }
 
 const NO_PARENT: u32 = u32::MAX;
@@ -189,7 +182,7 @@ pub struct Planner {
     g: Vec<f64>,
     parent: Vec<u32>,
     closed: Vec<bool>,
-    heap: BinaryHeap<Entry>,
+    heap: BinaryHeap<Reverse<u128>>,
 }
 
 impl Planner {
@@ -454,14 +447,10 @@ impl Planner {
         let h_of = |x: isize, y: isize| hk * (x as f64 - gx).hypot(y as f64 - gy);
         self.g[start_s] = 0.0;
         let h0 = h_of(start.0 as isize, start.1 as isize);
-        self.heap.push(Entry {
-            f_bits: h0.to_bits(),
-            h_bits: h0.to_bits(),
-            state: start_s as u32,
-        });
+        self.heap.push(heap_key(h0, h0, start_s as u32));
         stats.pushed += 1;
         while let Some(e) = self.heap.pop() {
-            let u = e.state as usize;
+            let u = key_state(e);
             if self.closed[u] {
                 continue;
             }
@@ -492,11 +481,7 @@ impl Planner {
                     self.g[v] = gv;
                     self.parent[v] = u as u32;
                     let h = h_of(vx, vy);
-                    self.heap.push(Entry {
-                        f_bits: (gv + h).to_bits(),
-                        h_bits: h.to_bits(),
-                        state: v as u32,
-                    });
+                    self.heap.push(heap_key(gv + h, h, v as u32));
                     stats.pushed += 1;
                 }
             }
@@ -508,11 +493,7 @@ impl Planner {
                 if gv < self.g[goal_s] {
                     self.g[goal_s] = gv;
                     self.parent[goal_s] = u as u32;
-                    self.heap.push(Entry {
-                        f_bits: gv.to_bits(),
-                        h_bits: 0,
-                        state: goal_s as u32,
-                    });
+                    self.heap.push(heap_key(gv, 0.0, goal_s as u32));
                     stats.pushed += 1;
                 }
             }
@@ -568,15 +549,11 @@ impl Planner {
         for k in seed {
             let s = start_cell * n + k;
             self.g[s] = 0.0;
-            self.heap.push(Entry {
-                f_bits: h0.to_bits(),
-                h_bits: h0.to_bits(),
-                state: s as u32,
-            });
+            self.heap.push(heap_key(h0, h0, s as u32));
             stats.pushed += 1;
         }
         while let Some(e) = self.heap.pop() {
-            let s = e.state as usize;
+            let s = key_state(e);
             if self.closed[s] {
                 continue;
             }
@@ -610,11 +587,7 @@ impl Planner {
                     self.g[v] = gv;
                     self.parent[v] = s as u32;
                     let h = h_of(vx, vy);
-                    self.heap.push(Entry {
-                        f_bits: (gv + h).to_bits(),
-                        h_bits: h.to_bits(),
-                        state: v as u32,
-                    });
+                    self.heap.push(heap_key(gv + h, h, v as u32));
                     stats.pushed += 1;
                 }
             }
@@ -635,11 +608,7 @@ impl Planner {
                         if gv < self.g[v] {
                             self.g[v] = gv;
                             self.parent[v] = s as u32;
-                            self.heap.push(Entry {
-                                f_bits: gv.to_bits(),
-                                h_bits: 0,
-                                state: v as u32,
-                            });
+                            self.heap.push(heap_key(gv, 0.0, v as u32));
                             stats.pushed += 1;
                         }
                     }
