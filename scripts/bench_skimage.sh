@@ -24,6 +24,12 @@ if [ ! -x "$VENV/bin/python" ]; then
     "$VENV/bin/pip" install -q scikit-image numpy
 fi
 
-cargo run --release -q -p spacer-plan --example bench_maps -- "$WORK/maps" "$SIZES" "$REPEATS" \
-    > "$WORK/rust.jsonl"
-OMP_NUM_THREADS=1 "$VENV/bin/python" scripts/bench_skimage.py "$WORK/rust.jsonl" "$REPEATS"
+cargo build --release -q -p spacer-plan --example bench_maps
+BIN="${CARGO_TARGET_DIR:-target}/release/examples/bench_maps"
+# Interleave the two sides size by size so that a change in machine load hits both alike.
+for size in ${SIZES//,/ }; do
+    "$BIN" "$WORK/maps" "$size" "$REPEATS" >> "$WORK/rust.jsonl"
+    OMP_NUM_THREADS=1 "$VENV/bin/python" scripts/bench_skimage.py time "$WORK/rust.jsonl" "$size" \
+        "$REPEATS" >> "$WORK/skimage.jsonl"
+done
+"$VENV/bin/python" scripts/bench_skimage.py table "$WORK/rust.jsonl" "$WORK/skimage.jsonl" "$REPEATS"
