@@ -100,7 +100,8 @@ pub struct PlannedPath {
     /// straight segments (lattice moves, or the final goal connection).
     pub cells: Vec<(usize, usize)>,
     /// Heading index of the move arriving at each vertex in SE(2) mode (the start's entry is
-    /// its heading); empty in position mode.
+    /// its heading; a goal reached by the goal connection gets the heading nearest to that
+    /// segment's direction); empty in position mode.
     pub headings: Vec<u32>,
     /// Total cost: costmap integral plus `cost_per_m` times length.
     pub cost: f64,
