@@ -26,6 +26,13 @@ impl Heightmap {
     }
 }
 
+/// A uniform draw in [-1, 1) from 24 random bits (one `u32` per draw; cheaper than
+/// `gen_range`, which dominates diamond-square's cost otherwise).
+#[inline]
+fn unit_noise(rng: &mut impl Rng) -> f32 {
+    (rng.next_u32() >> 8) as f32 * (2.0 / 16_777_216.0) - 1.0
+}
+
 /// The smallest level `n` such that `2^n + 1 >= side_px`.
 pub fn level_for_side(side_px: usize) -> u32 {
     let mut level = 0u32;
@@ -46,7 +53,7 @@ pub fn diamond_square(level: u32, roughness: f32, rng: &mut impl Rng) -> Heightm
     let mut values = vec![0.0f32; side * side];
     let last = side - 1;
     for &(x, y) in &[(0, 0), (last, 0), (0, last), (last, last)] {
-        values[y * side + x] = rng.gen_range(-1.0f32..=1.0);
+        values[y * side + x] = unit_noise(rng);
     }
     let mut step = last;
     let mut amplitude = 1.0f32;
@@ -62,8 +69,7 @@ pub fn diamond_square(level: u32, roughness: f32, rng: &mut impl Rng) -> Heightm
                         + values[y * side + x + step]
                         + values[(y + step) * side + x]
                         + values[(y + step) * side + x + step]);
-                values[(y + half) * side + x + half] =
-                    mean + amplitude * rng.gen_range(-1.0f32..=1.0);
+                values[(y + half) * side + x + half] = mean + amplitude * unit_noise(rng);
                 x += step;
             }
             y += step;
@@ -95,7 +101,7 @@ pub fn diamond_square(level: u32, roughness: f32, rng: &mut impl Rng) -> Heightm
                     sum += values[(y + half) * side + x];
                     n += 1.0;
                 }
-                values[y * side + x] = sum / n + amplitude * rng.gen_range(-1.0f32..=1.0);
+                values[y * side + x] = sum / n + amplitude * unit_noise(rng);
                 x += step;
             }
             y += half;

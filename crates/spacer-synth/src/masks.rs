@@ -98,6 +98,30 @@ impl LabelMap {
         count
     }
 
+    /// For each pixel, the side of the largest square of `label` pixels whose bottom-right
+    /// corner it is (0 where the pixel is not `label`), row-major; a `side x side` patch with
+    /// top-left `(x, y)` lies inside the region exactly when the entry at
+    /// `(x + side - 1, y + side - 1)` is at least `side`.
+    pub fn square_sides(&self, label: u8) -> Vec<u16> {
+        let w = self.width as usize;
+        let h = self.height as usize;
+        let mut sides = vec![0u16; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if self.labels[i] != label {
+                    continue;
+                }
+                sides[i] = if x == 0 || y == 0 {
+                    1
+                } else {
+                    1 + sides[i - 1].min(sides[i - w]).min(sides[i - w - 1])
+                };
+            }
+        }
+        sides
+    }
+
     /// The summed-area table of `labels == label`, of size `(width + 1) x (height + 1)`.
     pub fn integral(&self, label: u8) -> IntegralImage {
         let w = self.width as usize;
@@ -142,11 +166,14 @@ fn label_areas(labels: &[u8], n_labels: usize) -> Vec<usize> {
 
 /// Draws a label map of `width x height` pixels with `cfg.k` regions.
 ///
-/// Each region owns one diamond-square field and a pixel takes the label of the highest field
-/// there, so regions are fractal blobs that may touch any other region. When a region comes out
-/// smaller than `min_region_frac` of the image the fields are redrawn (up to `max_attempts`);
-/// after that the map falls back to `k` equal-area bands of a single field's height ranks, which
-/// always meets the minimum.
+/// Each region owns one diamond-square field, standardised to zero mean and unit variance, and
+/// a pixel takes the label of the highest field there (plus a per-region offset), so regions are
+/// fractal blobs that may touch any other region. When a region covers less than
+/// `min_region_frac` of the image its offset is raised just enough for it to win that many
+/// pixels (the pixels where it trails the leader least), and the areas are recounted; this
+/// repeats up to `4 * k` times. If that fails, the fields are redrawn (up to `max_attempts`
+/// draws in all); after that the map falls back to `k` equal-area bands of a single field's
+/// height ranks, which always meets the minimum.
 pub fn generate_label_map(
     width: u32,
     height: u32,
@@ -172,29 +199,64 @@ pub fn generate_label_map(
             reason: format!("{width} x {height} has fewer pixels than k = {}", cfg.k),
         });
     }
-    let min_frac = cfg.min_region_frac.clamp(0.0, 1.0 / cfg.k as f32);
+    let k = cfg.k;
+    let min_frac = cfg.min_region_frac.clamp(0.0, 1.0 / k as f32);
     let min_area = ((min_frac * n_pixels as f32).ceil() as usize).max(1);
     let level = level_for_side(width.max(height) as usize);
     let w = width as usize;
     let h = height as usize;
     let mut labels = vec![0u8; n_pixels];
-    let mut best = vec![0.0f32; n_pixels];
+    // fields[l * n_pixels + i]: region l's standardised height at pixel i.
+    let mut fields = vec![0.0f32; k * n_pixels];
+    let mut margins = vec![0.0f32; n_pixels];
     for _ in 0..cfg.max_attempts {
-        for label in 0..cfg.k {
+        for l in 0..k {
             let field = diamond_square(level, cfg.roughness, rng);
+            let dst = &mut fields[l * n_pixels..(l + 1) * n_pixels];
             for y in 0..h {
                 for x in 0..w {
-                    let v = field.get(x, y);
-                    let i = y * w + x;
-                    if label == 0 || v > best[i] {
-                        best[i] = v;
-                        labels[i] = label as u8;
-                    }
+                    dst[y * w + x] = field.get(x, y);
                 }
             }
+            let mean = dst.iter().map(|&v| f64::from(v)).sum::<f64>() / n_pixels as f64;
+            let var = dst
+                .iter()
+                .map(|&v| (f64::from(v) - mean).powi(2))
+                .sum::<f64>()
+                / n_pixels as f64;
+            let inv_std = if var > 1e-12 { 1.0 / var.sqrt() } else { 1.0 };
+            for v in dst.iter_mut() {
+                *v = ((f64::from(*v) - mean) * inv_std) as f32;
+            }
         }
-        if label_areas(&labels, cfg.k).iter().all(|&a| a >= min_area) {
-            return LabelMap::new(width, height, cfg.k, labels);
+        let mut offsets = vec![0.0f32; k];
+        for _ in 0..4 * k {
+            assign(&fields, &offsets, n_pixels, &mut labels);
+            let areas = label_areas(&labels, k);
+            let Some((small, _)) = areas
+                .iter()
+                .enumerate()
+                .filter(|(_, &a)| a < min_area)
+                .min_by_key(|(_, &a)| a)
+            else {
+                return LabelMap::new(width, height, k, labels);
+            };
+            // Margin by which `small` trails the best other region at each pixel; raising its
+            // offset past the min_area-th smallest margin makes it win at least min_area pixels.
+            for (i, m) in margins.iter_mut().enumerate() {
+                let own = fields[small * n_pixels + i] + offsets[small];
+                let best_other = (0..k)
+                    .filter(|&l| l != small)
+                    .map(|l| fields[l * n_pixels + i] + offsets[l])
+                    .fold(f32::NEG_INFINITY, f32::max);
+                *m = best_other - own;
+            }
+            let (_, nth, _) = margins.select_nth_unstable_by(min_area - 1, f32::total_cmp);
+            offsets[small] += *nth + 1e-4;
+        }
+        assign(&fields, &offsets, n_pixels, &mut labels);
+        if label_areas(&labels, k).iter().all(|&a| a >= min_area) {
+            return LabelMap::new(width, height, k, labels);
         }
     }
     // Fallback: equal-area bands of one field, by the rank of each pixel's height.
@@ -203,9 +265,25 @@ pub fn generate_label_map(
     let height_at = |i: usize| field.get(i % w, i / w);
     order.sort_by(|&a, &b| height_at(a).total_cmp(&height_at(b)).then(a.cmp(&b)));
     for (rank, &i) in order.iter().enumerate() {
-        labels[i] = (rank * cfg.k / n_pixels) as u8;
+        labels[i] = (rank * k / n_pixels) as u8;
     }
-    LabelMap::new(width, height, cfg.k, labels)
+    LabelMap::new(width, height, k, labels)
+}
+
+/// Labels each pixel with the region whose field plus offset is highest (lowest label on ties).
+fn assign(fields: &[f32], offsets: &[f32], n_pixels: usize, labels: &mut [u8]) {
+    for (i, label) in labels.iter_mut().enumerate() {
+        let mut best = 0usize;
+        let mut best_v = fields[i] + offsets[0];
+        for (l, &o) in offsets.iter().enumerate().skip(1) {
+            let v = fields[l * n_pixels + i] + o;
+            if v > best_v {
+                best_v = v;
+                best = l;
+            }
+        }
+        *label = best as u8;
+    }
 }
 
 #[cfg(test)]

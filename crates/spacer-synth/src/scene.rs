@@ -84,8 +84,8 @@ impl Default for SynthConfig {
             distinct_costs: false,
             beta: 5.0,
             max_context_pairs: 8,
-            roughness_min: 0.45,
-            roughness_max: 0.7,
+            roughness_min: 0.4,
+            roughness_max: 0.65,
             min_region_frac: 0.04,
             mask_attempts: 8,
             patch_size_px: 32,
@@ -270,21 +270,19 @@ pub fn sample_rng(seed: u64, index: u64) -> ChaCha8Rng {
 /// A patch side and every top-left position where a square of that side fits in a region.
 type Placement = (u32, Vec<(u32, u32)>);
 
-/// Positions where a `side x side` square lies entirely inside a region.
-fn contained_positions(ii: &IntegralImage, width: u32, height: u32, side: u32) -> Vec<(u32, u32)> {
-    let full = side * side;
-    let mut out = Vec::new();
-    if side > width || side > height {
-        return out;
-    }
-    for y in 0..=(height - side) {
-        for x in 0..=(width - side) {
-            if ii.rect_sum(x as usize, y as usize, side as usize, side as usize) == full {
-                out.push((x, y));
-            }
-        }
-    }
-    out
+/// The largest of `sides` (tried in order) for which a square fits inside the region, and every
+/// top-left position where it fits; `square_sides` is [`LabelMap::square_sides`] of the region.
+fn place_patches(square_sides: &[u16], width: u32, sides: &[u32]) -> Option<Placement> {
+    let largest = u32::from(square_sides.iter().copied().max().unwrap_or(0));
+    let side = sides.iter().copied().find(|&s| s <= largest)?;
+    let w = width as usize;
+    let positions = square_sides
+        .iter()
+        .enumerate()
+        .filter(|(_, &s)| u32::from(s) >= side)
+        .map(|(i, _)| ((i % w) as u32 + 1 - side, (i / w) as u32 + 1 - side))
+        .collect();
+    Some((side, positions))
 }
 
 /// Generates sample `index` of a dataset with seed `seed`.
@@ -371,8 +369,7 @@ fn try_scene(
         .iter()
         .map(|&t| TextureView::random(bank, t, &cfg.augment, rng))
         .collect();
-    let integrals: Vec<IntegralImage> = (0..k).map(|l| labels.integral(l as u8)).collect();
-    let image = render_image(bank, &labels, &views, &integrals, cfg);
+    let image = render_image(bank, &labels, &views, cfg);
     let costmap: Vec<f32> = labels
         .labels()
         .iter()
@@ -380,14 +377,8 @@ fn try_scene(
         .collect();
     // Step 6: the context. First where each region can hold a patch.
     let sides = cfg.patch_sides();
-    let placements: Vec<Option<Placement>> = integrals
-        .iter()
-        .map(|ii| {
-            sides.iter().find_map(|&side| {
-                let positions = contained_positions(ii, size, size, side);
-                (!positions.is_empty()).then_some((side, positions))
-            })
-        })
+    let placements: Vec<Option<Placement>> = (0..k)
+        .map(|l| place_patches(&labels.square_sides(l as u8), size, &sides))
         .collect();
     let usable: Vec<usize> = (0..k).filter(|&l| placements[l].is_some()).collect();
     if usable.len() < 2 {
@@ -466,7 +457,6 @@ fn render_image(
     bank: &TextureBank,
     labels: &LabelMap,
     views: &[TextureView],
-    integrals: &[IntegralImage],
     cfg: &SynthConfig,
 ) -> RgbImage {
     let (w, h) = (labels.width(), labels.height());
@@ -476,6 +466,8 @@ fn render_image(
             to_rgb(views[usize::from(labels.get(x, y))].sample(bank, x, y))
         });
     }
+    let integrals: Vec<IntegralImage> =
+        (0..views.len()).map(|l| labels.integral(l as u8)).collect();
     RgbImage::from_fn(w, h, |x, y| {
         let x0 = x.saturating_sub(r);
         let y0 = y.saturating_sub(r);

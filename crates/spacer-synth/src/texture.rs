@@ -336,15 +336,30 @@ impl TextureView {
 /// Rounds and clamps a float colour to 8 bits.
 #[inline]
 pub(crate) fn to_rgb(c: [f32; 3]) -> image::Rgb<u8> {
+    // Clamp first, then round half up by truncation (the values are non-negative).
     image::Rgb([
-        c[0].round().clamp(0.0, 255.0) as u8,
-        c[1].round().clamp(0.0, 255.0) as u8,
-        c[2].round().clamp(0.0, 255.0) as u8,
+        (c[0].clamp(0.0, 255.0) + 0.5) as u8,
+        (c[1].clamp(0.0, 255.0) + 0.5) as u8,
+        (c[2].clamp(0.0, 255.0) + 0.5) as u8,
     ])
+}
+
+/// `floor` without the libm call (`f32::floor` is not inlined without SSE4.1).
+#[inline]
+fn floor_i64(v: f32) -> i64 {
+    let t = v as i64;
+    if (t as f32) > v {
+        t - 1
+    } else {
+        t
+    }
 }
 
 #[inline]
 fn mirror(i: i64, n: i64) -> u32 {
+    if (0..n).contains(&i) {
+        return i as u32;
+    }
     let period = 2 * n;
     let m = i.rem_euclid(period);
     (if m >= n { period - 1 - m } else { m }) as u32
@@ -353,19 +368,21 @@ fn mirror(i: i64, n: i64) -> u32 {
 #[inline]
 fn bilinear_mirrored(tex: &RgbImage, u: f32, v: f32) -> [f32; 3] {
     let (w, h) = (i64::from(tex.width()), i64::from(tex.height()));
-    let x0 = u.floor();
-    let y0 = v.floor();
-    let fx = u - x0;
-    let fy = v - y0;
-    let (x0, y0) = (x0 as i64, y0 as i64);
-    let xa = mirror(x0, w);
-    let xb = mirror(x0 + 1, w);
-    let ya = mirror(y0, h);
-    let yb = mirror(y0 + 1, h);
-    let p00 = tex.get_pixel(xa, ya).0;
-    let p10 = tex.get_pixel(xb, ya).0;
-    let p01 = tex.get_pixel(xa, yb).0;
-    let p11 = tex.get_pixel(xb, yb).0;
+    let (x0, y0) = (floor_i64(u), floor_i64(v));
+    let fx = u - x0 as f32;
+    let fy = v - y0 as f32;
+    let stride = tex.width() as usize * 3;
+    let xa = mirror(x0, w) as usize * 3;
+    let xb = mirror(x0 + 1, w) as usize * 3;
+    let ya = mirror(y0, h) as usize * stride;
+    let yb = mirror(y0 + 1, h) as usize * stride;
+    let raw = tex.as_raw();
+    let (p00, p10, p01, p11) = (
+        &raw[ya + xa..ya + xa + 3],
+        &raw[ya + xb..ya + xb + 3],
+        &raw[yb + xa..yb + xa + 3],
+        &raw[yb + xb..yb + xb + 3],
+    );
     let mut out = [0.0f32; 3];
     for c in 0..3 {
         let top = f32::from(p00[c]) * (1.0 - fx) + f32::from(p10[c]) * fx;
@@ -386,6 +403,13 @@ mod tests {
         assert_eq!(kind_from_file_name("rocky_grass_1.jpg"), "rocky_grass");
         assert_eq!(kind_from_file_name("snow.jpg"), "snow");
         assert_eq!(kind_from_file_name("dry_leaves.jpg"), "dry_leaves");
+    }
+
+    #[test]
+    fn floor_matches_std() {
+        for v in [-2.5f32, -2.0, -0.1, 0.0, 0.3, 1.0, 7.9, -1e-7] {
+            assert_eq!(floor_i64(v), v.floor() as i64, "{v}");
+        }
     }
 
     #[test]
