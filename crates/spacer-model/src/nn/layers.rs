@@ -3,7 +3,16 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use super::backend::{ops_backend, OpsBackend};
+use super::conv::{weight_matrix, FrozenConv, TrainConv};
+use super::norm::GroupNormOp;
+use super::pointwise::{Activation, ActivationOp, Upsample2x};
 use super::stock;
+
+/// Whether the fast kernels run now.
+fn fast() -> bool {
+    ops_backend() == OpsBackend::Fast
+}
 
 /// Whether a layer's weights receive gradients.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -47,6 +56,8 @@ pub struct Conv2d {
     bias: Option<Tensor>,
     cfg: Conv2dConfig,
     grad: Grad,
+    /// Prepared weight matrices of a frozen layer on the fast path (`None` if unsupported).
+    frozen: Option<FrozenConv>,
     span: tracing::Span,
 }
 
@@ -86,11 +97,21 @@ impl Conv2d {
             Grad::Trainable => (weight, bias),
             Grad::Frozen => (weight.detach(), bias.map(|b| b.detach())),
         };
+        let frozen = match grad {
+            Grad::Frozen if Self::fast_supported(cfg) => Some(FrozenConv::new(
+                &weight,
+                bias.as_ref(),
+                cfg.stride,
+                cfg.padding,
+            )?),
+            _ => None,
+        };
         Ok(Self {
             weight,
             bias,
             cfg,
             grad,
+            frozen,
             span: tracing::span!(tracing::Level::TRACE, "conv2d"),
         })
     }
@@ -114,11 +135,31 @@ impl Conv2d {
     pub fn grad(&self) -> Grad {
         self.grad
     }
+
+    /// The fast kernels handle padding below the kernel size (every conv of this project).
+    fn fast_supported(cfg: Conv2dConfig) -> bool {
+        cfg.padding < cfg.kernel
+    }
 }
 
 impl Module for Conv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let _enter = self.span.enter();
+        if fast() && Self::fast_supported(self.cfg) {
+            let xs = xs.contiguous()?;
+            if let Some(op) = &self.frozen {
+                return xs.apply_op1(op.clone());
+            }
+            let op = TrainConv {
+                stride: self.cfg.stride,
+                pad: self.cfg.padding,
+            };
+            let wk = weight_matrix(&self.weight)?;
+            return match &self.bias {
+                Some(b) => xs.apply_op3(&wk, b, op),
+                None => xs.apply_op2(&wk, op),
+            };
+        }
         stock::conv2d(
             xs,
             &self.weight,
@@ -163,21 +204,38 @@ impl GroupNorm {
 impl Module for GroupNorm {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let _enter = self.span.enter();
+        if fast() {
+            let op = GroupNormOp {
+                groups: self.groups,
+                eps: self.eps,
+            };
+            return xs.contiguous()?.apply_op3(&self.weight, &self.bias, op);
+        }
         stock::group_norm(xs, &self.weight, &self.bias, self.groups, self.eps)
     }
 }
 
 /// `max(x, 0)`, elementwise.
 pub fn relu(xs: &Tensor) -> Result<Tensor> {
+    if fast() {
+        return xs.contiguous()?.apply_op1(ActivationOp(Activation::Relu));
+    }
     stock::relu(xs)
 }
 
 /// `x * sigmoid(x)`, elementwise.
 pub fn silu(xs: &Tensor) -> Result<Tensor> {
+    if fast() {
+        return xs.contiguous()?.apply_op1(ActivationOp(Activation::Silu));
+    }
     stock::silu(xs)
 }
 
 /// Nearest-neighbour upsampling of an NHWC tensor by 2 in height and width.
 pub fn upsample_nearest2x(xs: &Tensor) -> Result<Tensor> {
+    if fast() {
+        xs.dims4()?;
+        return xs.contiguous()?.apply_op1(Upsample2x);
+    }
     stock::upsample_nearest2x(xs)
 }

@@ -3,9 +3,15 @@
 //! All tensors are NHWC `(batch, height, width, channels)`, `f32`, on the CPU. Weights keep
 //! PyTorch's layout and names (`weight` OIHW, `bias`), so checkpoints load unchanged.
 
+mod backend;
+mod conv;
+mod cpu;
 mod layers;
+mod norm;
+mod pointwise;
 mod stock;
 mod threads;
 
+pub use backend::{ops_backend, set_ops_backend, with_ops_backend, OpsBackend, STOCK_OPS_ENV};
 pub use layers::{relu, silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
 pub use threads::{flush_to_zero_enabled, init_threads, set_flush_to_zero};

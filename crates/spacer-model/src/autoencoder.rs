@@ -1,0 +1,395 @@
+//! The TAESD family of tiny autoencoders (taesd, taesd3, taef1, taef2) as one frozen implementation on the `nn` facade.
+//!
+//! Architecture and state-dict keys follow madebyollin/taesd `taesd.py` (commit 5cccb12, "Add
+//! support for FLUX.2 VAE"): an `nn.Sequential` per half, so layer `i` of the encoder is named
+//! `i` and a block's convolutions `i.conv.0`, `i.conv.2`, `i.conv.4`; taef2's mid-block
+//! group-norm branch is `i.pool.0` (1x1 conv), `i.pool.1` (GroupNorm), `i.pool.3` (1x1 conv).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::nn::{relu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
+use crate::weights::VaeWeights;
+use crate::{Error, Result};
+
+/// Channel width of every hidden layer of the TAESD family.
+const HIDDEN: usize = 64;
+/// Groups of the mid-block group norm (PyTorch `nn.GroupNorm(4, 4 * c)`).
+const POOL_GROUPS: usize = 4;
+/// PyTorch's default group-norm epsilon.
+const GN_EPS: f64 = 1e-5;
+/// Total down-sampling factor between images and latents.
+pub const LATENT_SCALE: usize = 8;
+
+/// Which member of the TAESD family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TaesdVariant {
+    /// Stable Diffusion 1/2/XL latent space: 4 channels.
+    Taesd,
+    /// Stable Diffusion 3 latent space: 16 channels.
+    Taesd3,
+    /// FLUX.1 latent space: 16 channels.
+    Taef1,
+    /// FLUX.2 latent space: 32 channels, mid blocks with the group-norm branch.
+    Taef2,
+}
+
+impl TaesdVariant {
+    /// Latent channels of this variant.
+    pub fn latent_channels(self) -> usize {
+        match self {
+            Self::Taesd => 4,
+            Self::Taesd3 | Self::Taef1 => 16,
+            Self::Taef2 => 32,
+        }
+    }
+
+    /// Whether the blocks at latent resolution carry the group-norm "pool" branch.
+    pub fn midblock_group_norm(self) -> bool {
+        matches!(self, Self::Taef2)
+    }
+
+    /// File-name stem used upstream (`taef2` -> `taef2_encoder.pth`).
+    pub fn file_stem(self) -> &'static str {
+        match self {
+            Self::Taesd => "taesd",
+            Self::Taesd3 => "taesd3",
+            Self::Taef1 => "taef1",
+            Self::Taef2 => "taef2",
+        }
+    }
+}
+
+impl std::str::FromStr for TaesdVariant {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "taesd" => Ok(Self::Taesd),
+            "taesd3" => Ok(Self::Taesd3),
+            "taef1" => Ok(Self::Taef1),
+            "taef2" => Ok(Self::Taef2),
+            other => Err(Error::Config(format!(
+                "unknown autoencoder variant {other:?}; expected taesd, taesd3, taef1 or taef2"
+            ))),
+        }
+    }
+}
+
+/// `conv(i, o)` of taesd.py: 3x3, padding 1.
+fn conv3(
+    vb: VarBuilder,
+    in_c: usize,
+    out_c: usize,
+    stride: usize,
+    bias: bool,
+) -> candle_core::Result<Conv2d> {
+    let cfg = Conv2dConfig {
+        kernel: 3,
+        stride,
+        padding: 1,
+        bias,
+    };
+    Conv2d::new(vb, in_c, out_c, cfg, Grad::Frozen)
+}
+
+/// 1x1 convolution without bias (the pool branch).
+fn conv1(vb: VarBuilder, in_c: usize, out_c: usize) -> candle_core::Result<Conv2d> {
+    let cfg = Conv2dConfig {
+        kernel: 1,
+        stride: 1,
+        padding: 0,
+        bias: false,
+    };
+    Conv2d::new(vb, in_c, out_c, cfg, Grad::Frozen)
+}
+
+/// The group-norm branch of taef2's mid blocks: 1x1 conv c->4c, GroupNorm(4), ReLU, 1x1 conv 4c->c.
+#[derive(Debug, Clone)]
+struct PoolBranch {
+    expand: Conv2d,
+    norm: GroupNorm,
+    project: Conv2d,
+}
+
+impl PoolBranch {
+    fn new(vb: VarBuilder, c: usize) -> candle_core::Result<Self> {
+        Ok(Self {
+            expand: conv1(vb.pp("0"), c, 4 * c)?,
+            norm: GroupNorm::new(vb.pp("1"), POOL_GROUPS, 4 * c, GN_EPS)?,
+            project: conv1(vb.pp("3"), 4 * c, c)?,
+        })
+    }
+}
+
+impl Module for PoolBranch {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let h = self.norm.forward(&self.expand.forward(xs)?)?;
+        self.project.forward(&relu(&h)?)
+    }
+}
+
+/// `Block(c, c)`: three 3x3 convs with ReLUs, identity skip, ReLU fuse; optionally `x + pool(x)` first.
+#[derive(Debug, Clone)]
+struct Block {
+    convs: [Conv2d; 3],
+    pool: Option<PoolBranch>,
+}
+
+impl Block {
+    fn new(vb: VarBuilder, c: usize, group_norm: bool) -> candle_core::Result<Self> {
+        let vc = vb.pp("conv");
+        let convs = [
+            conv3(vc.pp("0"), c, c, 1, true)?,
+            conv3(vc.pp("2"), c, c, 1, true)?,
+            conv3(vc.pp("4"), c, c, 1, true)?,
+        ];
+        let pool = if group_norm {
+            Some(PoolBranch::new(vb.pp("pool"), c)?)
+        } else {
+            None
+        };
+        Ok(Self { convs, pool })
+    }
+}
+
+impl Module for Block {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let xs = match &self.pool {
+            Some(pool) => (xs + pool.forward(xs)?)?,
+            None => xs.clone(),
+        };
+        let h = relu(&self.convs[0].forward(&xs)?)?;
+        let h = relu(&self.convs[1].forward(&h)?)?;
+        let h = self.convs[2].forward(&h)?;
+        relu(&(h + xs)?)
+    }
+}
+
+/// One entry of an `nn.Sequential`.
+#[derive(Debug, Clone)]
+enum Layer {
+    Conv(Conv2d),
+    Block(Box<Block>),
+    Relu,
+    /// `tanh(x / 3) * 3`, the decoder's soft clamp of its input.
+    Clamp,
+    Upsample,
+}
+
+impl Module for Layer {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Conv(c) => c.forward(xs),
+            Self::Block(b) => b.forward(xs),
+            Self::Relu => relu(xs),
+            Self::Clamp => (xs / 3.0)?.tanh()? * 3.0,
+            Self::Upsample => upsample_nearest2x(xs),
+        }
+    }
+}
+
+/// A sequence of layers whose state-dict names are their indices.
+#[derive(Debug, Clone)]
+struct Sequential {
+    layers: Vec<Layer>,
+    span: tracing::Span,
+}
+
+impl Module for Sequential {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let _enter = self.span.enter();
+        self.layers
+            .iter()
+            .try_fold(xs.clone(), |x, l| l.forward(&x))
+    }
+}
+
+/// Builds layers in order, naming each by its index like `nn.Sequential`.
+struct SeqBuilder<'a> {
+    vb: VarBuilder<'a>,
+    layers: Vec<Layer>,
+}
+
+impl<'a> SeqBuilder<'a> {
+    fn new(vb: VarBuilder<'a>) -> Self {
+        Self {
+            vb,
+            layers: Vec::new(),
+        }
+    }
+
+    fn next_vb(&self) -> VarBuilder<'a> {
+        self.vb.pp(self.layers.len().to_string())
+    }
+
+    fn conv(
+        &mut self,
+        in_c: usize,
+        out_c: usize,
+        stride: usize,
+        bias: bool,
+    ) -> candle_core::Result<()> {
+        let c = conv3(self.next_vb(), in_c, out_c, stride, bias)?;
+        self.layers.push(Layer::Conv(c));
+        Ok(())
+    }
+
+    fn blocks(&mut self, n: usize, group_norm: bool) -> candle_core::Result<()> {
+        for _ in 0..n {
+            let b = Block::new(self.next_vb(), HIDDEN, group_norm)?;
+            self.layers.push(Layer::Block(Box::new(b)));
+        }
+        Ok(())
+    }
+
+    fn push(&mut self, l: Layer) {
+        self.layers.push(l);
+    }
+
+    fn finish(self, name: &'static str) -> Sequential {
+        Sequential {
+            layers: self.layers,
+            span: tracing::span!(tracing::Level::TRACE, "taesd", part = name),
+        }
+    }
+}
+
+/// Encoder: images NHWC in [0, 1] -> latents at 1/8 resolution.
+fn build_encoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<Sequential> {
+    let gn = variant.midblock_group_norm();
+    let mut s = SeqBuilder::new(vb);
+    s.conv(3, HIDDEN, 1, true)?;
+    s.blocks(1, false)?;
+    for stage in 0..3 {
+        s.conv(HIDDEN, HIDDEN, 2, false)?;
+        s.blocks(3, gn && stage == 2)?;
+    }
+    s.conv(HIDDEN, variant.latent_channels(), 1, true)?;
+    Ok(s.finish("encoder"))
+}
+
+/// Decoder: latents -> images NHWC (about [0, 1]).
+fn build_decoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<Sequential> {
+    let gn = variant.midblock_group_norm();
+    let mut s = SeqBuilder::new(vb);
+    s.push(Layer::Clamp);
+    s.conv(variant.latent_channels(), HIDDEN, 1, true)?;
+    s.push(Layer::Relu);
+    for stage in 0..3 {
+        s.blocks(3, gn && stage == 0)?;
+        s.push(Layer::Upsample);
+        s.conv(HIDDEN, HIDDEN, 1, false)?;
+    }
+    s.blocks(1, false)?;
+    s.conv(HIDDEN, 3, 1, true)?;
+    Ok(s.finish("decoder"))
+}
+
+/// A frozen TAESD-family autoencoder on NHWC `f32` tensors.
+#[derive(Debug, Clone)]
+pub struct TinyAutoencoder {
+    variant: TaesdVariant,
+    encoder: Sequential,
+    decoder: Sequential,
+}
+
+impl TinyAutoencoder {
+    /// Loads encoder and decoder weights (PyTorch `.pth` or `.safetensors`, any float dtype,
+    /// converted to `f32`).
+    pub fn load(weights: &VaeWeights, variant: TaesdVariant, device: &Device) -> Result<Self> {
+        let enc = load_tensors(weights.encoder(), device)?;
+        let dec = load_tensors(weights.decoder(), device)?;
+        let enc_vb = VarBuilder::from_tensors(enc, DType::F32, device);
+        let dec_vb = VarBuilder::from_tensors(dec, DType::F32, device);
+        Self::new(enc_vb, dec_vb, variant).map_err(|e| Error::Checkpoint {
+            path: weights
+                .encoder()
+                .parent()
+                .unwrap_or(Path::new("."))
+                .to_path_buf(),
+            reason: format!(
+                "the {} autoencoder weights do not fit the {:?} architecture ({e}); \
+                 check the variant and the files",
+                variant.file_stem(),
+                variant
+            ),
+        })
+    }
+
+    /// Builds the autoencoder from two variable builders (encoder and decoder state dicts).
+    pub fn new(
+        encoder: VarBuilder,
+        decoder: VarBuilder,
+        variant: TaesdVariant,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            variant,
+            encoder: build_encoder(encoder, variant)?,
+            decoder: build_decoder(decoder, variant)?,
+        })
+    }
+
+    /// The variant.
+    pub fn variant(&self) -> TaesdVariant {
+        self.variant
+    }
+
+    /// Latent channels (32 for taef2).
+    pub fn latent_channels(&self) -> usize {
+        self.variant.latent_channels()
+    }
+
+    /// Images `(b, h, w, 3)` in [0, 1], `h` and `w` multiples of 8 -> latents `(b, h/8, w/8, latent_channels)`.
+    pub fn encode(&self, images: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, h, w, c) = images.dims4()?;
+        if c != 3 || h % LATENT_SCALE != 0 || w % LATENT_SCALE != 0 || h == 0 || w == 0 {
+            candle_core::bail!(
+                "encode expects NHWC RGB images with height and width multiples of {LATENT_SCALE}, got {:?}",
+                images.dims()
+            )
+        }
+        self.encoder.forward(images)
+    }
+
+    /// Latents `(b, h, w, latent_channels)` -> images `(b, 8h, 8w, 3)`, about [0, 1] (not clamped,
+    /// so that gradients pass everywhere).
+    pub fn decode(&self, latents: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, _, _, c) = latents.dims4()?;
+        if c != self.latent_channels() {
+            candle_core::bail!(
+                "decode expects NHWC latents with {} channels, got {:?}",
+                self.latent_channels(),
+                latents.dims()
+            )
+        }
+        self.decoder.forward(latents)
+    }
+}
+
+/// Reads every tensor of a `.pth` (PyTorch zip pickle) or `.safetensors` file as `f32`.
+fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let bad = |e: candle_core::Error| {
+        Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason: format!("cannot read the autoencoder weights ({e}); fetch them again with `cargo xtask fetch-weights`"),
+    }
+    };
+    let is_safetensors = path.extension().is_some_and(|e| e == "safetensors");
+    let tensors: Vec<(String, Tensor)> = if is_safetensors {
+        candle_core::safetensors::load(path, device)
+            .map_err(bad)?
+            .into_iter()
+            .collect()
+    } else {
+        candle_core::pickle::read_all(path).map_err(bad)?
+    };
+    tensors
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.to_device(device)?.to_dtype(DType::F32)?)))
+        .collect::<candle_core::Result<_>>()
+        .map_err(bad)
+}

@@ -1,0 +1,72 @@
+//! The crate's error type: one enum for model building, training, checkpoints and inference.
+
+use std::path::PathBuf;
+
+/// Errors of spacer-model.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// A tensor operation failed (shape mismatch, missing weight, ...).
+    #[error("tensor error: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// Reading or writing a file failed.
+    #[error("cannot {action} {}: {source}", path.display())]
+    Io {
+        /// What was being done ("read", "write", "rename", ...).
+        action: &'static str,
+        /// The file or directory.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A JSON file (config, state, log) could not be parsed or written.
+    #[error("bad JSON in {}: {source}", path.display())]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+    /// A configuration value is invalid.
+    #[error("invalid config: {0}")]
+    Config(String),
+    /// A checkpoint directory is incomplete or inconsistent.
+    #[error("bad checkpoint {}: {reason}", path.display())]
+    Checkpoint {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// What is wrong and what to do.
+        reason: String,
+    },
+    /// An input (image, context, dataset sample) cannot be used.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// The synthetic dataset could not be read.
+    #[error("dataset: {0}")]
+    Dataset(String),
+    /// A preference context is invalid.
+    #[error("preference context: {0}")]
+    Prefs(#[from] spacer_prefs::Error),
+    /// An image could not be decoded or encoded.
+    #[error("image {}: {source}", path.display())]
+    Image {
+        /// The image file.
+        path: PathBuf,
+        /// The underlying error.
+        source: image::ImageError,
+    },
+}
+
+/// `Result` with this crate's [`Error`].
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// An I/O error on `path`.
+    pub(crate) fn io(action: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io {
+            action,
+            path: path.into(),
+            source,
+        }
+    }
+}

@@ -1,0 +1,450 @@
+//! Fast NHWC convolution: im2col over tiles of output pixels + `gemm`, as candle custom ops with an input-only (frozen) or input + weight + bias (trainable) backward.
+//!
+//! Layouts: activations NHWC; the weight matrix `wk` is `(k*k*in_c, out_c)` with row index
+//! `(ky*k + kx)*in_c + ci`, matching the im2col columns, so a forward tile is
+//! `cols (pixels x k*k*in_c) @ wk`. The input gradient is a stride-1 convolution of the output
+//! gradient (zero-dilated for stride > 1) with the spatially flipped, transposed kernel; the
+//! weight gradient is `sum over tiles of cols^T @ grad_tile`.
+
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
+
+/// Output pixels per tile: keeps a 3x3x64 column tile (256 x 576 floats, 590 kB) in L2.
+const TILE: usize = 256;
+
+/// Shapes of one convolution call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct ConvGeom {
+    n: usize,
+    h: usize,
+    w: usize,
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    oh: usize,
+    ow: usize,
+}
+
+impl ConvGeom {
+    fn new(x_dims: &[usize], c_out: usize, k: usize, stride: usize, pad: usize) -> Result<Self> {
+        let &[n, h, w, c_in] = x_dims else {
+            candle_core::bail!("conv2d expects an NHWC input, got shape {x_dims:?}")
+        };
+        if h + 2 * pad < k || w + 2 * pad < k {
+            candle_core::bail!(
+                "conv2d: input {h}x{w} with padding {pad} is smaller than the {k}x{k} kernel"
+            )
+        }
+        Ok(Self {
+            n,
+            h,
+            w,
+            c_in,
+            c_out,
+            k,
+            stride,
+            pad,
+            oh: (h + 2 * pad - k) / stride + 1,
+            ow: (w + 2 * pad - k) / stride + 1,
+        })
+    }
+
+    /// Columns of the im2col matrix.
+    fn kc(&self) -> usize {
+        self.k * self.k * self.c_in
+    }
+
+    /// Rows of the im2col matrix (output pixels).
+    fn pixels(&self) -> usize {
+        self.n * self.oh * self.ow
+    }
+
+    /// A 1x1, stride-1, unpadded conv: the input already is the column matrix.
+    fn pointwise(&self) -> bool {
+        self.k == 1 && self.stride == 1 && self.pad == 0
+    }
+
+    fn out_dims(&self) -> [usize; 4] {
+        [self.n, self.oh, self.ow, self.c_out]
+    }
+}
+
+/// Writes the im2col rows of output pixels `p0 .. p0 + rows` into `cols` (zeros for padding).
+fn fill_cols(src: &[f32], g: &ConvGeom, p0: usize, rows: usize, cols: &mut [f32]) {
+    let (k, c) = (g.k, g.c_in);
+    let kc = g.kc();
+    for (i, row) in cols[..rows * kc].chunks_exact_mut(kc).enumerate() {
+        let p = p0 + i;
+        let (b, oy, ox) = (p / (g.oh * g.ow), (p / g.ow) % g.oh, p % g.ow);
+        for ky in 0..k {
+            let seg = &mut row[ky * k * c..(ky + 1) * k * c];
+            let iy = (oy * g.stride + ky).wrapping_sub(g.pad);
+            if iy >= g.h {
+                seg.fill(0.0);
+                continue;
+            }
+            let src_row = &src[(b * g.h + iy) * g.w * c..][..g.w * c];
+            for (kx, dst) in seg.chunks_exact_mut(c).enumerate() {
+                let ix = (ox * g.stride + kx).wrapping_sub(g.pad);
+                if ix >= g.w {
+                    dst.fill(0.0);
+                } else {
+                    dst.copy_from_slice(&src_row[ix * c..(ix + 1) * c]);
+                }
+            }
+        }
+    }
+}
+
+/// Forward convolution: `x` NHWC (`g.n, g.h, g.w, g.c_in`), `wk` `(kc, c_out)` -> NHWC output.
+fn forward(x: &[f32], g: &ConvGeom, wk: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    let (co, kc) = (g.c_out, g.kc());
+    let mut out = vec![0f32; g.pixels() * co];
+    out.par_chunks_mut(TILE * co).enumerate().for_each_init(
+        || {
+            if g.pointwise() {
+                Vec::new()
+            } else {
+                vec![0f32; TILE * kc]
+            }
+        },
+        |cols, (t, o)| {
+            let rows = o.len() / co;
+            let p0 = t * TILE;
+            let lhs = if g.pointwise() {
+                &x[p0 * kc..(p0 + rows) * kc]
+            } else {
+                fill_cols(x, g, p0, rows, cols);
+                &cols[..rows * kc]
+            };
+            if let Some(b) = bias {
+                for r in o.chunks_exact_mut(co) {
+                    r.copy_from_slice(b);
+                }
+            }
+            gemm(
+                rows,
+                co,
+                kc,
+                o,
+                bias.is_some(),
+                Mat::rows(lhs, kc),
+                Mat::rows(wk, co),
+            );
+        },
+    );
+    out
+}
+
+/// `wk (k*k*ci, co)` -> the flipped, transposed kernel `(k*k*co, ci)` of the input gradient.
+fn flip_transpose(wk: &[f32], k: usize, ci: usize, co: usize) -> Vec<f32> {
+    let mut out = vec![0f32; k * k * co * ci];
+    for ky in 0..k {
+        for kx in 0..k {
+            let src_tap = ((k - 1 - ky) * k + (k - 1 - kx)) * ci;
+            let dst_tap = (ky * k + kx) * co;
+            for c in 0..ci {
+                for o in 0..co {
+                    out[(dst_tap + o) * ci + c] = wk[(src_tap + c) * co + o];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Input gradient of a convolution with geometry `g`, from the output gradient `dy` (NHWC
+/// `g.out_dims()`) and the flipped kernel.
+fn input_grad(dy: &[f32], g: &ConvGeom, w_flip: &[f32]) -> Vec<f32> {
+    // Spatial size of the (dilated) gradient so that a stride-1 conv with padding k-1-pad
+    // returns exactly h x w.
+    let (hd, wd) = (g.h + 2 * g.pad + 1 - g.k, g.w + 2 * g.pad + 1 - g.k);
+    let dilated;
+    let d = if g.stride == 1 {
+        dy
+    } else {
+        let co = g.c_out;
+        let mut buf = vec![0f32; g.n * hd * wd * co];
+        buf.par_chunks_mut(hd * wd * co)
+            .zip(dy.par_chunks(g.oh * g.ow * co))
+            .for_each(|(dst, src)| {
+                for oy in 0..g.oh {
+                    for ox in 0..g.ow {
+                        let at = ((oy * g.stride) * wd + ox * g.stride) * co;
+                        let from = (oy * g.ow + ox) * co;
+                        dst[at..at + co].copy_from_slice(&src[from..from + co]);
+                    }
+                }
+            });
+        dilated = buf;
+        &dilated[..]
+    };
+    let back = ConvGeom {
+        n: g.n,
+        h: hd,
+        w: wd,
+        c_in: g.c_out,
+        c_out: g.c_in,
+        k: g.k,
+        stride: 1,
+        pad: g.k - 1 - g.pad,
+        oh: g.h,
+        ow: g.w,
+    };
+    forward(d, &back, w_flip, None)
+}
+
+/// Weight gradient `(kc, c_out)` and bias gradient `(c_out,)` from the input `x` and `dy`.
+fn weight_grad(x: &[f32], g: &ConvGeom, dy: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let (co, kc) = (g.c_out, g.kc());
+    let total = g.pixels();
+    let zero = || (vec![0f32; kc * co], vec![0f32; co]);
+    (0..total.div_ceil(TILE))
+        .into_par_iter()
+        .fold(
+            || {
+                (
+                    if g.pointwise() {
+                        Vec::new()
+                    } else {
+                        vec![0f32; TILE * kc]
+                    },
+                    zero(),
+                )
+            },
+            |(mut cols, (mut gw, mut gb)), t| {
+                let p0 = t * TILE;
+                let rows = TILE.min(total - p0);
+                let lhs = if g.pointwise() {
+                    &x[p0 * kc..(p0 + rows) * kc]
+                } else {
+                    fill_cols(x, g, p0, rows, &mut cols);
+                    &cols[..rows * kc]
+                };
+                let dy_tile = &dy[p0 * co..(p0 + rows) * co];
+                // gw (kc x co) += cols^T (kc x rows) @ dy_tile (rows x co)
+                gemm(
+                    kc,
+                    co,
+                    rows,
+                    &mut gw,
+                    true,
+                    Mat::transposed(lhs, kc),
+                    Mat::rows(dy_tile, co),
+                );
+                for r in dy_tile.chunks_exact(co) {
+                    for (b, v) in gb.iter_mut().zip(r) {
+                        *b += v;
+                    }
+                }
+                (cols, (gw, gb))
+            },
+        )
+        .map(|(_, acc)| acc)
+        .reduce(zero, |(mut a, mut ab), (b, bb)| {
+            a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+            ab.iter_mut().zip(&bb).for_each(|(x, y)| *x += y);
+            (a, ab)
+        })
+}
+
+/// OIHW weight tensor -> `(k*k*in_c, out_c)` matrix (differentiable: permute + reshape).
+pub(super) fn weight_matrix(weight_oihw: &Tensor) -> Result<Tensor> {
+    let (co, ci, kh, kw) = weight_oihw.dims4()?;
+    weight_oihw
+        .permute((2, 3, 1, 0))?
+        .contiguous()?
+        .reshape((kh * kw * ci, co))
+}
+
+/// The constant data of a frozen convolution.
+#[derive(Debug)]
+struct FrozenData {
+    wk: Vec<f32>,
+    w_flip: Vec<f32>,
+    bias: Option<Vec<f32>>,
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+/// Convolution with constant weights: backward returns only the input gradient.
+#[derive(Debug, Clone)]
+pub(super) struct FrozenConv(Arc<FrozenData>);
+
+impl FrozenConv {
+    /// Prepares the weight matrices of a frozen OIHW weight and optional bias.
+    pub(super) fn new(
+        weight_oihw: &Tensor,
+        bias: Option<&Tensor>,
+        stride: usize,
+        pad: usize,
+    ) -> Result<Self> {
+        let (c_out, c_in, k, _) = weight_oihw.dims4()?;
+        let wk = to_vec(&weight_matrix(weight_oihw)?)?;
+        let w_flip = flip_transpose(&wk, k, c_in, c_out);
+        let bias = bias.map(to_vec).transpose()?;
+        Ok(Self(Arc::new(FrozenData {
+            wk,
+            w_flip,
+            bias,
+            c_in,
+            c_out,
+            k,
+            stride,
+            pad,
+        })))
+    }
+
+    fn geom(&self, x_dims: &[usize]) -> Result<ConvGeom> {
+        let d = &self.0;
+        let g = ConvGeom::new(x_dims, d.c_out, d.k, d.stride, d.pad)?;
+        if g.c_in != d.c_in {
+            candle_core::bail!(
+                "conv2d: input has {} channels, the layer expects {}",
+                g.c_in,
+                d.c_in
+            )
+        }
+        Ok(g)
+    }
+}
+
+impl CustomOp1 for FrozenConv {
+    fn name(&self) -> &'static str {
+        "nhwc-frozen-conv2d"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = self.geom(l.dims())?;
+        let y = forward(storage_slice(s, l)?, &g, &self.0.wk, self.0.bias.as_deref());
+        Ok((CpuStorage::F32(y), Shape::from(g.out_dims().to_vec())))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = self.geom(arg.dims())?;
+        let dx = with_slice(grad, |dy| input_grad(dy, &g, &self.0.w_flip))?;
+        Ok(Some(tensor(dx, arg.dims())?))
+    }
+}
+
+/// Convolution with trainable weights: arguments `(x, wk)` or `(x, wk, bias)`, where `wk` is
+/// [`weight_matrix`] of the OIHW weight.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct TrainConv {
+    pub(super) stride: usize,
+    pub(super) pad: usize,
+}
+
+impl TrainConv {
+    fn geom(&self, x_dims: &[usize], wk_dims: &[usize]) -> Result<ConvGeom> {
+        let &[kc, c_out] = wk_dims else {
+            candle_core::bail!("conv2d: weight matrix must be 2-D, got {wk_dims:?}")
+        };
+        let c_in = x_dims.get(3).copied().unwrap_or(0);
+        let k = (1..=kc).find(|k| k * k * c_in == kc).unwrap_or(0);
+        if k == 0 {
+            candle_core::bail!(
+                "conv2d: weight matrix {wk_dims:?} does not fit an input with {c_in} channels"
+            )
+        }
+        ConvGeom::new(x_dims, c_out, k, self.stride, self.pad)
+    }
+
+    fn fwd(
+        &self,
+        x: (&CpuStorage, &Layout),
+        wk: (&CpuStorage, &Layout),
+        bias: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.geom(x.1.dims(), wk.1.dims())?;
+        let bias = bias.map(|(s, l)| storage_slice(s, l)).transpose()?;
+        let y = forward(
+            storage_slice(x.0, x.1)?,
+            &g,
+            storage_slice(wk.0, wk.1)?,
+            bias,
+        );
+        Ok((CpuStorage::F32(y), Shape::from(g.out_dims().to_vec())))
+    }
+
+    /// `(dx, dwk, dbias)`.
+    fn grads(&self, x: &Tensor, wk: &Tensor, grad: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let g = self.geom(x.dims(), wk.dims())?;
+        let grad = grad.contiguous()?;
+        let wk_data = to_vec(wk)?;
+        let w_flip = flip_transpose(&wk_data, g.k, g.c_in, g.c_out);
+        let dx = with_slice(&grad, |dy| input_grad(dy, &g, &w_flip))?;
+        let (dw, db) = with_slice(x, |xs| with_slice(&grad, |dy| weight_grad(xs, &g, dy)))??;
+        Ok((
+            tensor(dx, x.dims())?,
+            tensor(dw, wk.dims())?,
+            tensor(db, &[g.c_out])?,
+        ))
+    }
+}
+
+impl CustomOp2 for TrainConv {
+    fn name(&self) -> &'static str {
+        "nhwc-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.fwd((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wk: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = self.grads(x, wk, grad)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl CustomOp3 for TrainConv {
+    fn name(&self) -> &'static str {
+        "nhwc-conv2d-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.fwd((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wk: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, db) = self.grads(x, wk, grad)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
