@@ -1,0 +1,173 @@
+//! Multi-head attention blocks on NHWC feature maps: self-attention over pixels and cross-attention to the context tokens (with a key-padding mask).
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::nn::{silu, GroupNorm};
+
+/// Context tokens with their additive key mask.
+#[derive(Debug, Clone)]
+pub struct ContextTokens {
+    /// `(batch, tokens, context_dim)`.
+    pub tokens: Tensor,
+    /// `(batch, 1, 1, tokens)`: 0 for real tokens, a large negative number for padding.
+    pub mask_bias: Tensor,
+}
+
+/// Scaled dot-product attention of `q (b, h, n, d)` over `k, v (b, h, m, d)`, with an optional
+/// additive bias broadcast to `(b, h, n, m)`.
+fn attend(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let d = q.dim(D::Minus1)?;
+    let scale = 1.0 / (d as f64).sqrt();
+    let scores = (q.matmul(&k.t()?.contiguous()?)? * scale)?;
+    let scores = match bias {
+        Some(b) => scores.broadcast_add(b)?,
+        None => scores,
+    };
+    let weights = candle_nn::ops::softmax_last_dim(&scores)?;
+    weights.matmul(v)
+}
+
+/// `(b, n, heads * d)` -> `(b, heads, n, d)`.
+fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, c) = x.dims3()?;
+    x.reshape((b, n, heads, c / heads))?
+        .transpose(1, 2)?
+        .contiguous()
+}
+
+/// `(b, heads, n, d)` -> `(b, n, heads * d)`.
+fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let (b, h, n, d) = x.dims4()?;
+    x.transpose(1, 2)?.contiguous()?.reshape((b, n, h * d))
+}
+
+/// Residual self-attention over the pixels of an NHWC map: `x + O(attn(GN(x)))`.
+#[derive(Debug, Clone)]
+pub struct SelfAttention {
+    norm: GroupNorm,
+    qkv: Linear,
+    out: Linear,
+    heads: usize,
+    span: tracing::Span,
+}
+
+impl SelfAttention {
+    /// Builds the block for `channels` channels.
+    pub fn new(vb: VarBuilder, channels: usize, heads: usize, groups: usize) -> Result<Self> {
+        Ok(Self {
+            norm: GroupNorm::new(vb.pp("norm"), groups, channels, 1e-5)?,
+            qkv: candle_nn::linear(channels, 3 * channels, vb.pp("qkv"))?,
+            out: candle_nn::linear(channels, channels, vb.pp("out"))?,
+            heads,
+            span: tracing::span!(tracing::Level::TRACE, "self_attention"),
+        })
+    }
+}
+
+impl Module for SelfAttention {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let _enter = self.span.enter();
+        let (b, h, w, c) = x.dims4()?;
+        let t = self.norm.forward(x)?.reshape((b, h * w, c))?;
+        let qkv = self.qkv.forward(&t)?;
+        let q = split_heads(&qkv.narrow(2, 0, c)?, self.heads)?;
+        let k = split_heads(&qkv.narrow(2, c, c)?, self.heads)?;
+        let v = split_heads(&qkv.narrow(2, 2 * c, c)?, self.heads)?;
+        let a = merge_heads(&attend(&q, &k, &v, None)?)?;
+        let o = self.out.forward(&a)?.reshape((b, h, w, c))?;
+        x + o
+    }
+}
+
+/// Residual cross-attention from the pixels of an NHWC map to the context tokens, followed by
+/// a residual pointwise MLP: `y = x + O(attn(GN(x), ctx))`, `y + MLP(GN(y))`.
+#[derive(Debug, Clone)]
+pub struct CrossAttention {
+    norm: GroupNorm,
+    q: Linear,
+    kv: Linear,
+    out: Linear,
+    mlp_norm: GroupNorm,
+    mlp_in: Linear,
+    mlp_out: Linear,
+    heads: usize,
+    span: tracing::Span,
+}
+
+impl CrossAttention {
+    /// Builds the block for `channels` channels attending to tokens of width `context_dim`.
+    pub fn new(
+        vb: VarBuilder,
+        channels: usize,
+        context_dim: usize,
+        heads: usize,
+        groups: usize,
+    ) -> Result<Self> {
+        Ok(Self {
+            norm: GroupNorm::new(vb.pp("norm"), groups, channels, 1e-5)?,
+            q: candle_nn::linear(channels, channels, vb.pp("q"))?,
+            kv: candle_nn::linear(context_dim, 2 * channels, vb.pp("kv"))?,
+            out: candle_nn::linear(channels, channels, vb.pp("out"))?,
+            mlp_norm: GroupNorm::new(vb.pp("mlp_norm"), groups, channels, 1e-5)?,
+            mlp_in: candle_nn::linear(channels, 2 * channels, vb.pp("mlp_in"))?,
+            mlp_out: candle_nn::linear(2 * channels, channels, vb.pp("mlp_out"))?,
+            heads,
+            span: tracing::span!(tracing::Level::TRACE, "cross_attention"),
+        })
+    }
+
+    /// Applies the block to `x (b, h, w, c)` with the context `ctx`.
+    pub fn forward(&self, x: &Tensor, ctx: &ContextTokens) -> Result<Tensor> {
+        let _enter = self.span.enter();
+        let (b, h, w, c) = x.dims4()?;
+        let t = self.norm.forward(x)?.reshape((b, h * w, c))?;
+        let q = split_heads(&self.q.forward(&t)?, self.heads)?;
+        let kv = self.kv.forward(&ctx.tokens)?;
+        let k = split_heads(&kv.narrow(2, 0, c)?, self.heads)?;
+        let v = split_heads(&kv.narrow(2, c, c)?, self.heads)?;
+        let a = merge_heads(&attend(&q, &k, &v, Some(&ctx.mask_bias))?)?;
+        let y = (x + self.out.forward(&a)?.reshape((b, h, w, c))?)?;
+        let m = self.mlp_norm.forward(&y)?.reshape((b, h * w, c))?;
+        let m = self
+            .mlp_out
+            .forward(&silu(&self.mlp_in.forward(&m)?)?)?
+            .reshape((b, h, w, c))?;
+        y + m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::ParamStore;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn padded_tokens_do_not_change_the_output() -> Result<()> {
+        let dev = Device::Cpu;
+        let store = ParamStore::new(3);
+        let block = CrossAttention::new(store.var_builder(&dev).pp("x"), 8, 6, 2, 4)?;
+        let x = Tensor::randn(0f32, 1.0, (1, 2, 2, 8), &dev)?;
+        let real = Tensor::randn(0f32, 1.0, (1, 3, 6), &dev)?;
+        let junk = Tensor::randn(0f32, 5.0, (1, 2, 6), &dev)?;
+        let short = ContextTokens {
+            tokens: real.clone(),
+            mask_bias: Tensor::zeros((1, 1, 1, 3), DType::F32, &dev)?,
+        };
+        let mask = Tensor::new(&[0f32, 0.0, 0.0, -1e9, -1e9], &dev)?.reshape((1, 1, 1, 5))?;
+        let padded = ContextTokens {
+            tokens: Tensor::cat(&[&real, &junk], 1)?,
+            mask_bias: mask,
+        };
+        let a = block.forward(&x, &short)?.flatten_all()?.to_vec1::<f32>()?;
+        let b = block
+            .forward(&x, &padded)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        for (p, q) in a.iter().zip(&b) {
+            assert!((p - q).abs() < 1e-5, "{p} vs {q}");
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,462 @@
+//! Versioned, serde configs of the model (`ModelConfig`) and of a training run (`TrainConfig`).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// Version of the on-disk model config format.
+pub const MODEL_CONFIG_VERSION: u32 = 1;
+/// Version of the on-disk training config format.
+pub const TRAIN_CONFIG_VERSION: u32 = 1;
+
+/// What turns the UNet's output latents into a costmap.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadKind {
+    /// The paper's design: the frozen taef2 decoder, then the mean of its three channels.
+    Decoder,
+    /// Decoder-free ablation: a small trainable conv head on the output latents and a nearest
+    /// upsampling by 8.
+    Light,
+}
+
+/// Sizes of the SPACER network (context encoder and latent UNet).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Format version, [`MODEL_CONFIG_VERSION`].
+    #[serde(default = "default_model_version")]
+    pub version: u32,
+    /// Channels of the frozen autoencoder's latents (32 for taef2).
+    #[serde(default = "default_latent_channels")]
+    pub latent_channels: usize,
+    /// Channels of each UNet level, from the finest (1/8 of the image) to the coarsest; each
+    /// further level halves the resolution.
+    #[serde(default = "default_channels")]
+    pub channels: Vec<usize>,
+    /// Whether each level also has self-attention (cross-attention is on every level).
+    #[serde(default = "default_self_attention")]
+    pub self_attention: Vec<bool>,
+    /// Groups of every group norm; must divide every level's channel count.
+    #[serde(default = "default_groups")]
+    pub groups: usize,
+    /// Width of the context tokens.
+    #[serde(default = "default_context_dim")]
+    pub context_dim: usize,
+    /// Width of the strength embeddings `v_strong`, `v_weak`.
+    #[serde(default = "default_strength_dim")]
+    pub strength_dim: usize,
+    /// Attention heads (must divide every level's channels).
+    #[serde(default = "default_heads")]
+    pub heads: usize,
+    /// Side of a context patch in pixels (patches are resized to it before encoding).
+    #[serde(default = "default_patch_px")]
+    pub patch_px: u32,
+    /// The costmap head.
+    #[serde(default = "default_head")]
+    pub head: HeadKind,
+    /// Channels of the light head's hidden layer (used by [`HeadKind::Light`] only).
+    #[serde(default = "default_light_channels")]
+    pub light_head_channels: usize,
+}
+
+fn default_model_version() -> u32 {
+    MODEL_CONFIG_VERSION
+}
+fn default_latent_channels() -> usize {
+    32
+}
+fn default_channels() -> Vec<usize> {
+    vec![96, 192, 192]
+}
+fn default_self_attention() -> Vec<bool> {
+    vec![false, true, true]
+}
+fn default_groups() -> usize {
+    32
+}
+fn default_context_dim() -> usize {
+    256
+}
+fn default_strength_dim() -> usize {
+    64
+}
+fn default_heads() -> usize {
+    4
+}
+fn default_patch_px() -> u32 {
+    32
+}
+fn default_head() -> HeadKind {
+    HeadKind::Decoder
+}
+fn default_light_channels() -> usize {
+    64
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            version: MODEL_CONFIG_VERSION,
+            latent_channels: default_latent_channels(),
+            channels: default_channels(),
+            self_attention: default_self_attention(),
+            groups: default_groups(),
+            context_dim: default_context_dim(),
+            strength_dim: default_strength_dim(),
+            heads: default_heads(),
+            patch_px: default_patch_px(),
+            head: default_head(),
+            light_head_channels: default_light_channels(),
+        }
+    }
+}
+
+impl ModelConfig {
+    /// The pixel side an image must be a multiple of: 8 for the autoencoder times 2 per
+    /// downsampling level.
+    pub fn image_multiple(&self) -> u32 {
+        8 << (self.channels.len().saturating_sub(1))
+    }
+
+    /// The latent side of a context patch (`patch_px / 8`).
+    pub fn patch_latent(&self) -> usize {
+        (self.patch_px / 8) as usize
+    }
+
+    /// Checks every field; the message names the bad one.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(Error::Config(msg));
+        if self.version != MODEL_CONFIG_VERSION {
+            return bad(format!(
+                "model config version {} is not supported (expected {MODEL_CONFIG_VERSION})",
+                self.version
+            ));
+        }
+        if self.channels.is_empty() || self.channels.len() > 4 {
+            return bad(format!(
+                "channels must list 1 to 4 levels, got {}",
+                self.channels.len()
+            ));
+        }
+        if self.self_attention.len() != self.channels.len() {
+            return bad(format!(
+                "self_attention has {} entries but channels has {} levels",
+                self.self_attention.len(),
+                self.channels.len()
+            ));
+        }
+        if self.groups == 0 || self.heads == 0 {
+            return bad("groups and heads must be at least 1".into());
+        }
+        for &c in &self.channels {
+            if c == 0 || c % self.groups != 0 || c % self.heads != 0 {
+                return bad(format!(
+                    "level channels {c} must be a positive multiple of groups {} and heads {}",
+                    self.groups, self.heads
+                ));
+            }
+        }
+        if self.latent_channels == 0 || self.context_dim == 0 || self.strength_dim == 0 {
+            return bad("latent_channels, context_dim and strength_dim must be at least 1".into());
+        }
+        if self.patch_px < 8 || !self.patch_px.is_multiple_of(8) {
+            return bad(format!(
+                "patch_px must be a positive multiple of 8, got {}",
+                self.patch_px
+            ));
+        }
+        if self.light_head_channels == 0 {
+            return bad("light_head_channels must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Which terms of the loss are used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LossMode {
+    /// `L1 + lambda * L2` (the paper's choice).
+    Both,
+    /// Preference loss only.
+    L1Only,
+    /// Pixel-wise reconstruction only.
+    L2Only,
+}
+
+/// A training run: model, optimiser, schedule, loss and bookkeeping.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Format version, [`TRAIN_CONFIG_VERSION`].
+    #[serde(default = "default_train_version")]
+    pub version: u32,
+    /// The network.
+    #[serde(default)]
+    pub model: ModelConfig,
+    /// Seed of initialisation, batch order and crops.
+    #[serde(default)]
+    pub seed: u64,
+    /// Optimiser steps.
+    #[serde(default = "default_steps")]
+    pub steps: u64,
+    /// Scenes per micro-batch.
+    #[serde(default = "default_batch")]
+    pub batch_size: usize,
+    /// Micro-batches whose gradients are summed (averaged) per optimiser step.
+    #[serde(default = "default_accum")]
+    pub grad_accum: usize,
+    /// Peak learning rate (after warmup).
+    #[serde(default = "default_lr")]
+    pub lr: f64,
+    /// Linear warmup steps from 0 to `lr`.
+    #[serde(default = "default_warmup")]
+    pub warmup_steps: u64,
+    /// Final learning rate as a fraction of `lr` at the end of the cosine decay.
+    #[serde(default = "default_min_lr_frac")]
+    pub min_lr_fraction: f64,
+    /// AdamW weight decay.
+    #[serde(default = "default_wd")]
+    pub weight_decay: f64,
+    /// AdamW beta1.
+    #[serde(default = "default_beta1")]
+    pub adam_beta1: f64,
+    /// AdamW beta2.
+    #[serde(default = "default_beta2")]
+    pub adam_beta2: f64,
+    /// Gradients are clipped to this global L2 norm (0 = off).
+    #[serde(default = "default_clip")]
+    pub grad_clip: f64,
+    /// Loss terms.
+    #[serde(default = "default_loss_mode")]
+    pub loss: LossMode,
+    /// Weight of L2; `None`: calibrated at initialisation so that L1 is `l1_over_l2` times
+    /// lambda * L2 (the paper's "L1 is 5x L2").
+    #[serde(default)]
+    pub lambda: Option<f64>,
+    /// Target ratio L1 / (lambda L2) at initialisation when `lambda` is calibrated.
+    #[serde(default = "default_ratio")]
+    pub l1_over_l2: f64,
+    /// Huber delta of both loss terms (PyTorch's default 1).
+    #[serde(default = "default_delta")]
+    pub huber_delta: f64,
+    /// Bradley-Terry scale; `None`: taken from the dataset's config.
+    #[serde(default)]
+    pub beta: Option<f32>,
+    /// Decode only a random `k x k` latent crop per scene (`None`: the whole latent).
+    #[serde(default = "default_crop")]
+    pub decode_crop: Option<usize>,
+    /// Use at most this many training scenes (`None`: all); limits the latent cache time.
+    #[serde(default)]
+    pub max_train_scenes: Option<usize>,
+    /// Validation scenes used during training (the first ones of the validation set).
+    #[serde(default = "default_val_scenes")]
+    pub val_scenes: usize,
+    /// Validate every this many steps (0 = only at the end).
+    #[serde(default = "default_val_every")]
+    pub val_every: u64,
+    /// Checkpoint every this many steps (0 = only at the end).
+    #[serde(default = "default_ckpt_every")]
+    pub checkpoint_every: u64,
+    /// Log the losses every this many steps.
+    #[serde(default = "default_log_every")]
+    pub log_every: u64,
+}
+
+fn default_train_version() -> u32 {
+    TRAIN_CONFIG_VERSION
+}
+fn default_steps() -> u64 {
+    1000
+}
+fn default_batch() -> usize {
+    8
+}
+fn default_accum() -> usize {
+    1
+}
+fn default_lr() -> f64 {
+    3e-4
+}
+fn default_warmup() -> u64 {
+    50
+}
+fn default_min_lr_frac() -> f64 {
+    0.05
+}
+fn default_wd() -> f64 {
+    0.01
+}
+fn default_beta1() -> f64 {
+    0.9
+}
+fn default_beta2() -> f64 {
+    0.999
+}
+fn default_clip() -> f64 {
+    1.0
+}
+fn default_loss_mode() -> LossMode {
+    LossMode::Both
+}
+fn default_ratio() -> f64 {
+    5.0
+}
+fn default_delta() -> f64 {
+    1.0
+}
+fn default_crop() -> Option<usize> {
+    Some(8)
+}
+fn default_val_scenes() -> usize {
+    64
+}
+fn default_val_every() -> u64 {
+    200
+}
+fn default_ckpt_every() -> u64 {
+    100
+}
+fn default_log_every() -> u64 {
+    10
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            version: TRAIN_CONFIG_VERSION,
+            model: ModelConfig::default(),
+            seed: 0,
+            steps: default_steps(),
+            batch_size: default_batch(),
+            grad_accum: default_accum(),
+            lr: default_lr(),
+            warmup_steps: default_warmup(),
+            min_lr_fraction: default_min_lr_frac(),
+            weight_decay: default_wd(),
+            adam_beta1: default_beta1(),
+            adam_beta2: default_beta2(),
+            grad_clip: default_clip(),
+            loss: default_loss_mode(),
+            lambda: None,
+            l1_over_l2: default_ratio(),
+            huber_delta: default_delta(),
+            beta: None,
+            decode_crop: default_crop(),
+            max_train_scenes: None,
+            val_scenes: default_val_scenes(),
+            val_every: default_val_every(),
+            checkpoint_every: default_ckpt_every(),
+            log_every: default_log_every(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a config from a JSON file and validates it.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
+        let cfg: Self = serde_json::from_str(&text).map_err(|source| Error::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every field; the message names the bad one.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(Error::Config(msg));
+        if self.version != TRAIN_CONFIG_VERSION {
+            return bad(format!(
+                "train config version {} is not supported (expected {TRAIN_CONFIG_VERSION})",
+                self.version
+            ));
+        }
+        self.model.validate()?;
+        if self.steps == 0 || self.batch_size == 0 || self.grad_accum == 0 {
+            return bad("steps, batch_size and grad_accum must be at least 1".into());
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad(format!("lr must be finite and > 0, got {}", self.lr));
+        }
+        if !(0.0..=1.0).contains(&self.min_lr_fraction) {
+            return bad("min_lr_fraction must be in [0, 1]".into());
+        }
+        if !(self.huber_delta.is_finite() && self.huber_delta > 0.0) {
+            return bad("huber_delta must be finite and > 0".into());
+        }
+        if let Some(l) = self.lambda {
+            if !(l.is_finite() && l >= 0.0) {
+                return bad(format!("lambda must be finite and >= 0, got {l}"));
+            }
+        }
+        if let Some(b) = self.beta {
+            if !(b.is_finite() && b > 0.0) {
+                return bad(format!("beta must be finite and > 0, got {b}"));
+            }
+        }
+        if let Some(k) = self.decode_crop {
+            if k == 0 {
+                return bad("decode_crop must be at least 1 latent pixel".into());
+            }
+        }
+        if !(self.l1_over_l2.is_finite() && self.l1_over_l2 > 0.0) {
+            return bad("l1_over_l2 must be finite and > 0".into());
+        }
+        Ok(())
+    }
+
+    /// Learning rate at optimiser step `step` (0-based): linear warmup, then cosine decay to
+    /// `min_lr_fraction * lr` at `steps`.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
+        let t = ((step - self.warmup_steps) as f64 / span).min(1.0);
+        let min = self.lr * self.min_lr_fraction;
+        min + (self.lr - min) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_round_trip() {
+        let cfg = TrainConfig::default();
+        cfg.validate().expect("default config is valid");
+        let json = serde_json::to_string(&cfg).expect("serialise");
+        let back: TrainConfig = serde_json::from_str(&json).expect("parse");
+        assert_eq!(back, cfg);
+    }
+
+    #[test]
+    fn schedule_warms_up_then_decays() {
+        let cfg = TrainConfig {
+            steps: 100,
+            warmup_steps: 10,
+            ..TrainConfig::default()
+        };
+        assert!(cfg.lr_at(0) < cfg.lr_at(5));
+        assert!((cfg.lr_at(9) - cfg.lr).abs() < 1e-12);
+        assert!(cfg.lr_at(50) < cfg.lr_at(10));
+        assert!((cfg.lr_at(100) - cfg.lr * cfg.min_lr_fraction).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_channels_are_named() {
+        let cfg = ModelConfig {
+            channels: vec![100],
+            self_attention: vec![false],
+            ..ModelConfig::default()
+        };
+        let err = cfg.validate().expect_err("100 is not a multiple of 32");
+        assert!(err.to_string().contains("100"));
+    }
+}

@@ -1,0 +1,165 @@
+//! The scaled preference context encoder `F_Xi`: patch latents of both sides and the strength embedding `alpha v_strong + (1 - alpha) v_weak`, concatenated channel-wise per patch position and projected to context tokens.
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
+
+use crate::attention::ContextTokens;
+use crate::config::ModelConfig;
+
+/// Additive attention bias of padded tokens.
+const MASKED: f32 = -1e9;
+
+/// A batch of encoded contexts, padded to the longest one.
+#[derive(Debug, Clone)]
+pub struct ContextBatch {
+    /// Latents of the preferred patches, `(batch, pairs, p, p, latent_channels)`.
+    pub preferred: Tensor,
+    /// Latents of the other patches, same shape.
+    pub other: Tensor,
+    /// Strengths in [0, 1], `(batch, pairs)` (0 on padding).
+    pub strengths: Tensor,
+    /// Number of real pairs of each batch element (the rest is padding).
+    pub lengths: Vec<usize>,
+}
+
+impl ContextBatch {
+    /// Pads per-scene contexts into one batch. Each entry holds, per pair, the preferred and
+    /// other patch latents (`(p, p, c)` each) and the strength.
+    pub fn from_pairs(scenes: &[Vec<(Tensor, Tensor, f32)>], device: &Device) -> Result<Self> {
+        let Some(first) = scenes.iter().flat_map(|s| s.first()).next() else {
+            candle_core::bail!("a context batch needs at least one pair")
+        };
+        let zero = first.0.zeros_like()?;
+        let k_max = scenes.iter().map(Vec::len).max().unwrap_or(0);
+        let mut pref = Vec::with_capacity(scenes.len() * k_max);
+        let mut other = Vec::with_capacity(scenes.len() * k_max);
+        let mut strengths = Vec::with_capacity(scenes.len() * k_max);
+        for scene in scenes {
+            for i in 0..k_max {
+                match scene.get(i) {
+                    Some((p, o, s)) => {
+                        pref.push(p.clone());
+                        other.push(o.clone());
+                        strengths.push(*s);
+                    }
+                    None => {
+                        pref.push(zero.clone());
+                        other.push(zero.clone());
+                        strengths.push(0.0);
+                    }
+                }
+            }
+        }
+        let (p, _, c) = zero.dims3()?;
+        let b = scenes.len();
+        Ok(Self {
+            preferred: Tensor::stack(&pref, 0)?.reshape((b, k_max, p, p, c))?,
+            other: Tensor::stack(&other, 0)?.reshape((b, k_max, p, p, c))?,
+            strengths: Tensor::from_vec(strengths, (b, k_max), device)?,
+            lengths: scenes.iter().map(Vec::len).collect(),
+        })
+    }
+}
+
+/// `F_Xi`: one token per patch position and pair.
+#[derive(Debug, Clone)]
+pub struct ContextEncoder {
+    v_strong: Tensor,
+    v_weak: Tensor,
+    proj: Linear,
+    span: tracing::Span,
+}
+
+impl ContextEncoder {
+    /// Builds the encoder (`v_strong`, `v_weak` of width `strength_dim`, a linear projection of
+    /// `2 * latent_channels + strength_dim` to `context_dim`).
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: 1.0,
+        };
+        let width = 2 * cfg.latent_channels + cfg.strength_dim;
+        Ok(Self {
+            v_strong: vb.get_with_hints(cfg.strength_dim, "v_strong", init)?,
+            v_weak: vb.get_with_hints(cfg.strength_dim, "v_weak", init)?,
+            proj: candle_nn::linear(width, cfg.context_dim, vb.pp("proj"))?,
+            span: tracing::span!(tracing::Level::TRACE, "context_encoder"),
+        })
+    }
+
+    /// The strength embedding `alpha v_strong + (1 - alpha) v_weak` of `alpha (n,)`: `(n, dim)`.
+    pub fn strength_embedding(&self, alpha: &Tensor) -> Result<Tensor> {
+        let a = alpha.unsqueeze(1)?;
+        let one_minus = a.affine(-1.0, 1.0)?;
+        a.broadcast_mul(&self.v_strong.unsqueeze(0)?)?
+            .broadcast_add(&one_minus.broadcast_mul(&self.v_weak.unsqueeze(0)?)?)
+    }
+
+    /// Context tokens `(batch, pairs * p * p, context_dim)` and their key-padding mask.
+    pub fn forward(&self, ctx: &ContextBatch) -> Result<ContextTokens> {
+        let _enter = self.span.enter();
+        let (b, k, p, _, c) = ctx.preferred.dims5()?;
+        let n_tok = k * p * p;
+        let pref = ctx.preferred.reshape((b, n_tok, c))?;
+        let other = ctx.other.reshape((b, n_tok, c))?;
+        let emb = self.strength_embedding(&ctx.strengths.flatten_all()?)?; // (b*k, e)
+        let e = emb.dim(1)?;
+        let emb = emb
+            .reshape((b, k, 1, e))?
+            .broadcast_as((b, k, p * p, e))?
+            .reshape((b, n_tok, e))?;
+        let x = Tensor::cat(&[&pref, &other, &emb], 2)?;
+        let tokens = self.proj.forward(&x)?;
+        let mut bias = Vec::with_capacity(b * n_tok);
+        for &len in &ctx.lengths {
+            for i in 0..k {
+                let v = if i < len { 0.0 } else { MASKED };
+                bias.extend(std::iter::repeat_n(v, p * p));
+            }
+        }
+        let mask_bias = Tensor::from_vec(bias, (b, 1, 1, n_tok), ctx.preferred.device())?
+            .to_dtype(DType::F32)?;
+        Ok(ContextTokens { tokens, mask_bias })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::ParamStore;
+
+    #[test]
+    fn strength_embedding_interpolates() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig::default();
+        let store = ParamStore::new(1);
+        let enc = ContextEncoder::new(store.var_builder(&dev), &cfg)?;
+        let e = enc.strength_embedding(&Tensor::new(&[0f32, 1.0, 0.5], &dev)?)?;
+        let rows = e.to_vec2::<f32>()?;
+        for ((mid, weak), strong) in rows[2].iter().zip(&rows[0]).zip(&rows[1]) {
+            assert!((mid - 0.5 * (weak + strong)).abs() < 1e-6);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn tokens_and_mask_have_the_padded_shape() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig::default();
+        let store = ParamStore::new(1);
+        let enc = ContextEncoder::new(store.var_builder(&dev), &cfg)?;
+        let lat = || Tensor::zeros((4, 4, 32), DType::F32, &dev);
+        let scenes = vec![
+            vec![(lat()?, lat()?, 0.3)],
+            vec![(lat()?, lat()?, 0.1), (lat()?, lat()?, 0.9)],
+        ];
+        let batch = ContextBatch::from_pairs(&scenes, &dev)?;
+        let t = enc.forward(&batch)?;
+        assert_eq!(t.tokens.dims(), &[2, 32, cfg.context_dim]);
+        let m = t.mask_bias.flatten_all()?.to_vec1::<f32>()?;
+        assert_eq!(m[15], 0.0);
+        assert_eq!(m[16], MASKED);
+        assert_eq!(m[32 + 31], 0.0);
+        Ok(())
+    }
+}

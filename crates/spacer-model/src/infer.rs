@@ -1,0 +1,312 @@
+//! Inference: `Spacer::load` a checkpoint, `costmap` for one image of any size (padded inside, cropped back) and `costmap_multiscale` for large maps (tiles at scales 1, 1/3, 1/5, feather-blended and averaged).
+
+use std::path::Path;
+
+use candle_core::Device;
+use candle_nn::VarBuilder;
+use image::RgbImage;
+use spacer_prefs::PreferenceContext;
+
+use crate::autoencoder::{TaesdVariant, TinyAutoencoder};
+use crate::checkpoint::{read_config, read_weights, CheckpointConfig};
+use crate::config::HeadKind;
+use crate::context_encoder::ContextBatch;
+use crate::latent_cache::{encode_images, image_to_tensor, patch_image};
+use crate::model::SpacerNet;
+use crate::weights::VaeWeights;
+use crate::{Error, Result};
+
+/// A costmap: `width * height` costs, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Costmap {
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Costs, row-major (`y * width + x`).
+    pub costs: Vec<f32>,
+}
+
+impl Costmap {
+    /// The cost at `(x, y)`.
+    pub fn get(&self, x: u32, y: u32) -> f32 {
+        self.costs[(y * self.width + x) as usize]
+    }
+}
+
+/// Tiling of [`Spacer::costmap_multiscale`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct MultiscaleConfig {
+    /// Tile side as a fraction of the image side, one pass per entry (the paper: 1, 1/3, 1/5);
+    /// a scale `s` gives `round(1 / s)` tiles per axis.
+    pub scales: Vec<f64>,
+    /// Largest side (pixels) a tile is processed at; larger tiles are downscaled first.
+    pub max_tile_px: u32,
+    /// Tiles overlap their neighbours by this fraction of the tile stride and are blended with
+    /// a linear feather over the overlap, so that no seam shows.
+    pub overlap: f64,
+}
+
+impl Default for MultiscaleConfig {
+    fn default() -> Self {
+        Self {
+            scales: vec![1.0, 1.0 / 3.0, 1.0 / 5.0],
+            max_tile_px: 256,
+            overlap: 0.25,
+        }
+    }
+}
+
+/// A loaded SPACER model: the trained network and the frozen autoencoder.
+#[derive(Debug)]
+pub struct Spacer {
+    net: SpacerNet,
+    vae: TinyAutoencoder,
+    config: CheckpointConfig,
+    device: Device,
+}
+
+impl Spacer {
+    /// Loads a checkpoint directory (`config.json`, `model.safetensors`) and the frozen
+    /// autoencoder.
+    pub fn load(checkpoint_dir: impl AsRef<Path>, vae: &VaeWeights) -> Result<Self> {
+        let dir = checkpoint_dir.as_ref();
+        let device = Device::Cpu;
+        let config = read_config(dir)?;
+        let weights = read_weights(dir, &device)?;
+        let vb = VarBuilder::from_tensors(weights, candle_core::DType::F32, &device);
+        let net = SpacerNet::new(vb, &config.model).map_err(|e| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            reason: format!("weights do not fit the config: {e}"),
+        })?;
+        let vae = TinyAutoencoder::load(vae, TaesdVariant::Taef2, &device)?;
+        Ok(Self {
+            net,
+            vae,
+            config,
+            device,
+        })
+    }
+
+    /// Builds a model from parts (used by training and tests).
+    pub fn from_parts(net: SpacerNet, vae: TinyAutoencoder, config: CheckpointConfig) -> Self {
+        Self {
+            net,
+            vae,
+            config,
+            device: Device::Cpu,
+        }
+    }
+
+    /// The checkpoint's config.
+    pub fn config(&self) -> &CheckpointConfig {
+        &self.config
+    }
+
+    /// The frozen autoencoder.
+    pub fn autoencoder(&self) -> &TinyAutoencoder {
+        &self.vae
+    }
+
+    /// Encodes a context's patches (rectangles cut from `image`, or files), resized to the
+    /// model's patch side.
+    pub fn encode_context(
+        &self,
+        image: &RgbImage,
+        ctx: &PreferenceContext,
+    ) -> Result<ContextBatch> {
+        if ctx.pairs.is_empty() {
+            return Err(Error::Input(
+                "the preference context is empty; give at least one pair".into(),
+            ));
+        }
+        ctx.validate(Some(image.dimensions()))?;
+        let side = self.config.model.patch_px;
+        let mut patches = Vec::with_capacity(2 * ctx.pairs.len());
+        for p in &ctx.pairs {
+            patches.push(patch_image(&p.preferred, image, side)?);
+            patches.push(patch_image(&p.other, image, side)?);
+        }
+        let lat = encode_images(&self.vae, &patches, 64, &self.device)?;
+        let mut pairs = Vec::with_capacity(ctx.pairs.len());
+        for (j, p) in ctx.pairs.iter().enumerate() {
+            pairs.push((lat.get(2 * j)?, lat.get(2 * j + 1)?, p.strength));
+        }
+        Ok(ContextBatch::from_pairs(&[pairs], &self.device)?)
+    }
+
+    /// The costmap of `image` under `ctx`, at the image's size.
+    pub fn costmap(&self, image: &RgbImage, ctx: &PreferenceContext) -> Result<Costmap> {
+        let batch = self.encode_context(image, ctx)?;
+        self.costmap_encoded(image, &batch)
+    }
+
+    /// The costmap of `image` under an already encoded context.
+    pub fn costmap_encoded(&self, image: &RgbImage, ctx: &ContextBatch) -> Result<Costmap> {
+        let (w, h) = image.dimensions();
+        if w == 0 || h == 0 {
+            return Err(Error::Input("the image is empty".into()));
+        }
+        let m = self.config.model.image_multiple();
+        let (pw, ph) = (w.div_ceil(m) * m, h.div_ceil(m) * m);
+        let padded = if (pw, ph) == (w, h) {
+            image.clone()
+        } else {
+            // Edge replication keeps the padding's texture that of the border.
+            RgbImage::from_fn(pw, ph, |x, y| *image.get_pixel(x.min(w - 1), y.min(h - 1)))
+        };
+        let x = image_to_tensor(&padded, &self.device)?;
+        let lat = self.vae.encode(&x)?;
+        let out = self.net.output_latents(&lat, ctx)?;
+        let decoder = match self.config.model.head {
+            HeadKind::Decoder => Some(&self.vae),
+            HeadKind::Light => None,
+        };
+        let c = self.net.costmap_from_latents(&out, decoder)?;
+        let c = c.narrow(1, 0, h as usize)?.narrow(2, 0, w as usize)?;
+        let costs = c.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Costmap {
+            width: w,
+            height: h,
+            costs,
+        })
+    }
+
+    /// The costmap of a large map by tiling at several scales (the paper's draft section
+    /// "Global Consistency for Aerial Maps"): per scale, overlapping tiles are processed
+    /// (downscaled to at most `max_tile_px`), their costmaps resized back and feather-blended;
+    /// the scales' maps are averaged. Context patches are always cut from the full image.
+    pub fn costmap_multiscale(
+        &self,
+        image: &RgbImage,
+        ctx: &PreferenceContext,
+        cfg: &MultiscaleConfig,
+    ) -> Result<Costmap> {
+        if cfg.scales.is_empty() || cfg.scales.iter().any(|s| !(*s > 0.0 && *s <= 1.0)) {
+            return Err(Error::Input(format!(
+                "multiscale scales must be in (0, 1], got {:?}",
+                cfg.scales
+            )));
+        }
+        if !(0.0..1.0).contains(&cfg.overlap) || cfg.max_tile_px < 32 {
+            return Err(Error::Input(
+                "multiscale overlap must be in [0, 1) and max_tile_px at least 32".into(),
+            ));
+        }
+        let batch = self.encode_context(image, ctx)?;
+        let (w, h) = image.dimensions();
+        let mut total = vec![0f64; (w * h) as usize];
+        for &s in &cfg.scales {
+            let n = ((1.0 / s).round() as u32).max(1);
+            let map = self.tiled_pass(image, &batch, n, cfg)?;
+            for (t, v) in total.iter_mut().zip(map) {
+                *t += v;
+            }
+        }
+        let k = cfg.scales.len() as f64;
+        Ok(Costmap {
+            width: w,
+            height: h,
+            costs: total.into_iter().map(|v| (v / k) as f32).collect(),
+        })
+    }
+
+    /// One scale: `n x n` overlapping tiles, blended.
+    fn tiled_pass(
+        &self,
+        image: &RgbImage,
+        ctx: &ContextBatch,
+        n: u32,
+        cfg: &MultiscaleConfig,
+    ) -> Result<Vec<f64>> {
+        let (w, h) = image.dimensions();
+        let mut acc = vec![0f64; (w * h) as usize];
+        let mut wsum = vec![0f64; (w * h) as usize];
+        let spans = |len: u32| -> Vec<(u32, u32, u32, u32)> {
+            // (start, end) of the tile and (core start, core end) it owns before overlap.
+            (0..n)
+                .map(|i| {
+                    let c0 = (u64::from(len) * u64::from(i) / u64::from(n)) as u32;
+                    let c1 = (u64::from(len) * u64::from(i + 1) / u64::from(n)) as u32;
+                    let pad = (f64::from(c1 - c0) * cfg.overlap / 2.0).round() as u32;
+                    (c0.saturating_sub(pad), (c1 + pad).min(len), c0, c1)
+                })
+                .collect()
+        };
+        for (y0, y1, cy0, cy1) in spans(h) {
+            for (x0, x1, cx0, cx1) in spans(w) {
+                let (tw, th) = (x1 - x0, y1 - y0);
+                if tw == 0 || th == 0 {
+                    continue;
+                }
+                let tile = image::imageops::crop_imm(image, x0, y0, tw, th).to_image();
+                let f = (f64::from(cfg.max_tile_px) / f64::from(tw.max(th))).min(1.0);
+                let (sw, sh) = (
+                    ((f64::from(tw) * f).round() as u32).max(1),
+                    ((f64::from(th) * f).round() as u32).max(1),
+                );
+                let small = if (sw, sh) == (tw, th) {
+                    tile
+                } else {
+                    image::imageops::resize(&tile, sw, sh, image::imageops::FilterType::Triangle)
+                };
+                let c = self.costmap_encoded(&small, ctx)?;
+                let c = resize_costmap(&c, tw, th)?;
+                // Feather: weight rises linearly over the overlap on sides that have a
+                // neighbour, so neighbouring tiles cross-fade; image borders keep weight 1.
+                let ramp =
+                    |p: u32, lo: u32, hi: u32, core_lo: u32, core_hi: u32, len: u32| -> f64 {
+                        let mut wgt = 1.0f64;
+                        if lo > 0 && core_lo > lo {
+                            wgt =
+                                wgt.min((f64::from(p - lo) + 0.5) / f64::from(2 * (core_lo - lo)));
+                        }
+                        if hi < len && hi > core_hi {
+                            wgt =
+                                wgt.min((f64::from(hi - p) - 0.5) / f64::from(2 * (hi - core_hi)));
+                        }
+                        wgt.clamp(1e-3, 1.0)
+                    };
+                for ty in 0..th {
+                    let wy = ramp(y0 + ty, y0, y1, cy0, cy1, h);
+                    for tx in 0..tw {
+                        let wx = ramp(x0 + tx, x0, x1, cx0, cx1, w);
+                        let wgt = wx * wy;
+                        let i = ((y0 + ty) * w + x0 + tx) as usize;
+                        acc[i] += wgt * f64::from(c.costs[(ty * tw + tx) as usize]);
+                        wsum[i] += wgt;
+                    }
+                }
+            }
+        }
+        Ok(acc
+            .into_iter()
+            .zip(wsum)
+            .map(|(a, s)| if s > 0.0 { a / s } else { 0.0 })
+            .collect())
+    }
+}
+
+/// Bilinear resize of a costmap.
+pub fn resize_costmap(c: &Costmap, width: u32, height: u32) -> Result<Costmap> {
+    if (c.width, c.height) == (width, height) {
+        return Ok(c.clone());
+    }
+    let img = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
+        c.width,
+        c.height,
+        c.costs.clone(),
+    )
+    .ok_or_else(|| Error::Input("costmap buffer does not match its size".into()))?;
+    let r = image::imageops::resize(&img, width, height, image::imageops::FilterType::Triangle);
+    Ok(Costmap {
+        width,
+        height,
+        costs: r.into_raw(),
+    })
+}
+
+/// Loads the frozen taef2 autoencoder on the CPU.
+pub fn load_taef2(weights: &VaeWeights) -> Result<TinyAutoencoder> {
+    TinyAutoencoder::load(weights, TaesdVariant::Taef2, &Device::Cpu)
+}

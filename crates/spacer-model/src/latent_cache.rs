@@ -1,0 +1,304 @@
+//! Frozen-encoder latents of a synthetic dataset (scene images and context patches), computed once and cached on disk in safetensors, keyed by the dataset's checksum.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use image::RgbImage;
+use sha2::{Digest, Sha256};
+use spacer_prefs::{Patch, PreferenceContext};
+use spacer_synth::Dataset;
+
+use crate::autoencoder::TinyAutoencoder;
+use crate::loss::LossPair;
+use crate::{Error, Result};
+
+/// Version of the cache layout; part of the key.
+const CACHE_VERSION: u32 = 1;
+/// Images encoded per encoder call.
+const IMAGE_CHUNK: usize = 8;
+/// Patches encoded per encoder call.
+const PATCH_CHUNK: usize = 64;
+
+/// One cached pair: indices of its two patches in [`LatentSet::patch_latents`] and the supervision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CachedPair {
+    /// Index of the preferred patch's latents.
+    pub preferred_patch: usize,
+    /// Index of the other patch's latents.
+    pub other_patch: usize,
+    /// Labels and strength for the loss.
+    pub target: LossPair,
+}
+
+/// Supervision of one scene.
+#[derive(Debug, Clone)]
+pub struct SceneRecord {
+    /// Dataset index.
+    pub index: usize,
+    /// `(width, height)` in pixels.
+    pub size: (u32, u32),
+    /// Target costmap, row-major.
+    pub costmap: Vec<f32>,
+    /// Label map, row-major.
+    pub labels: Vec<u32>,
+    /// The context's pairs.
+    pub pairs: Vec<CachedPair>,
+}
+
+/// Latents and supervision of a set of scenes, all in memory.
+#[derive(Debug, Clone)]
+pub struct LatentSet {
+    /// `(n_scenes, h, w, c)` image latents.
+    pub image_latents: Tensor,
+    /// `(n_patches, p, p, c)` patch latents.
+    pub patch_latents: Tensor,
+    /// One record per scene, in the order of `image_latents`.
+    pub scenes: Vec<SceneRecord>,
+    /// Bradley-Terry scale of the dataset.
+    pub beta: f32,
+}
+
+/// An RGB image as a `(1, h, w, 3)` NHWC tensor in [0, 1].
+pub fn image_to_tensor(image: &RgbImage, device: &Device) -> candle_core::Result<Tensor> {
+    let (w, h) = image.dimensions();
+    let data: Vec<f32> = image
+        .as_raw()
+        .iter()
+        .map(|&v| f32::from(v) / 255.0)
+        .collect();
+    Tensor::from_vec(data, (1, h as usize, w as usize, 3), device)
+}
+
+/// The patch image of `patch`: a rectangle cropped from `image` or a file, resized to
+/// `side x side` (bilinear).
+pub fn patch_image(patch: &Patch, image: &RgbImage, side: u32) -> Result<RgbImage> {
+    let crop = match patch {
+        Patch::Rect {
+            x,
+            y,
+            width,
+            height,
+        } => {
+            let (iw, ih) = image.dimensions();
+            if *width == 0
+                || *height == 0
+                || x.saturating_add(*width) > iw
+                || y.saturating_add(*height) > ih
+            {
+                return Err(Error::Input(format!(
+                    "patch rectangle x={x} y={y} {width}x{height} lies outside the {iw}x{ih} image"
+                )));
+            }
+            image::imageops::crop_imm(image, *x, *y, *width, *height).to_image()
+        }
+        Patch::File { path } => image::open(path)
+            .map_err(|source| Error::Image {
+                path: path.clone(),
+                source,
+            })?
+            .to_rgb8(),
+    };
+    if crop.dimensions() == (side, side) {
+        Ok(crop)
+    } else {
+        Ok(image::imageops::resize(
+            &crop,
+            side,
+            side,
+            image::imageops::FilterType::Triangle,
+        ))
+    }
+}
+
+/// Encodes images (all the same size) with the frozen encoder, `chunk` at a time:
+/// `(n, h / 8, w / 8, c)`.
+pub fn encode_images(
+    vae: &TinyAutoencoder,
+    images: &[RgbImage],
+    chunk: usize,
+    device: &Device,
+) -> Result<Tensor> {
+    let mut out = Vec::new();
+    for part in images.chunks(chunk.max(1)) {
+        let ts = part
+            .iter()
+            .map(|im| image_to_tensor(im, device))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let batch = Tensor::cat(&ts, 0)?;
+        out.push(vae.encode(&batch)?.detach());
+    }
+    Ok(Tensor::cat(&out, 0)?)
+}
+
+/// The cache key of a dataset: sha256 of its manifest, the scene limit, the patch side and the
+/// cache layout version.
+pub fn dataset_key(dataset: &Dataset, max_scenes: usize, patch_px: u32) -> Result<String> {
+    let manifest = dataset.dir().join("manifest.json");
+    let bytes = std::fs::read(&manifest).map_err(|e| Error::io("read", &manifest, e))?;
+    let mut h = Sha256::new();
+    h.update(&bytes);
+    h.update(format!("|v{CACHE_VERSION}|n{max_scenes}|p{patch_px}").as_bytes());
+    let digest = h.finalize();
+    Ok(digest.iter().take(12).map(|b| format!("{b:02x}")).collect())
+}
+
+fn scene_record(index: usize, sample: &spacer_synth::Sample, first_patch: usize) -> SceneRecord {
+    let pairs = sample
+        .context
+        .pairs
+        .iter()
+        .enumerate()
+        .map(|(j, p)| CachedPair {
+            preferred_patch: first_patch + 2 * j,
+            other_patch: first_patch + 2 * j + 1,
+            target: LossPair {
+                preferred_label: p.preferred_terrain.unwrap_or(u32::MAX),
+                other_label: p.other_terrain.unwrap_or(u32::MAX),
+                strength: p.strength,
+            },
+        })
+        .collect();
+    SceneRecord {
+        index,
+        size: sample.size,
+        costmap: sample.costmap.clone(),
+        labels: sample.labels.iter().map(|&l| u32::from(l)).collect(),
+        pairs,
+    }
+}
+
+fn check_context(index: usize, ctx: &PreferenceContext) -> Result<()> {
+    for (j, p) in ctx.pairs.iter().enumerate() {
+        if p.preferred_terrain.is_none() || p.other_terrain.is_none() {
+            return Err(Error::Dataset(format!(
+                "sample {index} pair {j} has no terrain ids; training needs them for the loss"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Loads the latents of the first `max_scenes` scenes of `dataset` from `cache_dir`, or computes
+/// and caches them (atomically) when they are not there.
+pub fn load_or_build(
+    dataset: &Dataset,
+    max_scenes: Option<usize>,
+    patch_px: u32,
+    vae: &TinyAutoencoder,
+    cache_dir: &Path,
+    device: &Device,
+) -> Result<LatentSet> {
+    let n = max_scenes.map_or(dataset.len(), |m| m.min(dataset.len()));
+    if n == 0 {
+        return Err(Error::Dataset(format!(
+            "dataset {} has no samples",
+            dataset.dir().display()
+        )));
+    }
+    let key = dataset_key(dataset, n, patch_px)?;
+    let path = cache_dir.join(format!("latents-{key}.safetensors"));
+    let beta = dataset.manifest().config.beta;
+
+    // The supervision is read back from the dataset every time (cheap); latents are cached.
+    let mut samples = Vec::with_capacity(n);
+    for i in 0..n {
+        let s = dataset.get(i).map_err(|e| Error::Dataset(e.to_string()))?;
+        check_context(i, &s.context)?;
+        samples.push(s);
+    }
+    let mut scenes = Vec::with_capacity(n);
+    let mut next_patch = 0;
+    for (i, s) in samples.iter().enumerate() {
+        scenes.push(scene_record(i, s, next_patch));
+        next_patch += 2 * s.context.pairs.len();
+    }
+    let n_patches = next_patch;
+
+    if path.is_file() {
+        let t = candle_core::safetensors::load(&path, device)?;
+        if let (Some(img), Some(pat)) = (t.get("image_latents"), t.get("patch_latents")) {
+            if img.dim(0)? == n && pat.dim(0)? == n_patches {
+                tracing::info!(path = %path.display(), "latent cache hit");
+                return Ok(LatentSet {
+                    image_latents: img.to_dtype(DType::F32)?,
+                    patch_latents: pat.to_dtype(DType::F32)?,
+                    scenes,
+                    beta,
+                });
+            }
+        }
+        tracing::warn!(path = %path.display(), "latent cache does not fit the dataset; rebuilding");
+    }
+
+    tracing::info!(
+        scenes = n,
+        patches = n_patches,
+        "encoding dataset latents once"
+    );
+    let bar = indicatif::ProgressBar::new((n + n_patches) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "encode {bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}]",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut image_parts = Vec::new();
+    for chunk in samples.chunks(IMAGE_CHUNK) {
+        let imgs: Vec<RgbImage> = chunk.iter().map(|s| s.image.clone()).collect();
+        image_parts.push(encode_images(vae, &imgs, IMAGE_CHUNK, device)?);
+        bar.inc(chunk.len() as u64);
+    }
+    let image_latents = Tensor::cat(&image_parts, 0)?;
+    let mut patches = Vec::with_capacity(n_patches);
+    for s in &samples {
+        for p in &s.context.pairs {
+            patches.push(patch_image(&p.preferred, &s.image, patch_px)?);
+            patches.push(patch_image(&p.other, &s.image, patch_px)?);
+        }
+    }
+    let mut patch_parts = Vec::new();
+    for chunk in patches.chunks(PATCH_CHUNK) {
+        patch_parts.push(encode_images(vae, chunk, PATCH_CHUNK, device)?);
+        bar.inc(chunk.len() as u64);
+    }
+    let patch_latents = Tensor::cat(&patch_parts, 0)?;
+    bar.finish_and_clear();
+
+    std::fs::create_dir_all(cache_dir).map_err(|e| Error::io("create", cache_dir, e))?;
+    let mut map = HashMap::new();
+    map.insert("image_latents".to_string(), image_latents.clone());
+    map.insert("patch_latents".to_string(), patch_latents.clone());
+    save_safetensors_atomic(&map, &path)?;
+    Ok(LatentSet {
+        image_latents,
+        patch_latents,
+        scenes,
+        beta,
+    })
+}
+
+/// Writes tensors to `path` through a temporary file in the same directory and a rename.
+pub(crate) fn save_safetensors_atomic(
+    tensors: &HashMap<String, Tensor>,
+    path: &Path,
+) -> Result<()> {
+    let tmp = tmp_path(path);
+    candle_core::safetensors::save(tensors, &tmp)?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io("rename", path, e))
+}
+
+/// Writes bytes to `path` atomically (temporary file + rename).
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = tmp_path(path);
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io("write", &tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io("rename", path, e))
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
+}

@@ -1,0 +1,206 @@
+//! Evaluation metrics of predicted costmaps: the paper's min/max normalisation, costmap MAE, pair-ordering accuracy and Spearman correlation of strength and predicted gap.
+
+use serde::{Deserialize, Serialize};
+
+/// The paper's normalisation: maps the predicted costmap affinely so that its lowest and highest
+/// costs equal the ground truth's lowest and highest. A flat prediction maps to the ground
+/// truth's mean.
+pub fn normalize_min_max(pred: &[f32], truth: &[f32]) -> Vec<f32> {
+    let (pmin, pmax) = min_max(pred);
+    let (tmin, tmax) = min_max(truth);
+    if (pmax - pmin).is_nan() || pmax - pmin <= 1e-9 {
+        let mean = truth.iter().map(|&v| f64::from(v)).sum::<f64>() / truth.len().max(1) as f64;
+        return vec![mean as f32; pred.len()];
+    }
+    let scale = (tmax - tmin) / (pmax - pmin);
+    pred.iter().map(|&p| tmin + (p - pmin) * scale).collect()
+}
+
+fn min_max(v: &[f32]) -> (f32, f32) {
+    v.iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &x| {
+            (lo.min(x), hi.max(x))
+        })
+}
+
+/// Mean of `costs` over the pixels whose label is `label`; `None` when there are none.
+pub fn mask_mean(costs: &[f32], labels: &[u32], label: u32) -> Option<f64> {
+    let mut sum = 0f64;
+    let mut n = 0usize;
+    for (&c, &l) in costs.iter().zip(labels) {
+        if l == label {
+            sum += f64::from(c);
+            n += 1;
+        }
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
+/// Mean absolute error.
+pub fn mae(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().min(b.len()).max(1);
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| f64::from((x - y).abs()))
+        .sum::<f64>()
+        / n as f64
+}
+
+/// Ranks from 1, ties get their average rank.
+fn ranks(v: &[f64]) -> Vec<f64> {
+    let mut idx: Vec<usize> = (0..v.len()).collect();
+    idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let mut out = vec![0f64; v.len()];
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i;
+        while j + 1 < idx.len() && v[idx[j + 1]] == v[idx[i]] {
+            j += 1;
+        }
+        let r = (i + j) as f64 / 2.0 + 1.0;
+        for &k in &idx[i..=j] {
+            out[k] = r;
+        }
+        i = j + 1;
+    }
+    out
+}
+
+/// Spearman rank correlation (Pearson correlation of average ranks); `NaN` for fewer than two
+/// points or a constant input.
+pub fn spearman(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len().min(y.len());
+    if n < 2 {
+        return f64::NAN;
+    }
+    let rx = ranks(&x[..n]);
+    let ry = ranks(&y[..n]);
+    let mx = rx.iter().sum::<f64>() / n as f64;
+    let my = ry.iter().sum::<f64>() / n as f64;
+    let (mut sxy, mut sxx, mut syy) = (0f64, 0f64, 0f64);
+    for i in 0..n {
+        let (a, b) = (rx[i] - mx, ry[i] - my);
+        sxy += a * b;
+        sxx += a * a;
+        syy += b * b;
+    }
+    sxy / (sxx * syy).sqrt()
+}
+
+/// JSON writes NaN as `null`; read it back as NaN.
+fn nan_from_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// Accumulates the evaluation metrics over scenes.
+#[derive(Debug, Clone, Default)]
+pub struct MetricAccumulator {
+    mae_sum: f64,
+    scenes: usize,
+    correct: usize,
+    ordered_pairs: usize,
+    strengths: Vec<f64>,
+    gaps: Vec<f64>,
+}
+
+/// The evaluation metrics.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EvalMetrics {
+    /// Scenes evaluated.
+    pub scenes: usize,
+    /// Pairs evaluated.
+    pub pairs: usize,
+    /// Mean over scenes of the costmap MAE after min/max normalisation.
+    #[serde(deserialize_with = "nan_from_null")]
+    pub mae: f64,
+    /// Share of pairs with strength > 0 whose normalised predicted gap
+    /// `mu_other - mu_preferred` is positive.
+    #[serde(deserialize_with = "nan_from_null")]
+    pub pair_accuracy: f64,
+    /// Spearman correlation between strength and normalised predicted gap over all pairs
+    /// (NaN, written as JSON `null`, when undefined: fewer than two pairs or constant gaps).
+    #[serde(deserialize_with = "nan_from_null")]
+    pub spearman: f64,
+}
+
+impl MetricAccumulator {
+    /// Adds one scene: raw predicted costmap, ground truth, labels and `(preferred label, other
+    /// label, strength)` per pair.
+    pub fn add_scene(
+        &mut self,
+        pred: &[f32],
+        truth: &[f32],
+        labels: &[u32],
+        pairs: &[(u32, u32, f32)],
+    ) {
+        let norm = normalize_min_max(pred, truth);
+        self.mae_sum += mae(&norm, truth);
+        self.scenes += 1;
+        for &(lp, lo, s) in pairs {
+            let (Some(mp), Some(mo)) = (mask_mean(&norm, labels, lp), mask_mean(&norm, labels, lo))
+            else {
+                continue;
+            };
+            let gap = mo - mp;
+            if s > 1e-6 {
+                self.ordered_pairs += 1;
+                if gap > 0.0 {
+                    self.correct += 1;
+                }
+            }
+            self.strengths.push(f64::from(s));
+            self.gaps.push(gap);
+        }
+    }
+
+    /// The metrics so far.
+    pub fn finish(&self) -> EvalMetrics {
+        EvalMetrics {
+            scenes: self.scenes,
+            pairs: self.strengths.len(),
+            mae: self.mae_sum / self.scenes.max(1) as f64,
+            pair_accuracy: self.correct as f64 / self.ordered_pairs.max(1) as f64,
+            spearman: spearman(&self.strengths, &self.gaps),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spearman_uses_average_ranks() {
+        // By hand (what scipy.stats.spearmanr computes): average ranks [1, 2.5, 2.5, 4, 5] and
+        // [2, 1, 3.5, 3.5, 5], Pearson of the ranks = 7.25 / 9.5.
+        let r = spearman(&[1.0, 2.0, 2.0, 3.0, 5.0], &[2.0, 1.0, 4.0, 4.0, 9.0]);
+        assert!((r - 7.25 / 9.5).abs() < 1e-12, "{r}");
+    }
+
+    #[test]
+    fn normalisation_matches_extremes() {
+        let n = normalize_min_max(&[2.0, 4.0, 3.0], &[0.1, 0.5, 0.9]);
+        for (got, want) in n.iter().zip([0.1f32, 0.9, 0.5]) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        let flat = normalize_min_max(&[1.0, 1.0], &[0.0, 1.0]);
+        assert_eq!(flat, vec![0.5, 0.5]);
+    }
+
+    #[test]
+    fn perfect_prediction_scores_perfectly() {
+        let truth = [0.2f32, 0.2, 0.8, 0.8, 0.5, 0.5];
+        let labels = [0u32, 0, 1, 1, 2, 2];
+        let mut acc = MetricAccumulator::default();
+        acc.add_scene(
+            &truth,
+            &truth,
+            &labels,
+            &[(0, 1, 0.9), (0, 2, 0.6), (2, 1, 0.6)],
+        );
+        let m = acc.finish();
+        assert_eq!(m.pair_accuracy, 1.0);
+        assert!(m.mae < 1e-7);
+        assert!(m.spearman > 0.8);
+    }
+}

@@ -1,0 +1,796 @@
+//! The training loop: deterministic batches from `(seed, step)`, AdamW with warmup and cosine decay, gradient accumulation, random latent crops for the frozen decoder, JSONL log, validation and atomic, exactly resumable checkpoints.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use spacer_prefs::BradleyTerry;
+
+use crate::autoencoder::TinyAutoencoder;
+use crate::checkpoint::{
+    read_train_state, write_checkpoint, CheckpointConfig, CheckpointContents, TrainState,
+    CHECKPOINT_VERSION,
+};
+use crate::config::{HeadKind, TrainConfig};
+use crate::context_encoder::ContextBatch;
+use crate::latent_cache::{write_atomic, LatentSet};
+use crate::loss::{spacer_loss, LossConfig, LossParts, SceneTarget};
+use crate::metrics::{EvalMetrics, MetricAccumulator};
+use crate::model::SpacerNet;
+use crate::optim::{AdamW, AdamWParams, GradAccumulator};
+use crate::params::ParamStore;
+use crate::{Error, Result};
+
+/// The JSONL log file of a run.
+pub const LOG_FILE: &str = "log.jsonl";
+/// The loss-curve plot of a run.
+pub const CURVE_FILE: &str = "loss_curve.png";
+/// Scenes decoded at once during validation.
+const EVAL_BATCH: usize = 8;
+/// Micro-batches used to calibrate lambda at initialisation.
+const CALIBRATION_BATCHES: usize = 4;
+
+/// One line of `log.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogRecord {
+    /// `"train"` or `"val"`.
+    pub kind: String,
+    /// Optimiser steps done when the record was written.
+    pub step: u64,
+    /// Learning rate of the step (train records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
+    /// `L1 + lambda L2` (or the single term in use).
+    pub loss: f64,
+    /// Preference term.
+    pub l1: f64,
+    /// Reconstruction term.
+    pub l2: f64,
+    /// Global gradient norm before clipping (train records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_norm: Option<f64>,
+    /// Seconds the step (or the validation pass) took.
+    pub secs: f64,
+    /// Validation metrics (val records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub metrics: Option<EvalMetrics>,
+}
+
+/// How a training call runs.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// Output directory (checkpoints, log, plot).
+    pub out_dir: PathBuf,
+    /// Continue from the newest checkpoint in `out_dir`.
+    pub resume: bool,
+    /// Stop (after checkpointing) once this many steps are done in total, before `cfg.steps`
+    /// (to simulate an interruption; `None`: run to the end).
+    pub stop_at: Option<u64>,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Cache key of the training latents (recorded in the state).
+    pub data_key: String,
+}
+
+/// What a training call did.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    /// Steps done in total.
+    pub steps: u64,
+    /// Trainable parameters.
+    pub n_params: usize,
+    /// The L2 weight used.
+    pub lambda: f64,
+    /// Mean seconds per optimiser step in this call.
+    pub secs_per_step: f64,
+    /// All log records of the run (including those before a resume).
+    pub log: Vec<LogRecord>,
+    /// The final checkpoint directory (`None` when stopped early).
+    pub final_checkpoint: Option<PathBuf>,
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The RNG of micro-batch `micro` of step `step`: a pure function of the seed and the position.
+pub(crate) fn step_rng(seed: u64, step: u64, micro: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(splitmix(
+        seed ^ splitmix(step.wrapping_mul(1024) + micro as u64),
+    ))
+}
+
+/// Deterministic batch order: epoch `e` is a shuffle of all scenes seeded by `(seed, e)`.
+#[derive(Debug)]
+pub(crate) struct BatchOrder {
+    seed: u64,
+    n: usize,
+    cached: Option<(u64, Vec<usize>)>,
+}
+
+impl BatchOrder {
+    /// Order over `n` scenes.
+    pub(crate) fn new(seed: u64, n: usize) -> Self {
+        Self {
+            seed,
+            n,
+            cached: None,
+        }
+    }
+
+    /// The scene at global position `pos` (epoch `pos / n`, slot `pos % n`).
+    pub(crate) fn scene(&mut self, pos: u64) -> usize {
+        let n = self.n.max(1) as u64;
+        let epoch = pos / n;
+        let slot = (pos % n) as usize;
+        match &self.cached {
+            Some((e, perm)) if *e == epoch => perm[slot],
+            _ => {
+                let mut perm: Vec<usize> = (0..self.n).collect();
+                let mut rng = ChaCha8Rng::seed_from_u64(splitmix(self.seed ^ 0xba7c_0000) ^ epoch);
+                perm.shuffle(&mut rng);
+                let s = perm[slot];
+                self.cached = Some((epoch, perm));
+                s
+            }
+        }
+    }
+}
+
+/// Builds the padded context batch of `scene_ids`.
+pub(crate) fn context_batch(
+    set: &LatentSet,
+    scene_ids: &[usize],
+    device: &Device,
+) -> Result<ContextBatch> {
+    let mut scenes = Vec::with_capacity(scene_ids.len());
+    for &i in scene_ids {
+        let rec = &set.scenes[i];
+        let mut pairs = Vec::with_capacity(rec.pairs.len());
+        for p in &rec.pairs {
+            pairs.push((
+                set.patch_latents.get(p.preferred_patch)?,
+                set.patch_latents.get(p.other_patch)?,
+                p.target.strength,
+            ));
+        }
+        scenes.push(pairs);
+    }
+    Ok(ContextBatch::from_pairs(&scenes, device)?)
+}
+
+fn index_tensor(ids: &[usize], device: &Device) -> Result<Tensor> {
+    let v: Vec<u32> = ids.iter().map(|&i| i as u32).collect();
+    Ok(Tensor::from_vec(v, ids.len(), device)?)
+}
+
+/// A crop of a row-major `width`-wide map.
+fn crop_map<T: Copy>(map: &[T], width: usize, x0: usize, y0: usize, side: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(side * side);
+    for y in y0..y0 + side {
+        out.extend_from_slice(&map[y * width + x0..y * width + x0 + side]);
+    }
+    out
+}
+
+/// Predicted costmaps `(b, H, W)` and the loss of a micro-batch; `crop`: decode only a
+/// `k x k` latent window at the given latent offsets (one per scene).
+pub fn batch_loss(
+    net: &SpacerNet,
+    vae: Option<&TinyAutoencoder>,
+    set: &LatentSet,
+    scene_ids: &[usize],
+    crop: Option<(usize, &[(usize, usize)])>,
+    loss_cfg: &LossConfig,
+) -> Result<(Tensor, LossParts)> {
+    let dev = set.image_latents.device().clone();
+    let latents = set
+        .image_latents
+        .index_select(&index_tensor(scene_ids, &dev)?, 0)?;
+    let ctx = context_batch(set, scene_ids, &dev)?;
+    let out = net.output_latents(&latents, &ctx)?;
+    let (_, lh, lw, _) = out.dims4()?;
+    let (decoded_in, windows): (Tensor, Vec<(usize, usize, usize)>) = match crop {
+        Some((k, offsets)) if k < lh || k < lw => {
+            let k = k.min(lh).min(lw);
+            let mut parts = Vec::with_capacity(scene_ids.len());
+            let mut windows = Vec::with_capacity(scene_ids.len());
+            for (b, &(oy, ox)) in offsets.iter().enumerate().take(scene_ids.len()) {
+                parts.push(out.get(b)?.narrow(0, oy, k)?.narrow(1, ox, k)?);
+                windows.push((8 * ox, 8 * oy, 8 * k));
+            }
+            (Tensor::stack(&parts, 0)?, windows)
+        }
+        _ => (out, vec![(0, 0, 8 * lh.max(lw)); scene_ids.len()]),
+    };
+    let pred = net.costmap_from_latents(&decoded_in, vae)?;
+    let (_, ph, pw) = pred.dims3()?;
+    let mut costmaps = Vec::with_capacity(scene_ids.len());
+    let mut labels = Vec::with_capacity(scene_ids.len());
+    for (&i, &(x0, y0, side)) in scene_ids.iter().zip(&windows) {
+        let rec = &set.scenes[i];
+        let width = rec.size.0 as usize;
+        if (rec.size.0 as usize) < x0 + pw.min(side) || (rec.size.1 as usize) < y0 + ph.min(side) {
+            return Err(Error::Input(format!(
+                "scene {} is {:?} pixels but its latents decode to {pw}x{ph}",
+                rec.index, rec.size
+            )));
+        }
+        if ph == rec.size.1 as usize && pw == width {
+            costmaps.push(rec.costmap.clone());
+            labels.push(rec.labels.clone());
+        } else {
+            costmaps.push(crop_map(&rec.costmap, width, x0, y0, ph));
+            labels.push(crop_map(&rec.labels, width, x0, y0, ph));
+        }
+    }
+    let pair_targets: Vec<Vec<crate::loss::LossPair>> = scene_ids
+        .iter()
+        .map(|&i| set.scenes[i].pairs.iter().map(|p| p.target).collect())
+        .collect();
+    let targets: Vec<SceneTarget> = (0..scene_ids.len())
+        .map(|b| SceneTarget {
+            costmap: &costmaps[b],
+            labels: &labels[b],
+            pairs: &pair_targets[b],
+        })
+        .collect();
+    let parts = spacer_loss(&pred, &targets, loss_cfg)?;
+    Ok((pred, parts))
+}
+
+/// Evaluates `net` on the first `n` scenes of `set` (whole costmaps, no crop): mean losses and
+/// the metrics after min/max normalisation.
+pub fn evaluate(
+    net: &SpacerNet,
+    vae: Option<&TinyAutoencoder>,
+    set: &LatentSet,
+    n: usize,
+    loss_cfg: &LossConfig,
+) -> Result<(f64, f64, f64, EvalMetrics)> {
+    let n = n.min(set.scenes.len());
+    let mut acc = MetricAccumulator::default();
+    let (mut loss, mut l1, mut l2) = (0f64, 0f64, 0f64);
+    let mut batches = 0usize;
+    let ids: Vec<usize> = (0..n).collect();
+    for chunk in ids.chunks(EVAL_BATCH) {
+        let (pred, parts) = batch_loss(net, vae, set, chunk, None, loss_cfg)?;
+        let w = chunk.len() as f64;
+        loss += f64::from(parts.total.to_scalar::<f32>()?) * w;
+        l1 += f64::from(parts.l1.to_scalar::<f32>()?) * w;
+        l2 += f64::from(parts.l2.to_scalar::<f32>()?) * w;
+        batches += chunk.len();
+        let preds = pred
+            .to_dtype(DType::F32)?
+            .flatten_from(1)?
+            .to_vec2::<f32>()?;
+        for (b, &i) in chunk.iter().enumerate() {
+            let rec = &set.scenes[i];
+            let pairs: Vec<(u32, u32, f32)> = rec
+                .pairs
+                .iter()
+                .map(|p| {
+                    (
+                        p.target.preferred_label,
+                        p.target.other_label,
+                        p.target.strength,
+                    )
+                })
+                .collect();
+            acc.add_scene(&preds[b], &rec.costmap, &rec.labels, &pairs);
+        }
+    }
+    let d = batches.max(1) as f64;
+    Ok((loss / d, l1 / d, l2 / d, acc.finish()))
+}
+
+fn loss_config(cfg: &TrainConfig, beta: f32, lambda: f64) -> Result<LossConfig> {
+    Ok(LossConfig {
+        mode: cfg.loss,
+        lambda,
+        delta: cfg.huber_delta,
+        bradley_terry: BradleyTerry::new(beta).map_err(|e| Error::Config(e.to_string()))?,
+    })
+}
+
+/// Scene ids of a micro-batch and the latent crop offset `(y, x)` of each.
+type MicroBatch = (Vec<usize>, Vec<(usize, usize)>);
+
+fn micro_batch(
+    cfg: &TrainConfig,
+    order: &mut BatchOrder,
+    set: &LatentSet,
+    step: u64,
+    micro: usize,
+) -> Result<MicroBatch> {
+    let pos0 = (step * cfg.grad_accum as u64 + micro as u64) * cfg.batch_size as u64;
+    let ids: Vec<usize> = (0..cfg.batch_size as u64)
+        .map(|j| order.scene(pos0 + j))
+        .collect();
+    let (_, lh, lw, _) = set.image_latents.dims4()?;
+    let mut rng = step_rng(cfg.seed, step, micro);
+    let offsets = match cfg.decode_crop {
+        Some(k) if k < lh || k < lw => {
+            let k = k.min(lh).min(lw);
+            ids.iter()
+                .map(|_| (rng.gen_range(0..=lh - k), rng.gen_range(0..=lw - k)))
+                .collect()
+        }
+        _ => vec![(0, 0); ids.len()],
+    };
+    Ok((ids, offsets))
+}
+
+/// The training data's Bradley-Terry scale: the config's override or the dataset's.
+pub(crate) fn training_beta(cfg: &TrainConfig, set: &LatentSet) -> f32 {
+    cfg.beta.unwrap_or(set.beta)
+}
+
+fn calibrate_lambda(
+    cfg: &TrainConfig,
+    net: &SpacerNet,
+    vae: Option<&TinyAutoencoder>,
+    set: &LatentSet,
+) -> Result<f64> {
+    if let Some(l) = cfg.lambda {
+        return Ok(l);
+    }
+    let beta = training_beta(cfg, set);
+    let loss_cfg = loss_config(cfg, beta, 1.0)?;
+    let mut order = BatchOrder::new(cfg.seed, set.scenes.len());
+    let (mut l1, mut l2) = (0f64, 0f64);
+    for m in 0..CALIBRATION_BATCHES {
+        let (ids, offsets) = micro_batch(cfg, &mut order, set, 0, m)?;
+        let crop = cfg.decode_crop.map(|k| (k, offsets.as_slice()));
+        let (_, parts) = batch_loss(net, vae, set, &ids, crop, &loss_cfg)?;
+        l1 += f64::from(parts.l1.to_scalar::<f32>()?);
+        l2 += f64::from(parts.l2.to_scalar::<f32>()?);
+    }
+    if l2.is_nan() || l1.is_nan() || l2 <= 0.0 || l1 <= 0.0 {
+        return Ok(1.0);
+    }
+    let lambda = l1 / (cfg.l1_over_l2 * l2);
+    tracing::info!(
+        l1 = l1 / 4.0,
+        l2 = l2 / 4.0,
+        lambda,
+        "calibrated lambda at initialisation"
+    );
+    Ok(lambda)
+}
+
+fn checkpoint_dir(out: &Path, step: u64) -> PathBuf {
+    out.join("checkpoints").join(format!("step-{step:07}"))
+}
+
+/// The newest complete checkpoint under `out/checkpoints`.
+pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
+    let dir = out.join("checkpoints");
+    let mut best: Option<(u64, PathBuf)> = None;
+    for entry in std::fs::read_dir(&dir).ok()?.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(num) = name.strip_prefix("step-") else {
+            continue;
+        };
+        let Ok(step) = num.parse::<u64>() else {
+            continue;
+        };
+        let path = entry.path();
+        if path.join(crate::checkpoint::STATE_FILE).is_file()
+            && best.as_ref().is_none_or(|(s, _)| step > *s)
+        {
+            best = Some((step, path));
+        }
+    }
+    best.map(|(_, p)| p)
+}
+
+fn prune_checkpoints(out: &Path, keep: usize) {
+    let dir = out.join("checkpoints");
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return;
+    };
+    let mut steps: Vec<(u64, PathBuf)> = entries
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let step = name.strip_prefix("step-")?.parse::<u64>().ok()?;
+            Some((step, e.path()))
+        })
+        .collect();
+    steps.sort();
+    let n = steps.len();
+    for (_, p) in steps.into_iter().take(n.saturating_sub(keep)) {
+        if let Err(e) = std::fs::remove_dir_all(&p) {
+            tracing::warn!(path = %p.display(), "cannot prune old checkpoint: {e}");
+        }
+    }
+}
+
+fn read_log(path: &Path) -> Result<Vec<LogRecord>> {
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            serde_json::from_str(l).map_err(|source| Error::Json {
+                path: path.to_path_buf(),
+                source,
+            })
+        })
+        .collect()
+}
+
+fn write_log(path: &Path, records: &[LogRecord]) -> Result<()> {
+    let mut bytes = Vec::new();
+    for r in records {
+        let line = serde_json::to_string(r).map_err(|source| Error::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        bytes.extend_from_slice(line.as_bytes());
+        bytes.push(b'\n');
+    }
+    write_atomic(path, &bytes)
+}
+
+fn append_log(path: &Path, record: &LogRecord) -> Result<()> {
+    let line = serde_json::to_string(record).map_err(|source| Error::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| Error::io("open", path, e))?;
+    writeln!(f, "{line}").map_err(|e| Error::io("append to", path, e))
+}
+
+/// Builds the network of `cfg` with seeded initial weights.
+pub fn init_network(cfg: &TrainConfig, device: &Device) -> Result<(ParamStore, SpacerNet)> {
+    let store = ParamStore::new(cfg.seed);
+    let net = SpacerNet::new(store.var_builder(device), &cfg.model)?;
+    Ok((store, net))
+}
+
+/// Trains (or resumes training of) a SPACER network on `train`, validating on `val`.
+///
+/// `vae` is the frozen autoencoder (needed by the decoder head). Writes `log.jsonl`, checkpoints
+/// under `checkpoints/`, the final checkpoint `final/` and `loss_curve.png` into
+/// `opts.out_dir`.
+pub fn train(
+    cfg: &TrainConfig,
+    train_set: &LatentSet,
+    val_set: Option<&LatentSet>,
+    vae: Option<&TinyAutoencoder>,
+    opts: &TrainOptions,
+) -> Result<TrainReport> {
+    cfg.validate()?;
+    if cfg.model.head == HeadKind::Decoder && vae.is_none() {
+        return Err(Error::Config(
+            "the decoder head needs the frozen taef2 autoencoder; pass its weights".into(),
+        ));
+    }
+    if train_set.scenes.is_empty() {
+        return Err(Error::Dataset("the training set is empty".into()));
+    }
+    let device = train_set.image_latents.device().clone();
+    let out = &opts.out_dir;
+    std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
+    let (store, net) = init_network(cfg, &device)?;
+    let n_params = store.n_params();
+    tracing::info!(n_params, "SPACER network built");
+    let vars = store.named();
+    let mut opt = AdamW::new(
+        vars.clone(),
+        AdamWParams {
+            beta1: cfg.adam_beta1,
+            beta2: cfg.adam_beta2,
+            eps: 1e-8,
+            weight_decay: cfg.weight_decay,
+        },
+    )?;
+    let log_path = out.join(LOG_FILE);
+    let beta = training_beta(cfg, train_set);
+
+    let (mut step, lambda, mut log) = match (opts.resume, latest_checkpoint(out)) {
+        (true, Some(dir)) => {
+            let (state, tensors) = read_train_state(&dir, &device)?;
+            if state.seed != cfg.seed {
+                return Err(Error::Checkpoint {
+                    path: dir,
+                    reason: format!(
+                        "was trained with seed {}, the config says {}; resume with the same config",
+                        state.seed, cfg.seed
+                    ),
+                });
+            }
+            opt.restore(&tensors, state.step)?;
+            let mut log = read_log(&log_path)?;
+            log.retain(|r| r.step <= state.step);
+            write_log(&log_path, &log)?;
+            tracing::info!(step = state.step, checkpoint = %dir.display(), "resuming");
+            (state.step, state.lambda, log)
+        }
+        _ => {
+            let lambda = calibrate_lambda(cfg, &net, vae, train_set)?;
+            write_log(&log_path, &[])?;
+            (0, lambda, Vec::new())
+        }
+    };
+    let loss_cfg = loss_config(cfg, beta, lambda)?;
+    let ck_config = CheckpointConfig {
+        version: CHECKPOINT_VERSION,
+        model: cfg.model.clone(),
+        beta,
+        train: cfg.clone(),
+    };
+    let save = |dir: &Path, step: u64, opt: &AdamW| -> Result<()> {
+        let state = TrainState {
+            step,
+            lambda,
+            seed: cfg.seed,
+            data_key: opts.data_key.clone(),
+        };
+        let opt_state = opt.state_tensors();
+        write_checkpoint(
+            dir,
+            &CheckpointContents {
+                config: &ck_config,
+                weights: &store.tensors(),
+                optimizer: Some(&opt_state),
+                state: &state,
+            },
+        )
+    };
+
+    let end = opts.stop_at.map_or(cfg.steps, |s| s.min(cfg.steps));
+    let bar = if opts.progress {
+        let b = indicatif::ProgressBar::new(cfg.steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "train {bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b.set_position(step);
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut order = BatchOrder::new(cfg.seed, train_set.scenes.len());
+    let started = Instant::now();
+    let first_step = step;
+    while step < end {
+        let t0 = Instant::now();
+        let lr = cfg.lr_at(step);
+        let mut acc = GradAccumulator::new(vars.len());
+        let (mut l_sum, mut l1_sum, mut l2_sum) = (0f64, 0f64, 0f64);
+        for m in 0..cfg.grad_accum {
+            let (ids, offsets) = micro_batch(cfg, &mut order, train_set, step, m)?;
+            let crop = cfg.decode_crop.map(|k| (k, offsets.as_slice()));
+            let (_, parts) = batch_loss(&net, vae, train_set, &ids, crop, &loss_cfg)?;
+            let grads = parts.total.backward()?;
+            acc.add(&vars, &grads)?;
+            l_sum += f64::from(parts.total.to_scalar::<f32>()?);
+            l1_sum += f64::from(parts.l1.to_scalar::<f32>()?);
+            l2_sum += f64::from(parts.l2.to_scalar::<f32>()?);
+        }
+        let k = cfg.grad_accum as f64;
+        let (grads, grad_norm) = acc.finish(1.0 / k, cfg.grad_clip)?;
+        opt.step(&grads, lr)?;
+        step += 1;
+        let rec = LogRecord {
+            kind: "train".into(),
+            step,
+            lr: Some(lr),
+            loss: l_sum / k,
+            l1: l1_sum / k,
+            l2: l2_sum / k,
+            grad_norm: Some(grad_norm),
+            secs: t0.elapsed().as_secs_f64(),
+            metrics: None,
+        };
+        if !rec.loss.is_finite() {
+            return Err(Error::Input(format!(
+                "the loss became {} at step {step}; lower the learning rate",
+                rec.loss
+            )));
+        }
+        append_log(&log_path, &rec)?;
+        if step % cfg.log_every.max(1) == 0 {
+            tracing::info!(
+                step,
+                loss = rec.loss,
+                l1 = rec.l1,
+                l2 = rec.l2,
+                lr,
+                secs = rec.secs,
+                "train"
+            );
+        }
+        bar.set_message(format!("loss {:.4}", rec.loss));
+        bar.inc(1);
+        log.push(rec);
+        let is_last = step == cfg.steps;
+        if let Some(val) = val_set {
+            if (cfg.val_every > 0 && step % cfg.val_every == 0) || is_last {
+                let t = Instant::now();
+                let (loss, l1, l2, metrics) = evaluate(&net, vae, val, cfg.val_scenes, &loss_cfg)?;
+                let rec = LogRecord {
+                    kind: "val".into(),
+                    step,
+                    lr: None,
+                    loss,
+                    l1,
+                    l2,
+                    grad_norm: None,
+                    secs: t.elapsed().as_secs_f64(),
+                    metrics: Some(metrics),
+                };
+                tracing::info!(
+                    step,
+                    loss,
+                    l1,
+                    l2,
+                    mae = metrics.mae,
+                    pair_accuracy = metrics.pair_accuracy,
+                    spearman = metrics.spearman,
+                    "validation"
+                );
+                append_log(&log_path, &rec)?;
+                log.push(rec);
+            }
+        }
+        if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == end {
+            save(&checkpoint_dir(out, step), step, &opt)?;
+            prune_checkpoints(out, 2);
+        }
+    }
+    bar.finish_and_clear();
+    let done = step - first_step;
+    let secs_per_step = if done > 0 {
+        started.elapsed().as_secs_f64() / done as f64
+    } else {
+        0.0
+    };
+    let final_checkpoint = if step == cfg.steps {
+        let dir = out.join("final");
+        save(&dir, step, &opt)?;
+        crate::plot::write_loss_curve(&log, &out.join(CURVE_FILE))?;
+        Some(dir)
+    } else {
+        None
+    };
+    Ok(TrainReport {
+        steps: step,
+        n_params,
+        lambda,
+        secs_per_step,
+        log,
+        final_checkpoint,
+    })
+}
+
+/// A training job over dataset folders (what `cargo xtask train` runs).
+#[derive(Debug, Clone)]
+pub struct TrainJob {
+    /// Training dataset folder (spacer-synth layout).
+    pub data: PathBuf,
+    /// Validation dataset folder.
+    pub val: Option<PathBuf>,
+    /// The run's config.
+    pub config: TrainConfig,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Latent cache folder (`None`: `out/cache`).
+    pub cache: Option<PathBuf>,
+    /// Continue from the newest checkpoint in `out`.
+    pub resume: bool,
+    /// Stop after this many steps in total (simulates an interruption).
+    pub stop_at: Option<u64>,
+    /// Show progress bars.
+    pub progress: bool,
+}
+
+/// Opens the datasets, builds or loads their latents, and trains.
+pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainReport> {
+    job.config.validate()?;
+    let device = Device::Cpu;
+    let cache = job.cache.clone().unwrap_or_else(|| job.out.join("cache"));
+    std::fs::create_dir_all(&job.out).map_err(|e| Error::io("create", &job.out, e))?;
+    let cfg_path = job.out.join("train_config.json");
+    let cfg_json = serde_json::to_vec_pretty(&job.config).map_err(|source| Error::Json {
+        path: cfg_path.clone(),
+        source,
+    })?;
+    write_atomic(&cfg_path, &cfg_json)?;
+    let ds = spacer_synth::Dataset::open(&job.data).map_err(|e| Error::Dataset(e.to_string()))?;
+    let patch_px = job.config.model.patch_px;
+    let n_train = job
+        .config
+        .max_train_scenes
+        .map_or(ds.len(), |m| m.min(ds.len()));
+    let key = crate::latent_cache::dataset_key(&ds, n_train, patch_px)?;
+    let t = Instant::now();
+    let train_set = crate::latent_cache::load_or_build(
+        &ds,
+        job.config.max_train_scenes,
+        patch_px,
+        vae,
+        &cache,
+        &device,
+    )?;
+    tracing::info!(
+        scenes = train_set.scenes.len(),
+        secs = t.elapsed().as_secs_f64(),
+        "training latents ready"
+    );
+    let val_set = match &job.val {
+        Some(dir) => {
+            let vds =
+                spacer_synth::Dataset::open(dir).map_err(|e| Error::Dataset(e.to_string()))?;
+            let t = Instant::now();
+            let set = crate::latent_cache::load_or_build(
+                &vds,
+                Some(job.config.val_scenes),
+                patch_px,
+                vae,
+                &cache,
+                &device,
+            )?;
+            tracing::info!(
+                scenes = set.scenes.len(),
+                secs = t.elapsed().as_secs_f64(),
+                "validation latents ready"
+            );
+            Some(set)
+        }
+        None => None,
+    };
+    let opts = TrainOptions {
+        out_dir: job.out.clone(),
+        resume: job.resume,
+        stop_at: job.stop_at,
+        progress: job.progress,
+        data_key: key,
+    };
+    train(&job.config, &train_set, val_set.as_ref(), Some(vae), &opts)
+}
+
+/// Evaluates a checkpoint on the first `n` scenes of a dataset folder (whole costmaps, the
+/// paper's min/max normalisation).
+pub fn evaluate_checkpoint(
+    checkpoint: &Path,
+    data: &Path,
+    n: usize,
+    cache: &Path,
+    vae: &TinyAutoencoder,
+) -> Result<EvalMetrics> {
+    let device = Device::Cpu;
+    let ck = crate::checkpoint::read_config(checkpoint)?;
+    let weights = crate::checkpoint::read_weights(checkpoint, &device)?;
+    let vb = candle_nn::VarBuilder::from_tensors(weights, DType::F32, &device);
+    let net = SpacerNet::new(vb, &ck.model)?;
+    let ds = spacer_synth::Dataset::open(data).map_err(|e| Error::Dataset(e.to_string()))?;
+    let set =
+        crate::latent_cache::load_or_build(&ds, Some(n), ck.model.patch_px, vae, cache, &device)?;
+    let loss_cfg = loss_config(&ck.train, ck.beta, ck.train.lambda.unwrap_or(1.0))?;
+    let decoder = match ck.model.head {
+        HeadKind::Decoder => Some(vae),
+        HeadKind::Light => None,
+    };
+    let (_, _, _, metrics) = evaluate(&net, decoder, &set, n, &loss_cfg)?;
+    Ok(metrics)
+}

@@ -1,0 +1,124 @@
+//! Property tests on the shipped checkpoint (`data/checkpoints/spacer-default`): preference-strength monotonicity and order swapping, on held-out scenes made from the test textures.
+
+use proptest::prelude::*;
+use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+use spacer_model::{mask_mean, Costmap, Spacer};
+use spacer_prefs::{PreferenceContext, ScaledPreference};
+use spacer_synth::{generate_scene, Scene, SynthConfig, TextureBank};
+
+use crate::fixtures::{textures_dir, vae_weights, workspace_root};
+
+/// Raising one pair's strength may shrink its predicted gap by at most this much (cost units
+/// of the raw costmap, whose range is about [0, 1]); see docs/MODEL.md.
+const MONOTONICITY_TOLERANCE: f64 = 0.02;
+/// Cases per property: each runs the model two or three times at 128 x 128.
+const CASES: u32 = 6;
+
+fn shipped() -> Spacer {
+    let dir = workspace_root().join("data/checkpoints/spacer-default");
+    Spacer::load(&dir, &vae_weights()).expect("the shipped checkpoint loads")
+}
+
+fn held_out_scene(index: u64) -> Scene {
+    let bank = TextureBank::from_dir(&textures_dir().join("test"), 256).expect("test textures");
+    let cfg = SynthConfig {
+        k_min: 3,
+        k_max: 4,
+        ..SynthConfig::default()
+    };
+    generate_scene(&bank, &cfg, 0x7e57, index).expect("scene")
+}
+
+fn labels(scene: &Scene) -> Vec<u32> {
+    scene
+        .labels
+        .labels()
+        .iter()
+        .map(|&l| u32::from(l))
+        .collect()
+}
+
+/// `mu_other - mu_preferred` of pair `pair` of `ctx` (terrain ids from the scene).
+fn gap(c: &Costmap, labels: &[u32], p: &ScaledPreference) -> f64 {
+    let (Some(a), Some(b)) = (p.preferred_terrain, p.other_terrain) else {
+        panic!("held-out pairs carry terrain ids")
+    };
+    let mp = mask_mean(&c.costs, labels, a).expect("preferred mask present");
+    let mo = mask_mean(&c.costs, labels, b).expect("other mask present");
+    mo - mp
+}
+
+fn runner() -> TestRunner {
+    TestRunner::new_with_rng(
+        Config {
+            cases: CASES,
+            failure_persistence: None,
+            ..Config::default()
+        },
+        TestRng::deterministic_rng(RngAlgorithm::ChaCha),
+    )
+}
+
+#[test]
+fn raising_a_strength_never_shrinks_that_gap() {
+    let spacer = shipped();
+    let mut runner = runner();
+    let strategy = (0u64..1000, 0usize..8, 0.05f32..0.6, 0.1f32..0.4);
+    runner
+        .run(&strategy, |(index, pick, low, raise)| {
+            let scene = held_out_scene(index);
+            let labels = labels(&scene);
+            let i = pick % scene.context.pairs.len();
+            let mut ctx = scene.context.clone();
+            ctx.pairs[i].strength = low;
+            let weak = spacer.costmap(&scene.image, &ctx).expect("costmap");
+            ctx.pairs[i].strength = (low + raise).min(1.0);
+            let strong = spacer.costmap(&scene.image, &ctx).expect("costmap");
+            let (g0, g1) = (
+                gap(&weak, &labels, &ctx.pairs[i]),
+                gap(&strong, &labels, &ctx.pairs[i]),
+            );
+            prop_assert!(
+                g1 >= g0 - MONOTONICITY_TOLERANCE,
+                "scene {index} pair {i}: strength {low} -> {} changed the gap {g0:.4} -> {g1:.4}",
+                low + raise
+            );
+            Ok(())
+        })
+        .expect("strength monotonicity");
+}
+
+#[test]
+fn swapping_a_pair_flips_the_sign_of_its_gap() {
+    let spacer = shipped();
+    let mut runner = runner();
+    let strategy = (0u64..1000, 0usize..8, 0.4f32..0.95);
+    runner
+        .run(&strategy, |(index, pick, strength)| {
+            let scene = held_out_scene(index);
+            let labels = labels(&scene);
+            let p = &scene.context.pairs[pick % scene.context.pairs.len()];
+            let mut forward = p.clone();
+            forward.strength = strength;
+            let mut swapped = forward.clone();
+            std::mem::swap(&mut swapped.preferred, &mut swapped.other);
+            std::mem::swap(&mut swapped.preferred_terrain, &mut swapped.other_terrain);
+            let one =
+                |q: &ScaledPreference| PreferenceContext::new(vec![q.clone()]).expect("context");
+            let a = spacer
+                .costmap(&scene.image, &one(&forward))
+                .expect("costmap");
+            let b = spacer
+                .costmap(&scene.image, &one(&swapped))
+                .expect("costmap");
+            // Both in the frame of `forward`: mu_other - mu_preferred.
+            let ga = gap(&a, &labels, &forward);
+            let gb = gap(&b, &labels, &forward);
+            prop_assert!(
+                ga > 0.0 && gb < 0.0,
+                "scene {index}: gap {ga:.4} forward, {gb:.4} swapped"
+            );
+            Ok(())
+        })
+        .expect("swap flips the gap");
+}
