@@ -2,16 +2,58 @@
 //! loss, training and inference.
 #![deny(missing_docs)]
 
+mod attention;
 mod autoencoder;
+mod checkpoint;
+mod config;
+mod context_encoder;
 mod error;
+mod infer;
+mod latent_cache;
+mod loss;
+mod metrics;
+mod model;
 mod nn;
+mod optim;
+mod params;
+mod plot;
+mod train;
+mod unet;
 mod weights;
 
+pub use autoencoder::{TaesdVariant, TinyAutoencoder, LATENT_SCALE};
+pub use error::{Error, Result};
 pub use nn::{
     flush_to_zero_enabled, init_threads, ops_backend, relu, set_flush_to_zero, set_ops_backend,
     silu, upsample_nearest2x, with_ops_backend, Conv2d, Conv2dConfig, Grad, GroupNorm, OpsBackend,
     STOCK_OPS_ENV,
 };
-pub use autoencoder::{TaesdVariant, TinyAutoencoder, LATENT_SCALE};
-pub use error::{Error, Result};
 pub use weights::{sha256_file, VaeSearch, VaeWeights, NO_DOWNLOAD_ENV, VAE_DIR_ENV};
+
+// The SPACER network, its training and inference (model helper).
+pub use attention::{ContextTokens, CrossAttention, SelfAttention};
+pub use checkpoint::{
+    read_config, read_train_state, read_weights, write_checkpoint, CheckpointConfig,
+    CheckpointContents, TrainState, CHECKPOINT_VERSION, CONFIG_FILE, OPTIMIZER_FILE, STATE_FILE,
+    WEIGHTS_FILE,
+};
+pub use config::{
+    HeadKind, LossMode, ModelConfig, TrainConfig, MODEL_CONFIG_VERSION, TRAIN_CONFIG_VERSION,
+};
+pub use context_encoder::{ContextBatch, ContextEncoder};
+pub use infer::{load_taef2, resize_costmap, Costmap, MultiscaleConfig, Spacer};
+pub use latent_cache::{
+    dataset_key, encode_images, image_to_tensor, load_or_build, patch_image, CachedPair, LatentSet,
+    SceneRecord,
+};
+pub use loss::{huber, spacer_loss, LossConfig, LossPair, LossParts, SceneTarget};
+pub use metrics::{mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator};
+pub use model::SpacerNet;
+pub use optim::{AdamW, AdamWParams, GradAccumulator};
+pub use params::ParamStore;
+pub use plot::write_loss_curve;
+pub use train::{
+    batch_loss, evaluate, evaluate_checkpoint, init_network, latest_checkpoint, train,
+    train_on_datasets, LogRecord, TrainJob, TrainOptions, TrainReport, CURVE_FILE, LOG_FILE,
+};
+pub use unet::{LatentUnet, LightHead, ResBlock};
