@@ -1,9 +1,112 @@
-//! `cargo xtask train` (being written; see its issue).
+//! `cargo xtask train`: train SPACER on a synthetic set, or evaluate a checkpoint (`--eval-only`).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
 
 /// Arguments of this task.
 #[derive(clap::Args)]
-pub(crate) struct Args {}
+pub(crate) struct Args {
+    /// Training dataset folder (written by `cargo xtask synth`).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Held-out validation dataset folder (made from the test textures).
+    #[arg(long)]
+    val: Option<PathBuf>,
+    /// Training config (JSON, `spacer_model::TrainConfig`); defaults apply to missing fields.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output folder: checkpoints, log.jsonl, loss_curve.png, final/.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue from the newest checkpoint in `--out`.
+    #[arg(long)]
+    resume: bool,
+    /// Stop after this many steps in total (as if interrupted; `--resume` continues).
+    #[arg(long)]
+    stop_at: Option<u64>,
+    /// Only evaluate `--checkpoint` on `--val` (pair-ordering accuracy, Spearman, MAE).
+    #[arg(long)]
+    eval_only: bool,
+    /// Checkpoint folder for `--eval-only`.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Scenes of `--val` to evaluate with `--eval-only`.
+    #[arg(long, default_value_t = 500)]
+    eval_scenes: usize,
+    /// Latent cache folder (default: `<out>/cache`, or `<checkpoint>/../cache` for `--eval-only`).
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Folder with the taef2 weights (else `SPACER_VAE_DIR`, the cache, a download).
+    #[arg(long)]
+    vae: Option<PathBuf>,
+    /// Worker threads (default: rayon's choice, `RAYON_NUM_THREADS`).
+    #[arg(long)]
+    threads: Option<usize>,
+}
 
-pub(crate) fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("this task is not built yet")
+pub(crate) fn run(args: Args) -> anyhow::Result<()> {
+    spacer_model::init_threads(args.threads).context("setting up the worker threads")?;
+    let weights = spacer_model::VaeWeights::resolve(args.vae.as_deref())
+        .context("resolving the taef2 autoencoder weights")?;
+    let vae = spacer_model::load_taef2(&weights).context("loading the taef2 autoencoder")?;
+
+    if args.eval_only {
+        let checkpoint = args
+            .checkpoint
+            .context("--eval-only needs --checkpoint DIR")?;
+        let val = args
+            .val
+            .context("--eval-only needs --val DIR (held-out scenes)")?;
+        let cache = args.cache.unwrap_or_else(|| {
+            checkpoint
+                .parent()
+                .map(|p| p.join("eval-cache"))
+                .unwrap_or_else(|| PathBuf::from("eval-cache"))
+        });
+        let started = std::time::Instant::now();
+        let m =
+            spacer_model::evaluate_checkpoint(&checkpoint, &val, args.eval_scenes, &cache, &vae)
+                .with_context(|| format!("evaluating {}", checkpoint.display()))?;
+        println!(
+            "eval {} on {} ({} scenes, {} pairs, {:.1} s), after min/max normalisation:",
+            checkpoint.display(),
+            val.display(),
+            m.scenes,
+            m.pairs,
+            started.elapsed().as_secs_f64()
+        );
+        println!("  pair-ordering accuracy   {:.4}", m.pair_accuracy);
+        println!("  Spearman(strength, gap)  {:.4}", m.spearman);
+        println!("  costmap MAE              {:.4}", m.mae);
+        println!("{}", serde_json::to_string(&m)?);
+        return Ok(());
+    }
+
+    let data = args.data.context("training needs --data DIR")?;
+    let out = args.out.context("training needs --out DIR")?;
+    let config = match &args.config {
+        Some(p) => spacer_model::TrainConfig::load(p)
+            .with_context(|| format!("reading the training config {}", p.display()))?,
+        None => spacer_model::TrainConfig::default(),
+    };
+    let job = spacer_model::TrainJob {
+        data,
+        val: args.val,
+        config,
+        out,
+        cache: args.cache,
+        resume: args.resume,
+        stop_at: args.stop_at,
+        progress: true,
+    };
+    let report = spacer_model::train_on_datasets(&job, &vae).context("training")?;
+    println!(
+        "trained {} steps, {} parameters, lambda {:.4}, {:.2} s/step",
+        report.steps, report.n_params, report.lambda, report.secs_per_step
+    );
+    if let Some(dir) = report.final_checkpoint {
+        println!("final checkpoint: {}", dir.display());
+    }
+    Ok(())
 }
