@@ -1,0 +1,236 @@
+//! The work behind every command: a costmap method (SPACER or the training-free nearest-patch
+//! costmap) and a planner, with image loading and size limits shared by the CLI and the server.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use image::RgbImage;
+use spacer_prefs::PreferenceContext;
+
+use crate::{CostRaster, Error, Result};
+
+/// Largest image side accepted, in pixels.
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+/// Largest image accepted, in pixels (width * height).
+pub const MAX_IMAGE_PIXELS: u64 = 16 * 1024 * 1024;
+
+/// Progress of a long piece of work: a fraction in [0, 1] and the stage's name, shared between
+/// the worker that sets it and whoever shows it.
+#[derive(Debug, Clone, Default)]
+pub struct Progress {
+    inner: Arc<Mutex<(f32, String)>>,
+}
+
+impl Progress {
+    /// A fresh progress at 0 with no stage.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Sets the fraction done (clamped to [0, 1]) and the stage.
+    pub fn set(&self, fraction: f32, stage: &str) {
+        if let Ok(mut guard) = self.inner.lock() {
+            guard.0 = if fraction.is_finite() {
+                fraction.clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            guard.1.clear();
+            guard.1.push_str(stage);
+        }
+    }
+
+    /// The fraction done and the stage.
+    pub fn get(&self) -> (f32, String) {
+        self.inner
+            .lock()
+            .map(|g| (g.0, g.1.clone()))
+            .unwrap_or((0.0, String::new()))
+    }
+}
+
+/// A way of turning an image and a preference context into a costmap.
+pub trait CostmapMethod: Send + Sync {
+    /// Short name (`spacer`, `nearest-patch`).
+    fn name(&self) -> &'static str;
+    /// The costmap of `image` under `context`, reporting progress.
+    fn costmap(
+        &self,
+        image: &RgbImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<CostRaster>;
+}
+
+/// A planned path, in the costmap's cell coordinates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedPath {
+    /// Waypoints `(x, y)` in cells (cell centres are at `i + 0.5`), start first.
+    pub waypoints_cells: Vec<(f32, f32)>,
+    /// Heading at each waypoint, in radians (x right, y down, counter-clockwise on screen is
+    /// negative), as the planner reports it.
+    pub headings_rad: Vec<f32>,
+    /// Total cost of the path under the costmap it was planned on.
+    pub cost: f64,
+    /// Length of the path in metres.
+    pub length_m: f64,
+}
+
+/// A planner over costmaps.
+pub trait PathPlanner: Send + Sync {
+    /// Short name.
+    fn name(&self) -> &'static str;
+    /// A path from `start` to `goal` (cells `(x, y)`) over `raster`, whose cells are
+    /// `cell_size_m` metres wide.
+    fn plan(
+        &self,
+        raster: &CostRaster,
+        cell_size_m: f64,
+        start: (u32, u32),
+        goal: (u32, u32),
+    ) -> Result<PlannedPath>;
+}
+
+/// A costmap method and a planner together, as every command uses them.
+#[derive(Clone)]
+pub struct Engine {
+    /// The costmap method.
+    pub method: Arc<dyn CostmapMethod>,
+    /// The planner.
+    pub planner: Arc<dyn PathPlanner>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("method", &self.method.name())
+            .field("planner", &self.planner.name())
+            .finish()
+    }
+}
+
+/// Checks image dimensions against [`MAX_IMAGE_SIDE`] and [`MAX_IMAGE_PIXELS`].
+pub fn check_dimensions(width: u32, height: u32) -> Result<()> {
+    if width == 0 || height == 0 {
+        return Err(Error::invalid(
+            "image",
+            format!("is {width} x {height} pixels; it has no pixels"),
+        ));
+    }
+    if width > MAX_IMAGE_SIDE
+        || height > MAX_IMAGE_SIDE
+        || u64::from(width) * u64::from(height) > MAX_IMAGE_PIXELS
+    {
+        return Err(Error::ImageTooLarge {
+            width,
+            height,
+            max_side: MAX_IMAGE_SIDE,
+            max_pixels: MAX_IMAGE_PIXELS,
+        });
+    }
+    Ok(())
+}
+
+/// Decodes an image from bytes (PNG or JPEG), checking its dimensions from the header before
+/// decoding the pixels, so that a tiny file claiming a huge image is refused cheaply.
+pub fn decode_image(bytes: &[u8], what: &str) -> Result<RgbImage> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::io("read", what, e))?;
+    if reader.format().is_none() {
+        return Err(Error::invalid(
+            what,
+            "is not an image this tool reads; give a PNG or JPEG file",
+        ));
+    }
+    let (width, height) = reader.into_dimensions().map_err(|source| Error::Image {
+        what: format!("{what} does not decode as an image (PNG or JPEG)"),
+        source,
+    })?;
+    check_dimensions(width, height)?;
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::io("read", what, e))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_IMAGE_PIXELS * 8);
+    reader.limits(limits);
+    let image = reader.decode().map_err(|source| Error::Image {
+        what: format!("{what} does not decode as an image (PNG or JPEG)"),
+        source,
+    })?;
+    Ok(image.into_rgb8())
+}
+
+/// Reads and decodes an image file (see [`decode_image`]).
+pub fn load_image(path: &Path) -> Result<RgbImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io("read", path, e))?;
+    decode_image(&bytes, &path.display().to_string())
+}
+
+/// Image pixel `(x, y)` to the costmap cell that covers it.
+pub fn pixel_to_cell(px: (u32, u32), image_size: (u32, u32), raster: &CostRaster) -> (u32, u32) {
+    let scale = |p: u32, img: u32, cells: u32| {
+        ((u64::from(p) * u64::from(cells) / u64::from(img.max(1))) as u32)
+            .min(cells.saturating_sub(1))
+    };
+    (
+        scale(px.0, image_size.0, raster.width),
+        scale(px.1, image_size.1, raster.height),
+    )
+}
+
+/// Costmap cell coordinates `(x, y)` (fractional) to image pixel coordinates.
+pub fn cell_to_pixel(cell: (f32, f32), image_size: (u32, u32), raster: &CostRaster) -> (f32, f32) {
+    (
+        cell.0 * image_size.0 as f32 / raster.width as f32,
+        cell.1 * image_size.1 as f32 / raster.height as f32,
+    )
+}
+
+/// Where the default SPACER checkpoint is looked for: `SPACER_CHECKPOINT`, then
+/// `data/checkpoints/spacer-default` under the current directory, then under the workspace this
+/// binary was built from.
+pub fn default_checkpoint_candidates() -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Some(dir) = std::env::var_os("SPACER_CHECKPOINT") {
+        out.push(PathBuf::from(dir));
+    }
+    out.push(PathBuf::from("data/checkpoints/spacer-default"));
+    out.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/checkpoints/spacer-default"));
+    out
+}
+
+/// The first checkpoint directory among the candidates that exists.
+pub fn find_default_checkpoint() -> Option<PathBuf> {
+    default_checkpoint_candidates()
+        .into_iter()
+        .find(|p| p.is_dir())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dimension_limits() {
+        assert!(check_dimensions(4096, 4096).is_ok());
+        assert!(check_dimensions(4097, 10).is_err());
+        assert!(check_dimensions(0, 10).is_err());
+    }
+
+    #[test]
+    fn garbage_does_not_decode() {
+        let err = decode_image(b"definitely not an image", "upload").expect_err("garbage");
+        assert!(err.to_string().contains("PNG or JPEG"), "{err}");
+    }
+
+    #[test]
+    fn pixel_cell_mapping_round_trips_at_equal_size() {
+        let r = CostRaster::new(100, 50, vec![0.0; 5000]).expect("raster");
+        assert_eq!(pixel_to_cell((99, 49), (100, 50), &r), (99, 49));
+        assert_eq!(pixel_to_cell((199, 99), (200, 100), &r), (99, 49));
+        assert_eq!(cell_to_pixel((50.0, 25.0), (200, 100), &r), (100.0, 50.0));
+    }
+}

@@ -1,0 +1,90 @@
+//! The error type of the `spacer` operator tool's library.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in the operator tool's library.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// Reading or writing a file failed.
+    #[error("cannot {action} {path}: {source}")]
+    Io {
+        /// What was being done (`read`, `write`, `create`, ...).
+        action: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// An image could not be decoded or encoded.
+    #[error("{what}: {source}")]
+    Image {
+        /// Which image and what was being done.
+        what: String,
+        /// The underlying error.
+        source: image::ImageError,
+    },
+    /// An image is larger than this tool accepts.
+    #[error("image is {width} x {height} pixels, more than the {max_side} pixels a side (and {max_pixels} pixels in all) this tool accepts; downscale it first")]
+    ImageTooLarge {
+        /// Width in pixels.
+        width: u32,
+        /// Height in pixels.
+        height: u32,
+        /// Largest accepted side.
+        max_side: u32,
+        /// Largest accepted pixel count.
+        max_pixels: u64,
+    },
+    /// A preference context is invalid.
+    #[error("preference context: {source}")]
+    Prefs {
+        /// The underlying error.
+        #[from]
+        source: spacer_prefs::Error,
+    },
+    /// An argument or request field is invalid.
+    #[error("{field}: {reason}")]
+    Invalid {
+        /// The argument or field.
+        field: String,
+        /// What is wrong and what to do.
+        reason: String,
+    },
+    /// The costmap method could not run.
+    #[error("costmap ({method}): {message}")]
+    Costmap {
+        /// The method that failed.
+        method: &'static str,
+        /// What went wrong.
+        message: String,
+    },
+    /// The planner found no path or refused its input.
+    #[error("planning: {message}")]
+    Plan {
+        /// What went wrong.
+        message: String,
+    },
+}
+
+impl Error {
+    /// An [`Error::Invalid`] for `field`.
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::Invalid {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// An [`Error::Io`] for `path`.
+    pub fn io(action: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io {
+            action,
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// Result with this crate's [`Error`].
+pub type Result<T> = std::result::Result<T, Error>;

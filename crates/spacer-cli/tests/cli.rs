@@ -1,0 +1,140 @@
+//! The `spacer` binary on the shipped example, and its errors on bad input.
+
+use std::process::Command;
+
+use crate::support::{example_dir, vae_dir};
+
+fn spacer() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_spacer"));
+    cmd.env("SPACER_VAE_DIR", vae_dir());
+    cmd
+}
+
+#[test]
+fn costmap_and_plan_on_the_example() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path();
+    let image = example_dir().join("terrain.png");
+    let prefs = example_dir().join("prefs.json");
+    let status = spacer()
+        .args(["costmap", "--method", "nearest-patch", "--image"])
+        .arg(&image)
+        .arg("--prefs")
+        .arg(&prefs)
+        .arg("--out")
+        .arg(out.join("c.png"))
+        .arg("--out")
+        .arg(out.join("c.pgm"))
+        .arg("--out")
+        .arg(out.join("c.npy"))
+        .output()
+        .expect("run spacer");
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    for f in ["c.png", "c.pgm", "c.yaml", "c.npy"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+
+    let run = spacer()
+        .args([
+            "plan",
+            "--method",
+            "nearest-patch",
+            "--start",
+            "20,230",
+            "--goal",
+            "235,30",
+            "--image",
+        ])
+        .arg(&image)
+        .arg("--prefs")
+        .arg(&prefs)
+        .arg("--out")
+        .arg(out.join("path.json"))
+        .arg("--render")
+        .arg(out.join("overlay.png"))
+        .output()
+        .expect("run spacer");
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let path: spacer_cli::PathFile =
+        serde_json::from_str(&std::fs::read_to_string(out.join("path.json")).expect("path.json"))
+            .expect("path JSON");
+    assert_eq!(path.start_px, [20, 230]);
+    assert_eq!(path.waypoints_px.len(), path.waypoints_m.len());
+    assert!(path.length_m > 20.0);
+    let overlay = image::open(out.join("overlay.png")).expect("overlay");
+    assert_eq!((overlay.width(), overlay.height()), (256, 256));
+}
+
+#[test]
+fn bad_input_gives_a_message_not_a_panic() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let garbage = dir.path().join("garbage.png");
+    std::fs::write(&garbage, b"not a png").expect("write");
+    let cases: Vec<Vec<std::ffi::OsString>> = vec![
+        vec![
+            "costmap".into(),
+            "--method".into(),
+            "nearest-patch".into(),
+            "--image".into(),
+            garbage.clone().into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "costmap".into(),
+            "--method".into(),
+            "nearest-patch".into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            garbage.clone().into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "plan".into(),
+            "--method".into(),
+            "nearest-patch".into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--start".into(),
+            "900,1".into(),
+            "--goal".into(),
+            "1,1".into(),
+            "--out".into(),
+            dir.path().join("p.json").into(),
+        ],
+        vec![
+            "costmap".into(),
+            "--method".into(),
+            "spacer".into(),
+            "--checkpoint".into(),
+            dir.path().join("no-such-checkpoint").into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+    ];
+    for args in cases {
+        let out = spacer().args(&args).output().expect("run spacer");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} should fail");
+        assert!(stderr.contains("Error"), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+}

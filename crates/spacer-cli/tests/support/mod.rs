@@ -1,0 +1,205 @@
+//! Helpers shared by the integration tests.
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use spacer_cli::{Engine, LatticePlanner, NearestPatchMethod, ServeConfig, ServerHandle};
+
+/// The workspace root.
+pub(crate) fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The frozen autoencoder folder: `SPACER_VAE_DIR`, else `../shared/models/taef2` beside the
+/// workspace.
+pub(crate) fn vae_dir() -> PathBuf {
+    std::env::var_os("SPACER_VAE_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join("../shared/models/taef2"))
+}
+
+/// The shipped example folder.
+pub(crate) fn example_dir() -> PathBuf {
+    workspace_root().join("data/examples/demo")
+}
+
+/// The nearest-patch engine (loaded once per test binary).
+pub(crate) fn engine() -> Engine {
+    static METHOD: OnceLock<Arc<NearestPatchMethod>> = OnceLock::new();
+    let method =
+        METHOD
+            .get_or_init(|| {
+                Arc::new(NearestPatchMethod::load(Some(&vae_dir())).expect(
+                    "the frozen autoencoder loads (set SPACER_VAE_DIR to the taef2 folder)",
+                ))
+            })
+            .clone();
+    Engine {
+        method,
+        planner: Arc::new(LatticePlanner::default()),
+    }
+}
+
+/// A server on a free port serving a temporary copy of the example folder.
+pub(crate) struct TestServer {
+    pub(crate) handle: Option<ServerHandle>,
+    _root: tempfile::TempDir,
+}
+
+impl TestServer {
+    pub(crate) fn start(max_upload_bytes: usize) -> Self {
+        let root = tempfile::tempdir().expect("tempdir");
+        let demo = root.path().join("demo");
+        std::fs::create_dir_all(&demo).expect("mkdir");
+        for name in ["terrain.png", "prefs.json", "example.json"] {
+            std::fs::copy(example_dir().join(name), demo.join(name)).expect("copy example");
+        }
+        let cfg = ServeConfig {
+            port: 0,
+            root: root.path().to_path_buf(),
+            max_upload_bytes,
+            ..ServeConfig::default()
+        };
+        let handle = spacer_cli::start_server(cfg, engine()).expect("server starts");
+        Self {
+            handle: Some(handle),
+            _root: root,
+        }
+    }
+
+    pub(crate) fn addr(&self) -> SocketAddr {
+        self.handle.as_ref().map(|h| h.addr()).expect("running")
+    }
+
+    pub(crate) fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.addr())
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if let Some(h) = self.handle.take() {
+            h.shutdown();
+        }
+    }
+}
+
+/// A response: status and body.
+pub(crate) struct Reply {
+    pub(crate) status: u16,
+    pub(crate) body: Vec<u8>,
+}
+
+impl Reply {
+    pub(crate) fn json(&self) -> Value {
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
+    }
+
+    pub(crate) fn error_text(&self) -> String {
+        self.json()["error"].as_str().unwrap_or_default().to_owned()
+    }
+}
+
+fn agent() -> ureq::Agent {
+    ureq::AgentBuilder::new()
+        .timeout(Duration::from_secs(120))
+        .build()
+}
+
+fn finish(result: Result<ureq::Response, ureq::Error>) -> Reply {
+    let response = match result {
+        Ok(r) => r,
+        Err(ureq::Error::Status(_, r)) => r,
+        Err(e) => panic!("request failed: {e}"),
+    };
+    let status = response.status();
+    let mut body = Vec::new();
+    response
+        .into_reader()
+        .read_to_end(&mut body)
+        .expect("read body");
+    Reply { status, body }
+}
+
+pub(crate) fn get(url: &str) -> Reply {
+    finish(agent().get(url).call())
+}
+
+pub(crate) fn post_json(url: &str, body: &Value) -> Reply {
+    finish(
+        agent()
+            .post(url)
+            .set("Content-Type", "application/json")
+            .send_bytes(body.to_string().as_bytes()),
+    )
+}
+
+pub(crate) fn post_bytes(url: &str, content_type: &str, body: &[u8]) -> Reply {
+    finish(
+        agent()
+            .post(url)
+            .set("Content-Type", content_type)
+            .send_bytes(body),
+    )
+}
+
+/// Sends `request_line` verbatim (no URL normalisation) and returns the status code and body.
+pub(crate) fn raw_get(addr: SocketAddr, path: &str) -> (u16, String) {
+    let mut stream = TcpStream::connect(addr).expect("connect");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .expect("timeout");
+    write!(
+        stream,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .expect("send");
+    let mut raw = Vec::new();
+    stream.read_to_end(&mut raw).expect("read");
+    let text = String::from_utf8_lossy(&raw).into_owned();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_owned())
+        .unwrap_or_default();
+    (status, body)
+}
+
+/// Polls a job until it is done (returns its result) or failed (panics with its error).
+pub(crate) fn wait_job(server: &TestServer, job_id: u64) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(180);
+    loop {
+        let job = get(&server.url(&format!("/api/jobs/{job_id}"))).json();
+        match job["state"].as_str() {
+            Some("done") => return job["result"].clone(),
+            Some("failed") => panic!("job {job_id} failed: {}", job["error"]),
+            _ => {}
+        }
+        assert!(
+            Instant::now() < deadline,
+            "job {job_id} did not finish: {job}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The shipped example's context as JSON.
+pub(crate) fn example_context() -> Value {
+    let text = std::fs::read_to_string(example_dir().join("prefs.json")).expect("prefs.json");
+    serde_json::from_str(&text).expect("prefs JSON")
+}
+
+/// The shipped example's manifest as JSON.
+pub(crate) fn example_manifest() -> Value {
+    let text = std::fs::read_to_string(example_dir().join("example.json")).expect("example.json");
+    serde_json::from_str(&text).expect("example JSON")
+}

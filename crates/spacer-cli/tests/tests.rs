@@ -1,0 +1,20 @@
+//! Integration tests of the `spacer` operator tool: exports, the shipped example, the command
+//! line, the HTTP API in-process and the page end to end in headless Chromium.
+
+// Shared helpers: model weights, test servers, HTTP calls.
+mod support;
+
+// Export files read back (PGM + YAML, Nav2, 16-bit PNG, npy).
+mod exports;
+
+// The shipped example is what `spacer make-example` makes.
+mod example;
+
+// The `spacer` binary: costmap, plan and bad input.
+mod cli;
+
+// The HTTP API in-process: the happy path, elicitation, and bad input.
+mod http_api;
+
+// The page in headless Chromium through chromedriver.
+mod browser;
