@@ -6,6 +6,7 @@
 //! gradient (zero-dilated for stride > 1) with the spatially flipped, transposed kernel; the
 //! weight gradient is `sum over tiles of cols^T @ grad_tile`.
 
+use std::cell::RefCell;
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
@@ -15,6 +16,23 @@ use super::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
 
 /// Output pixels per tile: keeps a 3x3x64 column tile (256 x 576 floats, 590 kB) in L2.
 const TILE: usize = 256;
+
+thread_local! {
+    /// Per-thread im2col tile buffer, reused across tiles and calls.
+    static COLS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on this thread's column buffer, at least `len` long. `f` must not re-enter rayon
+/// (it would let this thread start another tile while the buffer is borrowed).
+fn with_cols<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    COLS.with(|c| {
+        let mut c = c.borrow_mut();
+        if c.len() < len {
+            c.resize(len, 0.0);
+        }
+        f(&mut c[..len])
+    })
+}
 
 /// Shapes of one convolution call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -106,39 +124,27 @@ fn fill_cols(src: &[f32], g: &ConvGeom, p0: usize, rows: usize, cols: &mut [f32]
 fn forward(x: &[f32], g: &ConvGeom, wk: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
     let (co, kc) = (g.c_out, g.kc());
     let mut out = vec![0f32; g.pixels() * co];
-    out.par_chunks_mut(TILE * co).enumerate().for_each_init(
-        || {
-            if g.pointwise() {
-                Vec::new()
-            } else {
-                vec![0f32; TILE * kc]
-            }
-        },
-        |cols, (t, o)| {
+    out.par_chunks_mut(TILE * co)
+        .enumerate()
+        .for_each(|(t, o)| {
             let rows = o.len() / co;
             let p0 = t * TILE;
-            let lhs = if g.pointwise() {
-                &x[p0 * kc..(p0 + rows) * kc]
-            } else {
-                fill_cols(x, g, p0, rows, cols);
-                &cols[..rows * kc]
-            };
             if let Some(b) = bias {
                 for r in o.chunks_exact_mut(co) {
                     r.copy_from_slice(b);
                 }
             }
-            gemm(
-                rows,
-                co,
-                kc,
-                o,
-                bias.is_some(),
-                Mat::rows(lhs, kc),
-                Mat::rows(wk, co),
-            );
-        },
-    );
+            let acc = bias.is_some();
+            if g.pointwise() {
+                let lhs = &x[p0 * kc..(p0 + rows) * kc];
+                gemm(rows, co, kc, o, acc, Mat::rows(lhs, kc), Mat::rows(wk, co));
+            } else {
+                with_cols(rows * kc, |cols| {
+                    fill_cols(x, g, p0, rows, cols);
+                    gemm(rows, co, kc, o, acc, Mat::rows(cols, kc), Mat::rows(wk, co));
+                });
+            }
+        });
     out
 }
 
@@ -207,28 +213,13 @@ fn weight_grad(x: &[f32], g: &ConvGeom, dy: &[f32]) -> (Vec<f32>, Vec<f32>) {
     let zero = || (vec![0f32; kc * co], vec![0f32; co]);
     (0..total.div_ceil(TILE))
         .into_par_iter()
-        .fold(
-            || {
-                (
-                    if g.pointwise() {
-                        Vec::new()
-                    } else {
-                        vec![0f32; TILE * kc]
-                    },
-                    zero(),
-                )
-            },
-            |(mut cols, (mut gw, mut gb)), t| {
-                let p0 = t * TILE;
-                let rows = TILE.min(total - p0);
-                let lhs = if g.pointwise() {
-                    &x[p0 * kc..(p0 + rows) * kc]
-                } else {
-                    fill_cols(x, g, p0, rows, &mut cols);
-                    &cols[..rows * kc]
-                };
-                let dy_tile = &dy[p0 * co..(p0 + rows) * co];
-                // gw (kc x co) += cols^T (kc x rows) @ dy_tile (rows x co)
+        .fold(zero, |(mut gw, mut gb), t| {
+            let p0 = t * TILE;
+            let rows = TILE.min(total - p0);
+            let dy_tile = &dy[p0 * co..(p0 + rows) * co];
+            // gw (kc x co) += cols^T (kc x rows) @ dy_tile (rows x co)
+            if g.pointwise() {
+                let lhs = &x[p0 * kc..(p0 + rows) * kc];
                 gemm(
                     kc,
                     co,
@@ -238,15 +229,27 @@ fn weight_grad(x: &[f32], g: &ConvGeom, dy: &[f32]) -> (Vec<f32>, Vec<f32>) {
                     Mat::transposed(lhs, kc),
                     Mat::rows(dy_tile, co),
                 );
-                for r in dy_tile.chunks_exact(co) {
-                    for (b, v) in gb.iter_mut().zip(r) {
-                        *b += v;
-                    }
+            } else {
+                with_cols(rows * kc, |cols| {
+                    fill_cols(x, g, p0, rows, cols);
+                    gemm(
+                        kc,
+                        co,
+                        rows,
+                        &mut gw,
+                        true,
+                        Mat::transposed(cols, kc),
+                        Mat::rows(dy_tile, co),
+                    );
+                });
+            }
+            for r in dy_tile.chunks_exact(co) {
+                for (b, v) in gb.iter_mut().zip(r) {
+                    *b += v;
                 }
-                (cols, (gw, gb))
-            },
-        )
-        .map(|(_, acc)| acc)
+            }
+            (gw, gb)
+        })
         .reduce(zero, |(mut a, mut ab), (b, bb)| {
             a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
             ab.iter_mut().zip(&bb).for_each(|(x, y)| *x += y);

@@ -4,6 +4,7 @@
 //! PyTorch's layout and names (`weight` OIHW, `bias`), so checkpoints load unchanged.
 
 mod backend;
+mod bench;
 mod conv;
 mod cpu;
 mod layers;
@@ -13,5 +14,6 @@ mod stock;
 mod threads;
 
 pub use backend::{ops_backend, set_ops_backend, with_ops_backend, OpsBackend, STOCK_OPS_ENV};
+pub use bench::{bench_train_step, format_bench_table, BenchConfig, BenchRow};
 pub use layers::{relu, silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
 pub use threads::{flush_to_zero_enabled, init_threads, set_flush_to_zero};

@@ -1,0 +1,299 @@
+//! The workloads of `cargo xtask bench train-step` (per-op, decoder, proxy training step), timed under the fast and the stock backend, and the table they print.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+
+use super::{
+    relu, silu, upsample_nearest2x, with_ops_backend, Conv2d, Conv2dConfig, Grad, GroupNorm,
+    OpsBackend,
+};
+use crate::TinyAutoencoder;
+
+/// What to run.
+#[derive(Debug, Clone, Copy)]
+pub struct BenchConfig {
+    /// Batch size.
+    pub batch: usize,
+    /// Image side in pixels (latents are 1/8 of it); a multiple of 8.
+    pub size: usize,
+    /// Timed repetitions per workload after one warm-up; rows hold medians.
+    pub reps: usize,
+    /// Also time the stock backend.
+    pub stock: bool,
+}
+
+/// One workload's median times in milliseconds.
+#[derive(Debug, Clone, Default)]
+pub struct BenchRow {
+    /// Workload name (the same names as `scripts/bench_torch.py`).
+    pub name: String,
+    /// Floating-point work in GFLOP, where counted (convolutions).
+    pub gflop: Option<f64>,
+    /// Fast kernels.
+    pub fast_ms: Option<f64>,
+    /// Stock candle.
+    pub stock_ms: Option<f64>,
+    /// PyTorch float32 (filled in by the caller).
+    pub torch_f32_ms: Option<f64>,
+    /// PyTorch bf16 autocast (filled in by the caller).
+    pub torch_bf16_ms: Option<f64>,
+}
+
+/// Median and minimum of `reps` timed runs after one warm-up, in milliseconds.
+fn time_ms(
+    reps: usize,
+    mut f: impl FnMut() -> candle_core::Result<()>,
+) -> candle_core::Result<f64> {
+    f()?;
+    let mut ts = Vec::with_capacity(reps.max(1));
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        f()?;
+        ts.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ts.sort_by(f64::total_cmp);
+    Ok(ts[ts.len() / 2])
+}
+
+/// A deterministic pseudo-random tensor in about [-scale, scale] (no RNG state needed).
+fn wave(shape: &[usize], phase: f64, scale: f64) -> candle_core::Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let t = Tensor::arange(0u32, n as u32, &Device::Cpu)?.to_dtype(DType::F32)?;
+    let t = ((t * 0.7548776662)? + phase)?.sin()?;
+    let t = ((t * 43758.5453)?.sin()? * scale)?;
+    t.reshape(shape)
+}
+
+/// GFLOP of a convolution (2 per multiply-add).
+fn conv_gflop(n: usize, hw: usize, ci: usize, co: usize, k: usize) -> f64 {
+    2.0 * (n * hw * ci * co * k * k) as f64 / 1e9
+}
+
+/// GFLOP of the taef2 decoder forward for a batch of `n` images of side `s`.
+fn decoder_gflop(n: usize, s: usize) -> f64 {
+    let l = s / 8;
+    let c3 = |res: usize, count: usize| count as f64 * conv_gflop(n, res * res, 64, 64, 3);
+    conv_gflop(n, l * l, 32, 64, 3)
+        + c3(l, 9)
+        + 3.0 * 2.0 * conv_gflop(n, l * l, 64, 256, 1)
+        + c3(2 * l, 10)
+        + c3(4 * l, 10)
+        + c3(8 * l, 4)
+        + conv_gflop(n, s * s, 64, 3, 3)
+}
+
+/// The proxy trainable network of the training step (same as `LatentStack` in bench_torch.py).
+struct LatentStack {
+    c1: Conv2d,
+    n1: GroupNorm,
+    c2: Conv2d,
+    n2: GroupNorm,
+    c3: Conv2d,
+    c4: Conv2d,
+}
+
+impl LatentStack {
+    fn new(vb: VarBuilder, c_lat: usize, width: usize) -> candle_core::Result<Self> {
+        let cfg = Conv2dConfig::same(3);
+        Ok(Self {
+            c1: Conv2d::new(vb.pp("c1"), c_lat, width, cfg, Grad::Trainable)?,
+            n1: GroupNorm::new(vb.pp("n1"), 8, width, 1e-5)?,
+            c2: Conv2d::new(vb.pp("c2"), width, width, cfg, Grad::Trainable)?,
+            n2: GroupNorm::new(vb.pp("n2"), 8, width, 1e-5)?,
+            c3: Conv2d::new(vb.pp("c3"), width, width, cfg, Grad::Trainable)?,
+            c4: Conv2d::new(vb.pp("c4"), width, c_lat, cfg, Grad::Trainable)?,
+        })
+    }
+}
+
+impl Module for LatentStack {
+    fn forward(&self, z: &Tensor) -> candle_core::Result<Tensor> {
+        let h = silu(&self.n1.forward(&self.c1.forward(z)?)?)?;
+        let h = silu(&self.n2.forward(&self.c2.forward(&h)?)?)?;
+        let h = silu(&self.c3.forward(&h)?)?;
+        z + self.c4.forward(&h)?
+    }
+}
+
+/// Times every workload under the fast backend (and the stock one if asked).
+pub fn bench_train_step(vae: &TinyAutoencoder, a: &BenchConfig) -> crate::Result<Vec<BenchRow>> {
+    if !a.size.is_multiple_of(8) || a.size == 0 || a.batch == 0 {
+        return Err(crate::Error::Config(format!(
+            "bench: size {} must be a positive multiple of 8 and batch {} positive",
+            a.size, a.batch
+        )));
+    }
+    let (b, s, l) = (a.batch, a.size, a.size / 8);
+
+    let x64 = wave(&[b, s, s, 64], 0.1, 1.0)?;
+    let varmap = VarMap::new();
+    let conv64 = Conv2d::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu).pp("conv64"),
+        64,
+        64,
+        Conv2dConfig::same(3),
+        Grad::Trainable,
+    )?;
+    let z = wave(&[b, l, l, 32], 0.2, 2.0)?;
+    let target = ((wave(&[b, s, s, 3], 0.3, 0.5)? + 0.5)?).detach();
+    let x_gn = wave(&[b, l, l, 256], 0.4, 1.0)?;
+    let gn_map = VarMap::new();
+    let gn = GroupNorm::new(
+        VarBuilder::from_varmap(&gn_map, DType::F32, &Device::Cpu),
+        4,
+        256,
+        1e-5,
+    )?;
+    let x_up = wave(&[b, 4 * l, 4 * l, 64], 0.5, 1.0)?;
+    let x_act = wave(&[b, s, s, 64], 0.6, 2.0)?;
+    let stack_map = VarMap::new();
+    let stack = LatentStack::new(
+        VarBuilder::from_varmap(&stack_map, DType::F32, &Device::Cpu),
+        32,
+        128,
+    )?;
+    let mut opt = candle_nn::AdamW::new_lr(stack_map.all_vars(), 1e-4)?;
+
+    let conv_g = conv_gflop(b, s * s, 64, 64, 3);
+    let dec_g = decoder_gflop(b, s);
+    let mut rows = Vec::new();
+    type Work<'a> = Box<dyn FnMut() -> candle_core::Result<()> + 'a>;
+    let mut workloads: Vec<(&str, Option<f64>, Work)> = vec![
+        (
+            "conv3x3_fwd",
+            Some(conv_g),
+            Box::new(|| {
+                conv64.forward(&x64)?;
+                Ok(())
+            }),
+        ),
+        (
+            "conv3x3_fwd_bwd",
+            Some(3.0 * conv_g),
+            Box::new(|| {
+                let xv = Var::from_tensor(&x64)?;
+                conv64.forward(xv.as_tensor())?.sum_all()?.backward()?;
+                Ok(())
+            }),
+        ),
+        (
+            "group_norm_fwd_bwd",
+            None,
+            Box::new(|| {
+                let xv = Var::from_tensor(&x_gn)?;
+                gn.forward(xv.as_tensor())?.sum_all()?.backward()?;
+                Ok(())
+            }),
+        ),
+        (
+            "upsample_fwd_bwd",
+            None,
+            Box::new(|| {
+                let xv = Var::from_tensor(&x_up)?;
+                upsample_nearest2x(xv.as_tensor())?.sum_all()?.backward()?;
+                Ok(())
+            }),
+        ),
+        (
+            "relu_fwd_bwd",
+            None,
+            Box::new(|| {
+                let xv = Var::from_tensor(&x_act)?;
+                relu(xv.as_tensor())?.sum_all()?.backward()?;
+                Ok(())
+            }),
+        ),
+        (
+            "silu_fwd_bwd",
+            None,
+            Box::new(|| {
+                let xv = Var::from_tensor(&x_act)?;
+                silu(xv.as_tensor())?.sum_all()?.backward()?;
+                Ok(())
+            }),
+        ),
+        (
+            "decoder_fwd",
+            Some(dec_g),
+            Box::new(|| {
+                vae.decode(&z)?;
+                Ok(())
+            }),
+        ),
+        (
+            "decoder_fwd_bwd",
+            Some(3.0 * dec_g),
+            Box::new(|| {
+                let zv = Var::from_tensor(&z)?;
+                vae.decode(zv.as_tensor())?.sum_all()?.backward()?;
+                Ok(())
+            }),
+        ),
+        (
+            "train_step",
+            None,
+            Box::new(|| {
+                let img = vae.decode(&stack.forward(&z)?)?;
+                let loss = (img - &target)?.abs()?.mean_all()?;
+                opt.backward_step(&loss)?;
+                Ok(())
+            }),
+        ),
+    ];
+    for (name, gflop, work) in workloads.iter_mut() {
+        let mut row = BenchRow {
+            name: name.to_string(),
+            gflop: *gflop,
+            ..BenchRow::default()
+        };
+        row.fast_ms = Some(with_ops_backend(OpsBackend::Fast, || {
+            time_ms(a.reps, &mut *work)
+        })?);
+        if a.stock {
+            row.stock_ms = Some(with_ops_backend(OpsBackend::Stock, || {
+                time_ms(a.reps, &mut *work)
+            })?);
+        }
+        tracing::info!(workload = %name, fast_ms = ?row.fast_ms, stock_ms = ?row.stock_ms, "timed");
+        rows.push(row);
+    }
+
+    Ok(rows)
+}
+
+/// The Markdown table of the rows: times, conv GFLOP/s, fast / PyTorch f32 and stock / fast ratios.
+pub fn format_bench_table(rows: &[BenchRow]) -> String {
+    let ms = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
+    let gf = |g: Option<f64>, t: Option<f64>| match (g, t) {
+        (Some(g), Some(t)) => format!(" ({:.0} GFLOP/s)", g / (t / 1e3)),
+        _ => String::new(),
+    };
+    let mut out = String::from(
+        "| workload | candle stock ms | candle fast ms | PyTorch f32 ms | PyTorch bf16 ms | fast / torch f32 | stock / fast |\n|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        let ratio = match (r.fast_ms, r.torch_f32_ms) {
+            (Some(f), Some(t)) => format!("{:.2}", f / t),
+            _ => "-".to_string(),
+        };
+        let speedup = match (r.fast_ms, r.stock_ms) {
+            (Some(f), Some(s)) => format!("{:.1}x", s / f),
+            _ => "-".to_string(),
+        };
+        out += &format!(
+            "| {} | {}{} | {}{} | {}{} | {}{} | {ratio} | {speedup} |\n",
+            r.name,
+            ms(r.stock_ms),
+            gf(r.gflop, r.stock_ms),
+            ms(r.fast_ms),
+            gf(r.gflop, r.fast_ms),
+            ms(r.torch_f32_ms),
+            gf(r.gflop, r.torch_f32_ms),
+            ms(r.torch_bf16_ms),
+            gf(r.gflop, r.torch_bf16_ms),
+        );
+    }
+    out
+}
