@@ -138,3 +138,30 @@ fn bad_input_gives_a_message_not_a_panic() {
         assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
     }
 }
+
+/// The shipped checkpoint is the default method and gives a costmap of the image's size.
+#[test]
+fn spacer_checkpoint_is_the_default_method() {
+    let checkpoint = crate::support::workspace_root().join("data/checkpoints/spacer-default");
+    assert!(
+        checkpoint.is_dir(),
+        "the shipped checkpoint is missing: {}",
+        checkpoint.display()
+    );
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = spacer()
+        .current_dir(crate::support::workspace_root())
+        .args(["costmap", "--image"])
+        .arg(example_dir().join("terrain.png"))
+        .arg("--prefs")
+        .arg(example_dir().join("prefs.json"))
+        .arg("--out")
+        .arg(dir.path().join("c.npy"))
+        .output()
+        .expect("run spacer");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("costmaps by SPACER"), "{stderr}");
+    let grid = spacer_plan::CostGrid::load_npy(&dir.path().join("c.npy")).expect("npy");
+    assert_eq!((grid.width(), grid.height()), (256, 256));
+}
