@@ -13,6 +13,7 @@ mod latent_cache;
 mod loss;
 mod metrics;
 mod model;
+mod nearest_patch;
 mod nn;
 mod optim;
 mod params;
@@ -49,6 +50,9 @@ pub use latent_cache::{
 pub use loss::{huber, spacer_loss, LossConfig, LossPair, LossParts, SceneTarget};
 pub use metrics::{mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator};
 pub use model::SpacerNet;
+pub use nearest_patch::{
+    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents, upsample_latent_grid,
+};
 pub use optim::{AdamW, AdamWParams, GradAccumulator};
 pub use params::ParamStore;
 pub use plot::write_loss_curve;

@@ -1,0 +1,322 @@
+//! Training-free nearest-patch costmap: every latent cell takes the Bradley-Terry cost of the
+//! context patch whose mean frozen-encoder latent is most similar (cosine) to it.
+//!
+//! The baseline of the evaluation (and a fallback for the CLI when no checkpoint exists). It uses
+//! the same frozen encoder as SPACER but learns nothing:
+//! 1. The context's terrains get costs from spacer-prefs' context-level inverse
+//!    ([`spacer_prefs::infer_costs`], least squares), min/max mapped to [0, 1]. A side without a
+//!    terrain id is its own terrain (identical patches share one).
+//! 2. Each patch is described by the mean of its latent cells: for a [`Patch::Rect`] the cells of
+//!    the image's own latents that the rectangle overlaps (so the patch is seen in context, not
+//!    encoded as a tiny crop whose borders would dominate), for a [`Patch::File`] the mean of the
+//!    file's latents.
+//! 3. Each latent cell of the image takes the cost of the patch of highest cosine similarity
+//!    (ties to the earlier patch), and the cell grid is upsampled bilinearly (cell centres) to
+//!    the image size.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+use spacer_prefs::{
+    infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext, ScaledPreference,
+};
+
+use crate::autoencoder::TinyAutoencoder;
+use crate::error::{Error, Result};
+use crate::Costmap;
+
+/// The stride of the frozen encoder: one latent cell per 8x8 pixels.
+const LATENT_STRIDE: usize = 8;
+
+/// The nearest-patch costmap of `image` under `context`, at the image's size.
+///
+/// Errors when the context is invalid for this image (see [`PreferenceContext::validate`]), a
+/// file patch cannot be read, or the encoder fails.
+pub fn nearest_patch_costmap(
+    vae: &TinyAutoencoder,
+    image: &RgbImage,
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+) -> Result<Costmap> {
+    let latents = encode_image(vae, image)?;
+    nearest_patch_costmap_from_latents(vae, &latents, image.dimensions(), context, bt)
+}
+
+/// [`nearest_patch_costmap`] for an image whose latents `(1, h8, w8, c)` are already computed
+/// (the evaluation encodes each image once for several methods). `image_size` is the image's
+/// `(width, height)` in pixels; the latents must cover it (`h8 = ceil(height / 8)`, same for
+/// the width).
+pub fn nearest_patch_costmap_from_latents(
+    vae: &TinyAutoencoder,
+    latents: &Tensor,
+    image_size: (u32, u32),
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+) -> Result<Costmap> {
+    context.validate(Some(image_size))?;
+    let (width, height) = image_size;
+    let grid = LatentGrid::from_tensor(latents)?;
+    let want = (
+        (width as usize).div_ceil(LATENT_STRIDE),
+        (height as usize).div_ceil(LATENT_STRIDE),
+    );
+    if (grid.w, grid.h) != want {
+        return Err(Error::Input(format!(
+            "latents are {}x{} cells but an image of {width}x{height} needs {}x{}",
+            grid.w, grid.h, want.0, want.1
+        )));
+    }
+
+    // Distinct patches, and the terrain node of each.
+    let mut patches: Vec<Patch> = Vec::new();
+    let mut patch_terrain: Vec<u32> = Vec::new();
+    let mut terrain_pairs: Vec<ScaledPreference> = Vec::with_capacity(context.len());
+    // Patches without a terrain id get ids above every given one.
+    let mut next_free = context
+        .iter()
+        .flat_map(|p| [p.preferred_terrain, p.other_terrain])
+        .flatten()
+        .max()
+        .map_or(0, |m| m.saturating_add(1));
+    let mut terrain_of = |patch: &Patch, given: Option<u32>, patches: &mut Vec<Patch>| -> u32 {
+        if let Some(i) = patches.iter().position(|p| p == patch) {
+            if given.is_none() || given == Some(patch_terrain[i]) {
+                return patch_terrain[i];
+            }
+        }
+        let t = given.unwrap_or_else(|| {
+            let t = next_free;
+            next_free = next_free.saturating_add(1);
+            t
+        });
+        patches.push(patch.clone());
+        patch_terrain.push(t);
+        t
+    };
+    for pair in context.iter() {
+        let a = terrain_of(&pair.preferred, pair.preferred_terrain, &mut patches);
+        let b = terrain_of(&pair.other, pair.other_terrain, &mut patches);
+        terrain_pairs.push(pair.clone().with_terrains(a, b));
+    }
+    let estimate = infer_costs(&terrain_pairs, bt, &InferenceConfig::default())?;
+    let unit = unit_costs(&estimate.terrains, &estimate.costs);
+
+    // Mean latent of each patch, L2-normalised.
+    let mut descriptors = Vec::with_capacity(patches.len());
+    for patch in &patches {
+        let mean = match patch {
+            Patch::Rect {
+                x,
+                y,
+                width,
+                height,
+            } => grid.rect_mean(*x as usize, *y as usize, *width as usize, *height as usize),
+            Patch::File { path } => file_mean(vae, path)?,
+        };
+        descriptors.push(normalised(mean));
+    }
+    let patch_cost: Vec<f32> = patch_terrain
+        .iter()
+        .map(|t| unit.get(t).copied().unwrap_or(0.5))
+        .collect();
+
+    // Nearest patch per cell.
+    let mut cell_cost = vec![0f32; grid.w * grid.h];
+    for (cell, cost) in cell_cost.iter_mut().enumerate() {
+        let v = grid.cell(cell);
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for (i, d) in descriptors.iter().enumerate() {
+            let sim = v.iter().zip(d).map(|(a, b)| a * b).sum::<f32>() / norm;
+            if sim > best.0 {
+                best = (sim, i);
+            }
+        }
+        *cost = patch_cost[best.1];
+    }
+    Ok(Costmap {
+        width,
+        height,
+        costs: upsample_latent_grid(&cell_cost, grid.w, grid.h, width as usize, height as usize),
+    })
+}
+
+/// Min/max maps terrain costs to [0, 1] (all 0.5 when every cost is equal).
+fn unit_costs(terrains: &[u32], costs: &[f64]) -> BTreeMap<u32, f32> {
+    let min = costs.iter().cloned().fold(f64::INFINITY, f64::min);
+    let max = costs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let range = max - min;
+    terrains
+        .iter()
+        .zip(costs)
+        .map(|(&t, &c)| {
+            let u = if range > 1e-12 {
+                (c - min) / range
+            } else {
+                0.5
+            };
+            (t, u as f32)
+        })
+        .collect()
+}
+
+fn normalised(mut v: Vec<f32>) -> Vec<f32> {
+    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if norm > 1e-12 {
+        v.iter_mut().for_each(|x| *x /= norm);
+    }
+    v
+}
+
+/// Latents `(1, h, w, c)` copied to a row-major `h x w x c` buffer.
+struct LatentGrid {
+    w: usize,
+    h: usize,
+    c: usize,
+    data: Vec<f32>,
+}
+
+impl LatentGrid {
+    fn from_tensor(latents: &Tensor) -> Result<Self> {
+        let (b, h, w, c) = latents.dims4()?;
+        if b != 1 || h == 0 || w == 0 || c == 0 {
+            return Err(Error::Input(format!(
+                "expected latents of shape (1, h, w, c), got {:?}",
+                latents.dims()
+            )));
+        }
+        let data = latents
+            .to_dtype(candle_core::DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        Ok(Self { w, h, c, data })
+    }
+
+    fn cell(&self, idx: usize) -> &[f32] {
+        &self.data[idx * self.c..(idx + 1) * self.c]
+    }
+
+    /// Mean over the cells that the pixel rectangle overlaps (at least one cell).
+    fn rect_mean(&self, x: usize, y: usize, width: usize, height: usize) -> Vec<f32> {
+        let x0 = (x / LATENT_STRIDE).min(self.w - 1);
+        let y0 = (y / LATENT_STRIDE).min(self.h - 1);
+        let x1 = (x + width).div_ceil(LATENT_STRIDE).clamp(x0 + 1, self.w);
+        let y1 = (y + height).div_ceil(LATENT_STRIDE).clamp(y0 + 1, self.h);
+        let mut mean = vec![0f32; self.c];
+        for cy in y0..y1 {
+            for cx in x0..x1 {
+                for (m, v) in mean.iter_mut().zip(self.cell(cy * self.w + cx)) {
+                    *m += v;
+                }
+            }
+        }
+        let n = ((x1 - x0) * (y1 - y0)) as f32;
+        mean.iter_mut().for_each(|m| *m /= n);
+        mean
+    }
+}
+
+/// Mean latent of an image file.
+fn file_mean(vae: &TinyAutoencoder, path: &Path) -> Result<Vec<f32>> {
+    let img = image::open(path)
+        .map_err(|source| Error::Image {
+            path: path.to_path_buf(),
+            source,
+        })?
+        .to_rgb8();
+    let latents = encode_image(vae, &img)?;
+    let grid = LatentGrid::from_tensor(&latents)?;
+    Ok(grid.rect_mean(0, 0, grid.w * LATENT_STRIDE, grid.h * LATENT_STRIDE))
+}
+
+/// Encodes an RGB image with the frozen encoder: `(1, ceil(h/8), ceil(w/8), c)`. Sizes that are
+/// not multiples of 8 are padded by repeating the last row and column.
+pub fn encode_image(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    if w == 0 || h == 0 {
+        return Err(Error::Input("cannot encode an empty image".into()));
+    }
+    let (pw, ph) = (
+        w.div_ceil(LATENT_STRIDE) * LATENT_STRIDE,
+        h.div_ceil(LATENT_STRIDE) * LATENT_STRIDE,
+    );
+    let mut data = Vec::with_capacity(pw * ph * 3);
+    for y in 0..ph {
+        for x in 0..pw {
+            let p = image.get_pixel(x.min(w - 1) as u32, y.min(h - 1) as u32);
+            data.extend(p.0.iter().map(|&v| f32::from(v) / 255.0));
+        }
+    }
+    let t = Tensor::from_vec(data, (1, ph, pw, 3), &Device::Cpu)?;
+    Ok(vae.encode(&t)?)
+}
+
+/// Bilinear upsampling of a latent-cell grid `w x h` (values at cell centres, one cell per 8x8
+/// pixels) to `(out_w, out_h)` pixels; pixels beyond the outermost centres take the edge value.
+pub fn upsample_latent_grid(
+    cells: &[f32],
+    w: usize,
+    h: usize,
+    out_w: usize,
+    out_h: usize,
+) -> Vec<f32> {
+    assert_eq!(cells.len(), w * h, "cell grid size mismatch");
+    let stride = LATENT_STRIDE as f32;
+    let coord = |p: usize, n: usize| -> (usize, usize, f32) {
+        let u = ((p as f32 + 0.5) / stride - 0.5).clamp(0.0, (n - 1) as f32);
+        let i0 = u.floor() as usize;
+        let i1 = (i0 + 1).min(n - 1);
+        (i0, i1, u - i0 as f32)
+    };
+    let mut out = Vec::with_capacity(out_w * out_h);
+    for y in 0..out_h {
+        let (y0, y1, fy) = coord(y, h);
+        for x in 0..out_w {
+            let (x0, x1, fx) = coord(x, w);
+            let top = cells[y0 * w + x0] * (1.0 - fx) + cells[y0 * w + x1] * fx;
+            let bottom = cells[y1 * w + x0] * (1.0 - fx) + cells[y1 * w + x1] * fx;
+            out.push(top * (1.0 - fy) + bottom * fy);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bilinear_keeps_constant_and_interpolates() {
+        let cells = vec![0.0, 1.0];
+        let up = upsample_latent_grid(&cells, 2, 1, 16, 8);
+        assert_eq!(up.len(), 16 * 8);
+        // Left cell centre at pixel 3.5, right at 11.5: pixels at or before 3 are 0, after 12 are 1.
+        assert!(up[0].abs() < 1e-6 && (up[15] - 1.0).abs() < 1e-6);
+        assert!(up[7] > 0.0 && up[7] < 1.0);
+        let flat = upsample_latent_grid(&[0.3; 4], 2, 2, 13, 11);
+        assert!(flat.iter().all(|v| (v - 0.3).abs() < 1e-6));
+    }
+
+    #[test]
+    fn rect_mean_covers_overlapped_cells() {
+        let grid = LatentGrid {
+            w: 2,
+            h: 1,
+            c: 1,
+            data: vec![1.0, 3.0],
+        };
+        assert_eq!(grid.rect_mean(0, 0, 8, 8), vec![1.0]);
+        assert_eq!(grid.rect_mean(4, 0, 8, 8), vec![2.0]);
+        assert_eq!(grid.rect_mean(12, 0, 4, 4), vec![3.0]);
+    }
+
+    #[test]
+    fn unit_costs_span_zero_to_one() {
+        let u = unit_costs(&[3, 7, 9], &[-0.2, 0.0, 0.3]);
+        assert_eq!(u[&3], 0.0);
+        assert_eq!(u[&9], 1.0);
+        assert!((u[&7] - 0.4).abs() < 1e-6);
+    }
+}
