@@ -40,8 +40,8 @@ pub(crate) struct Args {
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = &args.check {
-        let report =
-            check_dataset(dir).with_context(|| format!("dataset {} fails the check", dir.display()))?;
+        let report = check_dataset(dir)
+            .with_context(|| format!("dataset {} fails the check", dir.display()))?;
         println!("{}", serde_json::to_string_pretty(&report)?);
         println!(
             "check passed: {} samples, {} pairs; masks partition every image, every strength matches the Bradley-Terry model of C_T (max error {:.2e}), every patch lies inside its region",
@@ -56,8 +56,9 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read config {}", path.display()))?;
-            serde_json::from_str::<SynthConfig>(&text)
-                .with_context(|| format!("config {} is not a valid synthesis config", path.display()))?
+            serde_json::from_str::<SynthConfig>(&text).with_context(|| {
+                format!("config {} is not a valid synthesis config", path.display())
+            })?
         }
         None => SynthConfig::default(),
     };
