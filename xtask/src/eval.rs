@@ -1,9 +1,77 @@
-//! `cargo xtask eval` (being written; see its issue).
+//! `cargo xtask eval`: the paper's experiments (Q1 costmap accuracy, Q2 planned paths, Q3
+//! ablations, runtimes) on the real labelled sets; writes `docs/results/`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use spacer_eval::{resolve_eval_dir, run_eval, EvalConfig};
 
 /// Arguments of this task.
 #[derive(clap::Args)]
-pub(crate) struct Args {}
+pub(crate) struct Args {
+    /// A handful of images at 128 px: a smoke test in under two minutes.
+    #[arg(long)]
+    quick: bool,
+    /// Directory of the evaluation sets (default: `SPACER_EVAL_DIR`, then `../shared/eval`).
+    #[arg(long)]
+    eval_dir: Option<PathBuf>,
+    /// SPACER checkpoint directory (default: `data/checkpoints/spacer-default`).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Directory whose checkpoints feed the loss/head ablations (default: `data/checkpoints`).
+    #[arg(long)]
+    checkpoints_root: Option<PathBuf>,
+    /// Frozen autoencoder weights directory (default: `SPACER_VAE_DIR`, cache, download).
+    #[arg(long)]
+    vae: Option<PathBuf>,
+    /// Synthetic training set of the segmentation baseline (default: `data/runs/synth-train`).
+    #[arg(long)]
+    synth_data: Option<PathBuf>,
+    /// Seed of every random choice (clicks, start/goal pairs, baseline training).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory.
+    #[arg(long, default_value = "docs/results")]
+    out: PathBuf,
+    /// Working resolution: longest image side in pixels (default 256, quick 128).
+    #[arg(long)]
+    max_side: Option<u32>,
+}
 
-pub(crate) fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("this task is not built yet")
+pub(crate) fn run(args: Args) -> anyhow::Result<()> {
+    let root = crate::project_root();
+    let eval_dir = resolve_eval_dir(args.eval_dir.as_deref(), &root);
+    let mut cfg = if args.quick {
+        EvalConfig::quick(&root, eval_dir, args.seed)
+    } else {
+        EvalConfig::full(&root, eval_dir, args.seed)
+    };
+    let abs = |p: PathBuf| if p.is_absolute() { p } else { root.join(p) };
+    if let Some(c) = args.checkpoint {
+        cfg.checkpoint = Some(abs(c));
+    }
+    if let Some(c) = args.checkpoints_root {
+        cfg.checkpoints_root = Some(abs(c));
+    }
+    if let Some(d) = args.synth_data {
+        cfg.synth_data = abs(d);
+    }
+    if let Some(s) = args.max_side {
+        cfg.max_side = s;
+    }
+    cfg.vae = args.vae;
+    cfg.out_dir = abs(args.out);
+    let outcome = run_eval(&cfg).context("evaluation failed")?;
+    for f in &outcome.files {
+        println!("wrote {}", f.display());
+    }
+    for (m, why) in &outcome.results.missing {
+        println!("missing: {}: {why}", m.label());
+    }
+    println!(
+        "done in {:.0} s; tables in {}",
+        outcome.runtimes.total_s,
+        cfg.out_dir.join("RESULTS.md").display()
+    );
+    Ok(())
 }

@@ -1,2 +1,61 @@
 //! The paper's experiments on real labelled maps: baselines, tables and figures.
+//!
+//! [`run_eval`] loads the labelled sets ([`load_set`]) at a working resolution, builds the
+//! preference settings ([`orderings_for`], [`PreferenceSetting`]) and their ground-truth costs
+//! with spacer-prefs' context-level inverse, simulates the operator's clicks
+//! ([`simulate_operator`]), runs every method ([`MethodSet`]: SPACER, ordering-only SPACER,
+//! nearest patch, the segmentation baseline, the oracle), and measures Q1 (MAE after the
+//! paper's min/max normalisation, [`normalise_to_gt`], [`mae`]), Q2 (40-heading lattice A* of
+//! spacer-plan, Hausdorff distance and regrets) and the Q3 ablations. It writes
+//! `results.json`, `runtimes.json`, `RESULTS.md` and the figures. See `docs/EVAL.md`.
 #![deny(missing_docs)]
+
+mod clicks;
+mod dataset;
+mod error;
+mod figures;
+mod methods;
+mod metrics;
+mod planning;
+mod prefs_bridge;
+mod raster;
+mod records;
+mod report;
+mod run;
+mod segmentation;
+mod settings;
+
+pub use clicks::{
+    simulate_operator, ClassSites, Click, ClickConfig, ClickSites, ClickedPair, ContextLength,
+    SimulatedContext,
+};
+pub use dataset::{
+    discover_sets, group_of, load_set, resize_labels_nearest, resolve_eval_dir,
+    to_working_resolution, working_size, ClassInfo, EvalImage, EvalSet, Legend, LoadConfig,
+    IGNORE_LABEL,
+};
+pub use error::{Error, Result};
+pub use figures::{
+    cost_color, costmap_image, draw_disc, draw_endpoints, draw_path, draw_text, save_png_atomic,
+    text_width, Grid,
+};
+pub use methods::{encode_for_methods, MethodId, MethodOutput, MethodSet, Query};
+pub use metrics::{gt_costmap, mae, normalise_to_gt, MaeResult};
+pub use planning::{
+    evaluate_method, plan_ground_truth, planning_grid, sample_endpoints, DeploymentMetrics,
+    PlanSetup, TimedPath,
+};
+pub use prefs_bridge::{infer_terrain_costs, strength_from_gap, to_preference_context};
+pub use raster::{downsample_mean, fill_nearest, oracle_costmap};
+pub use records::{
+    ClassShare, EvalResults, MethodRuntime, Q1Record, Q2Record, Q3CheckpointRecord,
+    Q3ContextRecord, Runtimes, SetSummary, RESULTS_VERSION,
+};
+pub use report::{render_markdown, spacer_losses, RunSettings};
+pub use run::{run_eval, EvalConfig, EvalOutcome, EVAL_SETS};
+pub use segmentation::{SegConfig, SegmentationBaseline};
+pub use settings::{
+    crop_class_for, environments, ignored_classes_for, orderings_for, ClassCosts, Environment,
+    Ordering, PreferenceSetting, FIGURE_SWEEP_STRENGTHS, Q1_STRENGTHS, Q2_SWEEP_STRENGTHS,
+    SWEEP_BASE_STRENGTH,
+};

@@ -1,0 +1,89 @@
+//! The crate's error type.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong while evaluating.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// A file or directory could not be read or written.
+    #[error("cannot access {path}: {source}")]
+    Io {
+        /// The path involved.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// An image could not be decoded or encoded.
+    #[error("cannot read or write image {path}: {source}")]
+    Image {
+        /// The path involved.
+        path: PathBuf,
+        /// The underlying error.
+        source: image::ImageError,
+    },
+    /// An evaluation set is malformed (missing legend, label without image, bad sizes, ...).
+    #[error("bad evaluation set at {path}: {reason}")]
+    BadDataset {
+        /// The set's directory or offending file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// No evaluation data where it was looked for.
+    #[error(
+        "no evaluation sets found in {path}: pass --eval-dir DIR or set SPACER_EVAL_DIR to the \
+         directory holding aerial-dubai/, aerial-loveda/, ..."
+    )]
+    NoEvalData {
+        /// The directory searched.
+        path: PathBuf,
+    },
+    /// The configuration asks for something impossible.
+    #[error("invalid evaluation configuration: {0}")]
+    Config(String),
+    /// A preference setting could not be turned into costs.
+    #[error("preference setting {setting}: {reason}")]
+    Setting {
+        /// Which setting.
+        setting: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// A costmap method failed.
+    #[error("method {method} failed on {image}: {reason}")]
+    Method {
+        /// The method's name.
+        method: String,
+        /// The image it ran on.
+        image: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// The planner failed.
+    #[error("planning failed: {0}")]
+    Plan(String),
+    /// A tensor operation failed.
+    #[error("tensor operation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// JSON (de)serialisation failed.
+    #[error("json error in {path}: {source}")]
+    Json {
+        /// The file involved.
+        path: PathBuf,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+}
+
+/// The crate's result type.
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

@@ -1,0 +1,211 @@
+//! The costmap methods compared: SPACER, ordering-only SPACER, nearest patch, the segmentation
+//! baseline (weighted and argmax cost assignment) and the oracle.
+
+use std::time::Instant;
+
+use candle_core::Tensor;
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use spacer_model::{Spacer, TinyAutoencoder};
+use spacer_prefs::BradleyTerry;
+
+use crate::clicks::SimulatedContext;
+use crate::dataset::EvalImage;
+use crate::error::{Error, Result};
+use crate::prefs_bridge::to_preference_context;
+use crate::raster::oracle_costmap;
+use crate::segmentation::SegmentationBaseline;
+use crate::settings::ClassCosts;
+
+/// The methods, in table order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MethodId {
+    /// Labels at the latent grid with the true costs (a lower bound on error).
+    Oracle,
+    /// The SPACER model with the operator's context.
+    Spacer,
+    /// SPACER with every strength set to 1 (PACER-like: the ordering only).
+    OrderingOnly,
+    /// Training-free nearest patch in the frozen encoder's latent space.
+    NearestPatch,
+    /// Segmentation baseline, probability-weighted cost assignment.
+    SegWeighted,
+    /// Segmentation baseline, argmax cost assignment.
+    SegArgmax,
+}
+
+impl MethodId {
+    /// Every method, in table order.
+    pub const ALL: [MethodId; 6] = [
+        MethodId::Oracle,
+        MethodId::Spacer,
+        MethodId::OrderingOnly,
+        MethodId::NearestPatch,
+        MethodId::SegWeighted,
+        MethodId::SegArgmax,
+    ];
+
+    /// The name in tables; `*` marks methods given more information than SPACER.
+    pub fn label(self) -> &'static str {
+        match self {
+            MethodId::Oracle => "Oracle (labels at latent grid) *",
+            MethodId::Spacer => "SPACER",
+            MethodId::OrderingOnly => "Ordering-only (PACER-like)",
+            MethodId::NearestPatch => "Nearest patch (training-free)",
+            MethodId::SegWeighted => "Segmentation (weighted) *",
+            MethodId::SegArgmax => "Segmentation (argmax) *",
+        }
+    }
+
+    /// A short name for files and figures.
+    pub fn short(self) -> &'static str {
+        match self {
+            MethodId::Oracle => "oracle",
+            MethodId::Spacer => "spacer",
+            MethodId::OrderingOnly => "ordering-only",
+            MethodId::NearestPatch => "nearest-patch",
+            MethodId::SegWeighted => "seg-weighted",
+            MethodId::SegArgmax => "seg-argmax",
+        }
+    }
+}
+
+/// Everything the methods need, loaded once.
+pub struct MethodSet<'a> {
+    /// The frozen autoencoder (nearest patch, segmentation).
+    pub vae: &'a TinyAutoencoder,
+    /// The SPACER model, if a checkpoint exists.
+    pub spacer: Option<&'a Spacer>,
+    /// The segmentation baseline, if it could be trained.
+    pub seg: Option<&'a SegmentationBaseline>,
+    /// The Bradley-Terry model of the checkpoint (or of the synthetic data).
+    pub bt: BradleyTerry,
+}
+
+/// The inputs of one costmap query.
+pub struct Query<'a> {
+    /// The labelled image (labels only reach the oracle).
+    pub image: &'a EvalImage,
+    /// The image's frozen-encoder latents `(1, h/8, w/8, c)`.
+    pub latents: &'a Tensor,
+    /// The simulated operator's context.
+    pub context: &'a SimulatedContext,
+    /// The setting's ground-truth class costs (the oracle's costs, and the costs of the clicked
+    /// patches for the segmentation baseline).
+    pub costs: &'a ClassCosts,
+}
+
+/// One method's costmap and how long it took.
+#[derive(Debug, Clone)]
+pub struct MethodOutput {
+    /// Which method.
+    pub method: MethodId,
+    /// The costmap at the image's size, row-major (raw: not yet normalised).
+    pub costs: Vec<f32>,
+    /// Wall time of the query in seconds.
+    pub seconds: f64,
+}
+
+impl MethodSet<'_> {
+    /// Which methods can run (the others are reported missing).
+    pub fn available(&self) -> Vec<MethodId> {
+        MethodId::ALL
+            .into_iter()
+            .filter(|m| match m {
+                MethodId::Spacer | MethodId::OrderingOnly => self.spacer.is_some(),
+                MethodId::SegWeighted | MethodId::SegArgmax => self.seg.is_some(),
+                MethodId::Oracle | MethodId::NearestPatch => true,
+            })
+            .collect()
+    }
+
+    /// Runs the requested methods on one query. The two segmentation variants share one
+    /// network pass; each is charged the full time.
+    pub fn run(&self, q: &Query<'_>, methods: &[MethodId]) -> Result<Vec<MethodOutput>> {
+        let (w, h) = q.image.image.dimensions();
+        let fail = |m: MethodId, e: String| Error::Method {
+            method: m.label().to_string(),
+            image: q.image.stem.clone(),
+            reason: e,
+        };
+        let ctx = to_preference_context(q.context)?;
+        let mut out = Vec::with_capacity(methods.len());
+        let mut seg_cache: Option<(Vec<f32>, Vec<f32>, f64)> = None;
+        for &m in methods {
+            let t0 = Instant::now();
+            let costs = match m {
+                MethodId::Oracle => oracle_costmap(&q.image.labels, &q.costs.lut(), 8),
+                MethodId::Spacer | MethodId::OrderingOnly => {
+                    let Some(spacer) = self.spacer else { continue };
+                    let ctx = if m == MethodId::OrderingOnly {
+                        to_preference_context(&q.context.with_uniform_strength(1.0))?
+                    } else {
+                        ctx.clone()
+                    };
+                    spacer
+                        .costmap(&q.image.image, &ctx)
+                        .map_err(|e| fail(m, e.to_string()))?
+                        .costs
+                }
+                MethodId::NearestPatch => {
+                    spacer_model::nearest_patch_costmap_from_latents(
+                        self.vae,
+                        q.latents,
+                        (w, h),
+                        &ctx,
+                        &self.bt,
+                    )
+                    .map_err(|e| fail(m, e.to_string()))?
+                    .costs
+                }
+                MethodId::SegWeighted | MethodId::SegArgmax => {
+                    let Some(seg) = self.seg else { continue };
+                    if seg_cache.is_none() {
+                        let clicks: Vec<_> = q
+                            .context
+                            .clicks()
+                            .into_iter()
+                            .filter_map(|c| q.costs.unit_cost(c.class_id).map(|cost| (c, cost)))
+                            .collect();
+                        let (cw, ch, weighted, argmax) = seg.cell_costs(q.latents, &clicks)?;
+                        let up = |v: &[f32]| {
+                            spacer_model::upsample_latent_grid(v, cw, ch, w as usize, h as usize)
+                        };
+                        seg_cache = Some((up(&weighted), up(&argmax), t0.elapsed().as_secs_f64()));
+                    }
+                    let Some((weighted, argmax, secs)) = &seg_cache else {
+                        continue;
+                    };
+                    out.push(MethodOutput {
+                        method: m,
+                        costs: if m == MethodId::SegWeighted {
+                            weighted.clone()
+                        } else {
+                            argmax.clone()
+                        },
+                        seconds: *secs,
+                    });
+                    continue;
+                }
+            };
+            if costs.len() != (w * h) as usize {
+                return Err(fail(
+                    m,
+                    format!("costmap has {} values for a {w}x{h} image", costs.len()),
+                ));
+            }
+            out.push(MethodOutput {
+                method: m,
+                costs,
+                seconds: t0.elapsed().as_secs_f64(),
+            });
+        }
+        Ok(out)
+    }
+}
+
+/// Encodes an evaluation image once for the methods that work on latents.
+pub fn encode_for_methods(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
+    crate::segmentation::encode_image(vae, image)
+}

@@ -1,0 +1,517 @@
+//! `RESULTS.md`: the tables in the paper's form (best in bold), the ablations, the runtimes and
+//! an automatic list of where SPACER loses.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use crate::methods::MethodId;
+use crate::records::{EvalResults, Q2Record, Runtimes};
+
+/// How the run was set up, for the report's header.
+#[derive(Debug, Clone)]
+pub struct RunSettings {
+    /// The command that reproduces the run.
+    pub command: String,
+    /// Working resolution.
+    pub max_side: u32,
+    /// Planning grid side.
+    pub plan_max_side: usize,
+    /// Lattice headings.
+    pub n_headings: usize,
+    /// Per-cell length cost.
+    pub cost_per_cell: f64,
+    /// Deployments per image and strength.
+    pub pairs_per_image: usize,
+    /// Q2 strengths.
+    pub q2_strengths: Vec<f32>,
+    /// Click patch side.
+    pub patch_px: u32,
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    let finite: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    (!finite.is_empty()).then(|| finite.iter().sum::<f64>() / finite.len() as f64)
+}
+
+/// Formats a table cell, bold when it is the column's best.
+fn cell(v: Option<f64>, best: Option<f64>, digits: usize) -> String {
+    match v {
+        None => "n/a".into(),
+        Some(x) => {
+            let s = format!("{x:.digits$}");
+            match best {
+                Some(b) if format!("{b:.digits$}") == s => format!("**{s}**"),
+                _ => s,
+            }
+        }
+    }
+}
+
+fn best_of(values: &[(MethodId, Option<f64>)]) -> Option<f64> {
+    values
+        .iter()
+        .filter(|(m, _)| *m != MethodId::Oracle)
+        .filter_map(|(_, v)| *v)
+        .fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.min(x))))
+}
+
+/// The methods that appear in the records, in table order.
+fn methods_present(r: &EvalResults) -> Vec<MethodId> {
+    MethodId::ALL
+        .into_iter()
+        .filter(|m| r.q1.iter().any(|q| q.method == *m) || r.q2.iter().any(|q| q.method == *m))
+        .collect()
+}
+
+/// Renders the whole report.
+pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> String {
+    let mut md = String::new();
+    let methods = methods_present(r);
+    let _ = writeln!(md, "# SPACER evaluation results\n");
+    let _ = writeln!(
+        md,
+        "Produced by `{}`{}. Everything below except the runtimes is deterministic for the seed; \
+         every raw number is in `results.json`, the timings in `runtimes.json`. How the data, \
+         settings, operators and baselines are built: `docs/EVAL.md`.\n",
+        s.command,
+        if r.quick {
+            " (**quick smoke run: a handful of images, not the full evaluation**)"
+        } else {
+            ""
+        }
+    );
+    let _ = writeln!(
+        md,
+        "- SPACER checkpoint: {}\n- Bradley-Terry beta: {}\n- Working resolution: longest side {} px; \
+         click patches {} px\n- Planning: {}-heading lattice A* on grids of at most {} cells per side, \
+         length cost {} per cell, {} start/goal pair(s) per image and strength, strengths of the swept \
+         pair {:?}\n- `*`: the method is given more information than SPACER (true class costs); the \
+         oracle is a bound, not a competitor, and is left out of the bold.\n",
+        r.checkpoint.as_deref().unwrap_or("**none** (SPACER rows missing)"),
+        r.beta,
+        s.max_side,
+        s.patch_px,
+        s.n_headings,
+        s.plan_max_side,
+        s.cost_per_cell,
+        s.pairs_per_image,
+        s.q2_strengths
+    );
+    if !r.missing.is_empty() || !r.missing_ablations.is_empty() {
+        let _ = writeln!(md, "## Missing\n");
+        for (m, why) in &r.missing {
+            let _ = writeln!(md, "- {}: {}", m.label(), why);
+        }
+        for why in &r.missing_ablations {
+            let _ = writeln!(md, "- Ablation {why}");
+        }
+        let _ = writeln!(md);
+    }
+
+    // Q1.
+    let _ = writeln!(
+        md,
+        "## Q1: costmap accuracy (MAE after min/max normalisation, lower is better)\n"
+    );
+    let _ = writeln!(
+        md,
+        "Total MAE is the mean over images of each costmap's MAE; class MAE is over all pixels of \
+         that class in the set. Columns: the three most frequent classes of the set.\n"
+    );
+    for set in &r.sets {
+        let top: Vec<_> = set.classes.iter().take(3).collect();
+        let _ = writeln!(md, "### {} ({} images)\n", set.name, set.images.len());
+        let shares: Vec<String> = set
+            .classes
+            .iter()
+            .map(|c| format!("{} {:.0}%", c.name, 100.0 * c.fraction))
+            .collect();
+        let _ = writeln!(md, "Class distribution: {}.\n", shares.join(", "));
+        for (p, costs) in &set.q1_costs {
+            let list: Vec<String> = costs.iter().map(|(n, c)| format!("{n} {c:.2}")).collect();
+            let _ = writeln!(md, "- {p} costs: {}", list.join(" < "));
+        }
+        let _ = writeln!(md);
+        let mut header = "| Preference | Method | Total MAE |".to_string();
+        for c in &top {
+            let _ = write!(header, " {} MAE |", c.name);
+        }
+        let _ = writeln!(md, "{header}");
+        let _ = writeln!(md, "|{}", "---|".repeat(3 + top.len()));
+        for (p, _) in &set.q1_costs {
+            let recs: Vec<_> =
+                r.q1.iter()
+                    .filter(|q| q.set == set.name && &q.setting == p)
+                    .collect();
+            let totals: Vec<(MethodId, Option<f64>)> = methods
+                .iter()
+                .map(|&m| {
+                    let v: Vec<f64> = recs
+                        .iter()
+                        .filter(|q| q.method == m)
+                        .map(|q| q.total)
+                        .collect();
+                    (m, mean(&v))
+                })
+                .collect();
+            let class_vals: Vec<Vec<(MethodId, Option<f64>)>> = top
+                .iter()
+                .map(|c| {
+                    methods
+                        .iter()
+                        .map(|&m| {
+                            let mut sum = 0.0;
+                            let mut n = 0u64;
+                            for q in recs.iter().filter(|q| q.method == m) {
+                                if let Some((_, v, k)) =
+                                    q.per_class.iter().find(|(id, _, _)| *id == c.id)
+                                {
+                                    sum += v * *k as f64;
+                                    n += k;
+                                }
+                            }
+                            (m, (n > 0).then(|| sum / n as f64))
+                        })
+                        .collect()
+                })
+                .collect();
+            let best_total = best_of(&totals);
+            let best_class: Vec<Option<f64>> = class_vals.iter().map(|v| best_of(v)).collect();
+            for (i, &m) in methods.iter().enumerate() {
+                let mut row = format!(
+                    "| {} | {} | {} |",
+                    if i == 0 { p.as_str() } else { "" },
+                    m.label(),
+                    cell(totals[i].1, best_total.filter(|_| m != MethodId::Oracle), 4)
+                );
+                for (k, v) in class_vals.iter().enumerate() {
+                    let _ = write!(
+                        row,
+                        " {} |",
+                        cell(v[i].1, best_class[k].filter(|_| m != MethodId::Oracle), 4)
+                    );
+                }
+                let _ = writeln!(md, "{row}");
+            }
+        }
+        let _ = writeln!(md);
+    }
+
+    // Q2.
+    let envs: Vec<String> = {
+        let mut e: Vec<String> = r.q2.iter().map(|q| q.env.clone()).collect();
+        e.sort();
+        e.dedup();
+        e
+    };
+    if !envs.is_empty() {
+        let _ = writeln!(md, "## Q2: planned paths (lower is better)\n");
+        let _ = writeln!(
+            md,
+            "Environments: E1-E4 the four Dubai large tiles (9 images each), E5 LoveDA, E6 Potsdam, \
+             E7 Vaihingen in false colour (vegetation looks red: the non-visually-canonical case). \
+             Means over every deployment (image x strength x start/goal pair); Hausdorff distance in \
+             planning-grid cells. A method that found no path is counted in `unreached` and left out \
+             of the mean.\n"
+        );
+        let metric = |q: &Q2Record, k: usize| match k {
+            0 => q.hausdorff_cells,
+            1 => q.rho_star,
+            _ => q.rho_hat,
+        };
+        for (k, title) in ["Hausdorff distance (cells)", "rho_star", "rho_hat"]
+            .iter()
+            .enumerate()
+        {
+            let _ = writeln!(md, "### {title}\n");
+            let _ = writeln!(md, "| Method | {} |", envs.join(" | "));
+            let _ = writeln!(md, "|---|{}", "---|".repeat(envs.len()));
+            let table: Vec<Vec<(MethodId, Option<f64>)>> = envs
+                .iter()
+                .map(|e| {
+                    methods
+                        .iter()
+                        .map(|&m| {
+                            let v: Vec<f64> =
+                                r.q2.iter()
+                                    .filter(|q| &q.env == e && q.method == m)
+                                    .filter_map(|q| metric(q, k))
+                                    .collect();
+                            (m, mean(&v))
+                        })
+                        .collect()
+                })
+                .collect();
+            for (i, &m) in methods.iter().enumerate() {
+                let mut row = format!("| {} |", m.label());
+                for col in &table {
+                    let best = best_of(col).filter(|_| m != MethodId::Oracle);
+                    let _ = write!(row, " {} |", cell(col[i].1, best, 2));
+                }
+                let _ = writeln!(md, "{row}");
+            }
+            let _ = writeln!(md);
+        }
+        let unreached: Vec<String> = methods
+            .iter()
+            .filter_map(|&m| {
+                let n =
+                    r.q2.iter()
+                        .filter(|q| q.method == m && q.hausdorff_cells.is_none())
+                        .count();
+                (n > 0).then(|| format!("{}: {n}", m.label()))
+            })
+            .collect();
+        let n_deploy = r.q2.iter().filter(|q| q.method == methods[0]).count();
+        let _ = writeln!(
+            md,
+            "Deployments per method: {n_deploy}; unreached: {}.\n",
+            if unreached.is_empty() {
+                "none".to_string()
+            } else {
+                unreached.join(", ")
+            }
+        );
+    }
+
+    // Q3.
+    let _ = writeln!(md, "## Q3: ablations\n");
+    if !r.q3_context.is_empty() {
+        let _ = writeln!(
+            md,
+            "### Context length (ordering P1, first images of every set; mean total MAE)\n"
+        );
+        let cm: Vec<MethodId> = MethodId::ALL
+            .into_iter()
+            .filter(|m| r.q3_context.iter().any(|q| q.method == *m))
+            .collect();
+        let mut lengths: Vec<String> = Vec::new();
+        for q in &r.q3_context {
+            if !lengths.contains(&q.length) {
+                lengths.push(q.length.clone());
+            }
+        }
+        let _ = writeln!(
+            md,
+            "| Context | mean pairs | {} |",
+            cm.iter().map(|m| m.label()).collect::<Vec<_>>().join(" | ")
+        );
+        let _ = writeln!(md, "|---|---|{}", "---|".repeat(cm.len()));
+        let cols: Vec<Vec<Option<f64>>> = cm
+            .iter()
+            .map(|&m| {
+                lengths
+                    .iter()
+                    .map(|l| {
+                        let v: Vec<f64> = r
+                            .q3_context
+                            .iter()
+                            .filter(|q| &q.length == l && q.method == m)
+                            .map(|q| q.total)
+                            .collect();
+                        mean(&v)
+                    })
+                    .collect()
+            })
+            .collect();
+        for (li, l) in lengths.iter().enumerate() {
+            let pairs: Vec<f64> = r
+                .q3_context
+                .iter()
+                .filter(|q| &q.length == l && q.method == cm[0])
+                .map(|q| q.n_pairs as f64)
+                .collect();
+            let mut row = format!("| {l} | {:.1} |", mean(&pairs).unwrap_or(0.0));
+            for col in &cols {
+                let best = col
+                    .iter()
+                    .flatten()
+                    .fold(None, |a: Option<f64>, &x| Some(a.map_or(x, |a| a.min(x))));
+                let _ = write!(row, " {} |", cell(col[li], best, 4));
+            }
+            let _ = writeln!(md, "{row}");
+        }
+        let _ = writeln!(md);
+    }
+    let _ = writeln!(
+        md,
+        "### Loss and head (Q1 orderings, first images of every set; mean total MAE)\n"
+    );
+    if r.q3_checkpoints.is_empty() {
+        let _ = writeln!(md, "No checkpoint could be evaluated.\n");
+    } else {
+        let mut ckpts: Vec<(String, String, String)> = Vec::new();
+        for q in &r.q3_checkpoints {
+            let key = (q.checkpoint.clone(), q.loss.clone(), q.head.clone());
+            if !ckpts.contains(&key) {
+                ckpts.push(key);
+            }
+        }
+        let set_names: Vec<String> = r.sets.iter().map(|s| s.name.clone()).collect();
+        let _ = writeln!(
+            md,
+            "| Checkpoint | loss | head | {} | mean |",
+            set_names.join(" | ")
+        );
+        let _ = writeln!(md, "|---|---|---|{}---|", "---|".repeat(set_names.len()));
+        let value = |c: &str, set: Option<&str>| {
+            let v: Vec<f64> = r
+                .q3_checkpoints
+                .iter()
+                .filter(|q| q.checkpoint == c && set.is_none_or(|s| q.set == s))
+                .map(|q| q.total)
+                .collect();
+            mean(&v)
+        };
+        let mut cols: Vec<Option<&str>> = set_names.iter().map(|s| Some(s.as_str())).collect();
+        cols.push(None);
+        let bests: Vec<Option<f64>> = cols
+            .iter()
+            .map(|s| {
+                ckpts
+                    .iter()
+                    .filter_map(|(c, _, _)| value(c, *s))
+                    .fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.min(x))))
+            })
+            .collect();
+        for (c, l, h) in &ckpts {
+            let mut row = format!("| {c} | {l} | {h} |");
+            for (k, s) in cols.iter().enumerate() {
+                let _ = write!(row, " {} |", cell(value(c, *s), bests[k], 4));
+            }
+            let _ = writeln!(md, "{row}");
+        }
+        let _ = writeln!(md);
+    }
+    for why in &r.missing_ablations {
+        let _ = writeln!(md, "- Missing: {why}");
+    }
+    let _ = writeln!(md);
+
+    // Runtimes.
+    let _ = writeln!(
+        md,
+        "## Runtimes (this machine, {} threads, working resolution; not deterministic)\n",
+        rt.threads
+    );
+    let _ = writeln!(md, "| Method | seconds per image | images timed |");
+    let _ = writeln!(md, "|---|---|---|");
+    for m in &rt.methods {
+        let _ = writeln!(md, "| {} | {:.3} | {} |", m.method.label(), m.mean_s, m.n);
+    }
+    let _ = writeln!(
+        md,
+        "\nFrozen encoder alone: {:.3} s per image (included above for nearest patch and \
+         segmentation). 40-heading A*: {:.3} s per query ({} queries). Segmentation baseline \
+         training: {:.1} s (0 when cached). Whole run: {:.0} s.\n",
+        rt.encoder_mean_s, rt.planner_mean_s, rt.planner_n, rt.seg_training_s, rt.total_s
+    );
+    if let Some((loss, acc, kinds)) = &r.seg_baseline {
+        let _ = writeln!(
+            md,
+            "Segmentation baseline: {} synthetic kinds, final training loss {loss:.3}, accuracy on \
+             its training cells {:.1}%.\n",
+            kinds.len(),
+            100.0 * acc
+        );
+    }
+
+    // Where SPACER loses.
+    let _ = writeln!(md, "## Where SPACER loses\n");
+    let losses = spacer_losses(r);
+    if !methods.contains(&MethodId::Spacer) {
+        let _ = writeln!(md, "SPACER was not evaluated (no checkpoint).\n");
+    } else if losses.is_empty() {
+        let _ = writeln!(
+            md,
+            "Nowhere: SPACER is best (oracle aside) in every table cell.\n"
+        );
+    } else {
+        for l in losses {
+            let _ = writeln!(md, "- {l}");
+        }
+        let _ = writeln!(md);
+    }
+    if !r.figures.is_empty() {
+        let _ = writeln!(md, "## Figures\n");
+        for f in &r.figures {
+            let _ = writeln!(md, "- [{f}]({f})");
+        }
+        let _ = writeln!(md);
+    }
+    md
+}
+
+/// Every table cell where a non-oracle method beats SPACER.
+pub fn spacer_losses(r: &EvalResults) -> Vec<String> {
+    let mut out = Vec::new();
+    // Q1 totals.
+    let mut q1: BTreeMap<(String, String, MethodId), Vec<f64>> = BTreeMap::new();
+    for q in &r.q1 {
+        q1.entry((q.set.clone(), q.setting.clone(), q.method))
+            .or_default()
+            .push(q.total);
+    }
+    let mut keys: Vec<(String, String)> =
+        q1.keys().map(|(s, p, _)| (s.clone(), p.clone())).collect();
+    keys.dedup();
+    for (set, p) in keys {
+        let Some(sp) = q1
+            .get(&(set.clone(), p.clone(), MethodId::Spacer))
+            .and_then(|v| mean(v))
+        else {
+            continue;
+        };
+        for m in MethodId::ALL {
+            if matches!(m, MethodId::Spacer | MethodId::Oracle) {
+                continue;
+            }
+            if let Some(v) = q1.get(&(set.clone(), p.clone(), m)).and_then(|v| mean(v)) {
+                if v < sp {
+                    out.push(format!(
+                        "Q1 {set} {p}: {} total MAE {v:.4} < SPACER {sp:.4}",
+                        m.label()
+                    ));
+                }
+            }
+        }
+    }
+    // Q2.
+    let mut q2: BTreeMap<(String, usize, MethodId), Vec<f64>> = BTreeMap::new();
+    for q in &r.q2 {
+        for (k, v) in [q.hausdorff_cells, q.rho_star, q.rho_hat]
+            .iter()
+            .enumerate()
+        {
+            if let Some(v) = v {
+                q2.entry((q.env.clone(), k, q.method)).or_default().push(*v);
+            }
+        }
+    }
+    let names = ["Hausdorff", "rho_star", "rho_hat"];
+    let mut keys: Vec<(String, usize)> = q2.keys().map(|(e, k, _)| (e.clone(), *k)).collect();
+    keys.dedup();
+    for (env, k) in keys {
+        let Some(sp) = q2
+            .get(&(env.clone(), k, MethodId::Spacer))
+            .and_then(|v| mean(v))
+        else {
+            continue;
+        };
+        for m in MethodId::ALL {
+            if matches!(m, MethodId::Spacer | MethodId::Oracle) {
+                continue;
+            }
+            if let Some(v) = q2.get(&(env.clone(), k, m)).and_then(|v| mean(v)) {
+                if v < sp - 1e-9 {
+                    out.push(format!(
+                        "Q2 {env} {}: {} {v:.2} < SPACER {sp:.2}",
+                        names[k],
+                        m.label()
+                    ));
+                }
+            }
+        }
+    }
+    out
+}

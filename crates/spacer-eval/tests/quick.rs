@@ -1,0 +1,119 @@
+//! Runs the `--quick` evaluation into a temporary directory with whatever checkpoint exists and
+//! checks its outputs; then checks that a run is byte-identical for a seed.
+
+use std::path::{Path, PathBuf};
+
+use spacer_eval::{run_eval, EvalConfig, MethodId};
+
+fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn eval_dir() -> PathBuf {
+    std::env::var_os("SPACER_EVAL_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join("../shared/eval"))
+}
+
+fn vae_dir() -> Option<PathBuf> {
+    if std::env::var_os("SPACER_VAE_DIR").is_some() {
+        return None;
+    }
+    Some(workspace_root().join("../shared/models/taef2"))
+}
+
+#[test]
+fn quick_run_writes_tables_json_and_figures() {
+    let out = tempfile::tempdir().expect("temp dir");
+    let root = workspace_root();
+    let mut cfg = EvalConfig::quick(&root, eval_dir(), 0);
+    cfg.vae = vae_dir();
+    cfg.out_dir = out.path().to_path_buf();
+    let outcome = run_eval(&cfg).expect("quick evaluation");
+    let r = &outcome.results;
+    assert!(r.quick);
+    assert_eq!(r.sets.len(), 5, "all five sets are evaluated");
+    // Every set has Q1 numbers for the training-free methods, in [0, 1].
+    for set in &r.sets {
+        for m in [MethodId::Oracle, MethodId::NearestPatch] {
+            let n =
+                r.q1.iter()
+                    .filter(|q| q.set == set.name && q.method == m)
+                    .count();
+            assert!(n > 0, "{} has no Q1 row for {:?}", set.name, m);
+        }
+    }
+    assert!(r.q1.iter().all(|q| (0.0..=1.0).contains(&q.total)));
+    // The oracle beats nearest patch on average.
+    let mean = |m: MethodId| {
+        let v: Vec<f64> =
+            r.q1.iter()
+                .filter(|q| q.method == m)
+                .map(|q| q.total)
+                .collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    assert!(mean(MethodId::Oracle) < mean(MethodId::NearestPatch));
+    // Q2 covers the non-Dubai environments; at 128 px a Dubai tile may show a single
+    // clickable class and then has no deployment.
+    for e in ["E5", "E6", "E7"] {
+        assert!(r.q2.iter().any(|q| q.env == e), "no deployment in {e}");
+    }
+    assert!(r
+        .q2
+        .iter()
+        .any(|q| ["E1", "E2", "E3", "E4"].contains(&q.env.as_str())));
+    // SPACER is either evaluated or reported missing, never silently absent.
+    let has_spacer = r.q1.iter().any(|q| q.method == MethodId::Spacer);
+    let missing_spacer = r.missing.iter().any(|(m, _)| *m == MethodId::Spacer);
+    assert!(has_spacer != missing_spacer);
+    let md = std::fs::read_to_string(out.path().join("RESULTS.md")).expect("RESULTS.md");
+    assert!(md.contains("## Q1") && md.contains("## Q2") && md.contains("## Runtimes"));
+    assert!(md.contains("**"), "best values are bold");
+    assert!(out.path().join("results.json").is_file());
+    assert!(out.path().join("runtimes.json").is_file());
+    for f in &r.figures {
+        let img = image::open(out.path().join(f)).expect("figure decodes");
+        assert!(img.width() > 64 && img.height() > 64);
+    }
+    assert!(r.figures.iter().any(|f| f.contains("strength_sweep")));
+    assert!(r.figures.iter().any(|f| f.contains("qualitative")));
+}
+
+#[test]
+fn a_run_is_deterministic_for_a_seed() {
+    // One small set, small resolution, no checkpoint: twice, byte for byte.
+    let root = workspace_root();
+    let src = eval_dir().join("aerial-potsdam");
+    let data = tempfile::tempdir().expect("temp dir");
+    let dst = data.path().join("aerial-potsdam");
+    for sub in ["images", "labels"] {
+        std::fs::create_dir_all(dst.join(sub)).expect("mkdir");
+        for e in std::fs::read_dir(src.join(sub)).expect("read set") {
+            let e = e.expect("entry");
+            std::fs::copy(e.path(), dst.join(sub).join(e.file_name())).expect("copy");
+        }
+    }
+    std::fs::copy(src.join("legend.tsv"), dst.join("legend.tsv")).expect("copy legend");
+    let mut outputs = Vec::new();
+    for _ in 0..2 {
+        let out = tempfile::tempdir().expect("temp dir");
+        let mut cfg = EvalConfig::quick(&root, data.path().to_path_buf(), 7);
+        cfg.vae = vae_dir();
+        cfg.checkpoint = None;
+        cfg.checkpoints_root = None;
+        cfg.synth_data = data.path().join("no-synthetic-data");
+        cfg.max_side = 64;
+        cfg.out_dir = out.path().to_path_buf();
+        let outcome = run_eval(&cfg).expect("evaluation");
+        let json = std::fs::read(out.path().join("results.json")).expect("results.json");
+        let figs: Vec<Vec<u8>> = outcome
+            .results
+            .figures
+            .iter()
+            .map(|f| std::fs::read(out.path().join(f)).expect("figure"))
+            .collect();
+        outputs.push((json, figs));
+    }
+    assert!(outputs[0] == outputs[1], "same seed, different outputs");
+}
