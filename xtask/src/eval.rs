@@ -33,7 +33,7 @@ pub(crate) struct Args {
     /// Output directory.
     #[arg(long, default_value = "docs/results")]
     out: PathBuf,
-    /// Working resolution: longest image side in pixels (default 256, quick 128).
+    /// Working resolution: longest image side in pixels (default 192, quick 128).
     #[arg(long)]
     max_side: Option<u32>,
 }

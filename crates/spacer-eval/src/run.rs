@@ -93,7 +93,7 @@ impl EvalConfig {
             out_dir: workspace_root.join("docs/results"),
             seed,
             quick: false,
-            max_side: 256,
+            max_side: 192,
             images_per_set: None,
             q3_images_per_set: 4,
             click: ClickConfig::default(),

@@ -264,8 +264,16 @@ pub struct TrainConfig {
     /// Log the losses every this many steps.
     #[serde(default = "default_log_every")]
     pub log_every: u64,
+    /// Start the decoder head at a uniform grey costmap: the UNet's output convolution gets the
+    /// frozen encoder's latent of a 0.5 grey image as its bias and its random weights scaled by
+    /// this factor (1 = plain random initialisation). See docs/MODEL.md, "Initialisation".
+    #[serde(default = "default_out_init_scale")]
+    pub out_init_scale: f64,
 }
 
+fn default_out_init_scale() -> f64 {
+    0.1
+}
 fn default_train_version() -> u32 {
     TRAIN_CONFIG_VERSION
 }
@@ -351,6 +359,7 @@ impl Default for TrainConfig {
             val_every: default_val_every(),
             checkpoint_every: default_ckpt_every(),
             log_every: default_log_every(),
+            out_init_scale: default_out_init_scale(),
         }
     }
 }
@@ -382,6 +391,12 @@ impl TrainConfig {
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad(format!("lr must be finite and > 0, got {}", self.lr));
+        }
+        if !(self.out_init_scale.is_finite() && self.out_init_scale >= 0.0) {
+            return bad(format!(
+                "out_init_scale must be finite and >= 0, got {}",
+                self.out_init_scale
+            ));
         }
         if !(0.0..=1.0).contains(&self.min_lr_fraction) {
             return bad("min_lr_fraction must be in [0, 1]".into());

@@ -458,10 +458,49 @@ fn append_log(path: &Path, record: &LogRecord) -> Result<()> {
 }
 
 /// Builds the network of `cfg` with seeded initial weights.
-pub fn init_network(cfg: &TrainConfig, device: &Device) -> Result<(ParamStore, SpacerNet)> {
+///
+/// With the decoder head and `vae` given, the UNet starts at a uniform grey costmap (see
+/// [`TrainConfig::out_init_scale`]), so that the first steps do not spend themselves undoing a
+/// random decoded image; the light head starts with a bias of 0.5 (mid cost) likewise.
+pub fn init_network(
+    cfg: &TrainConfig,
+    vae: Option<&TinyAutoencoder>,
+    device: &Device,
+) -> Result<(ParamStore, SpacerNet)> {
     let store = ParamStore::new(cfg.seed);
     let net = SpacerNet::new(store.var_builder(device), &cfg.model)?;
+    match (cfg.model.head, vae) {
+        (HeadKind::Decoder, Some(vae)) => start_at_grey(&store, vae, cfg.out_init_scale, device)?,
+        (HeadKind::Light, _) => {
+            for (name, var) in store.named() {
+                if name == "light_head.conv2.bias" {
+                    var.set(&var.as_tensor().ones_like()?.affine(0.5, 0.0)?)?;
+                }
+            }
+        }
+        (HeadKind::Decoder, None) => {}
+    }
     Ok((store, net))
+}
+
+/// Sets the UNet's output convolution to emit the latent of a 0.5 grey image (its bias) plus
+/// `scale` times its random initial response.
+fn start_at_grey(
+    store: &ParamStore,
+    vae: &TinyAutoencoder,
+    scale: f64,
+    device: &Device,
+) -> Result<()> {
+    let grey = Tensor::full(0.5f32, (1, 64, 64, 3), device)?;
+    let latent = vae.encode(&grey)?.mean((0, 1, 2))?;
+    for (name, var) in store.named() {
+        if name == "unet.conv_out.bias" {
+            var.set(&latent.reshape(var.dims())?)?;
+        } else if name == "unet.conv_out.weight" {
+            var.set(&(var.as_tensor() * scale)?)?;
+        }
+    }
+    Ok(())
 }
 
 /// Trains (or resumes training of) a SPACER network on `train`, validating on `val`.
@@ -488,7 +527,7 @@ pub fn train(
     let device = train_set.image_latents.device().clone();
     let out = &opts.out_dir;
     std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
-    let (store, net) = init_network(cfg, &device)?;
+    let (store, net) = init_network(cfg, vae, &device)?;
     let n_params = store.n_params();
     tracing::info!(n_params, "SPACER network built");
     let vars = store.named();
