@@ -103,3 +103,77 @@ fn a_tiny_light_model_learns() {
         "loss did not fall: first {head:.4}, last {tail:.4}"
     );
 }
+
+#[test]
+fn the_latent_cache_keeps_each_patch_with_its_scene_and_terrain() {
+    // What the model learns from is only as good as this bookkeeping: every cached patch
+    // latent must be the encoding of that scene's patch, and every pair's label ids must name
+    // the terrains under its patches.
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    tiny_dataset(&data, 4, 32, 5);
+    let vae = vae();
+    let dev = candle_core::Device::Cpu;
+    let ds = spacer_synth::Dataset::open(&data).expect("dataset");
+    let set = spacer_model::load_or_build(&ds, None, 16, &vae, &tmp.path().join("cache"), &dev)
+        .expect("latents");
+    assert_eq!(set.scenes.len(), 4);
+    let max_diff = |a: &candle_core::Tensor, b: &candle_core::Tensor| -> f32 {
+        (a - b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f32>())
+            .expect("difference")
+    };
+    let mut rect_patches = 0;
+    for (i, rec) in set.scenes.iter().enumerate() {
+        let s = ds.get(i).expect("sample");
+        let img = spacer_model::encode_images(&vae, std::slice::from_ref(&s.image), 1, &dev)
+            .expect("encode image");
+        let cached = set.image_latents.get(i).expect("image latent");
+        assert!(max_diff(&img.squeeze(0).expect("squeeze"), &cached) < 1e-5);
+        assert_eq!(rec.pairs.len(), s.context.pairs.len(), "scene {i}");
+        for (j, (cp, p)) in rec.pairs.iter().zip(&s.context.pairs).enumerate() {
+            assert_eq!(Some(cp.target.preferred_label), p.preferred_terrain);
+            assert_eq!(Some(cp.target.other_label), p.other_terrain);
+            assert_eq!(cp.target.strength, p.strength);
+            for (patch, idx, terrain) in [
+                (&p.preferred, cp.preferred_patch, p.preferred_terrain),
+                (&p.other, cp.other_patch, p.other_terrain),
+            ] {
+                let crop = spacer_model::patch_image(patch, &s.image, 16).expect("patch");
+                let want = spacer_model::encode_images(&vae, &[crop], 1, &dev).expect("encode");
+                let got = set.patch_latents.get(idx).expect("patch latent");
+                assert!(
+                    max_diff(&want.squeeze(0).expect("squeeze"), &got) < 1e-5,
+                    "scene {i} pair {j}: cached patch latent {idx} is not this patch"
+                );
+                if let spacer_prefs::Patch::Rect {
+                    x,
+                    y,
+                    width,
+                    height,
+                } = patch
+                {
+                    rect_patches += 1;
+                    let (w, _) = s.size;
+                    let mut inside = 0usize;
+                    let mut total = 0usize;
+                    for yy in *y..y + height {
+                        for xx in *x..x + width {
+                            total += 1;
+                            let l = s.labels[(yy * w + xx) as usize];
+                            inside += usize::from(Some(u32::from(l)) == terrain);
+                        }
+                    }
+                    assert!(
+                        inside * 2 > total,
+                        "scene {i} pair {j}: only {inside} of {total} patch pixels carry terrain {terrain:?}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(rect_patches > 0, "no in-image patch was checked");
+}
