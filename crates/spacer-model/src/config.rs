@@ -22,6 +22,19 @@ pub enum HeadKind {
     Light,
 }
 
+/// How the context encoder lays out the tokens of one scaled preference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ContextLayout {
+    /// The paper's tuple as one token per patch position:
+    /// `proj([F_I(t1), F_I(t2), alpha v_strong + (1 - alpha) v_weak])`.
+    Pair,
+    /// Experimental: each side of the pair gets its own tokens,
+    /// `proj([F_I(t), strength embedding]) + side embedding` (preferred / other), so that one
+    /// attention head can tell which side a pixel resembles. See docs/MODEL.md.
+    Side,
+}
+
 /// Sizes of the SPACER network (context encoder and latent UNet).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -60,6 +73,13 @@ pub struct ModelConfig {
     /// Channels of the light head's hidden layer (used by [`HeadKind::Light`] only).
     #[serde(default = "default_light_channels")]
     pub light_head_channels: usize,
+    /// Token layout of the context encoder (default: the paper's [`ContextLayout::Pair`]).
+    #[serde(default = "default_context_layout")]
+    pub context_layout: ContextLayout,
+}
+
+fn default_context_layout() -> ContextLayout {
+    ContextLayout::Pair
 }
 
 fn default_model_version() -> u32 {
@@ -110,6 +130,7 @@ impl Default for ModelConfig {
             patch_px: default_patch_px(),
             head: default_head(),
             light_head_channels: default_light_channels(),
+            context_layout: default_context_layout(),
         }
     }
 }

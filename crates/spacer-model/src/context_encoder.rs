@@ -4,7 +4,7 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::attention::ContextTokens;
-use crate::config::ModelConfig;
+use crate::config::{ContextLayout, ModelConfig};
 
 /// Additive attention bias of padded tokens.
 const MASKED: f32 = -1e9;
@@ -67,6 +67,8 @@ pub struct ContextEncoder {
     v_strong: Tensor,
     v_weak: Tensor,
     proj: Linear,
+    /// Side embeddings `(preferred, other)` of [`ContextLayout::Side`].
+    sides: Option<(Tensor, Tensor)>,
     span: tracing::Span,
 }
 
@@ -78,11 +80,21 @@ impl ContextEncoder {
             mean: 0.0,
             stdev: 1.0,
         };
-        let width = 2 * cfg.latent_channels + cfg.strength_dim;
+        let (width, sides) = match cfg.context_layout {
+            ContextLayout::Pair => (2 * cfg.latent_channels + cfg.strength_dim, None),
+            ContextLayout::Side => (
+                cfg.latent_channels + cfg.strength_dim,
+                Some((
+                    vb.get_with_hints(cfg.context_dim, "side_preferred", init)?,
+                    vb.get_with_hints(cfg.context_dim, "side_other", init)?,
+                )),
+            ),
+        };
         Ok(Self {
             v_strong: vb.get_with_hints(cfg.strength_dim, "v_strong", init)?,
             v_weak: vb.get_with_hints(cfg.strength_dim, "v_weak", init)?,
             proj: candle_nn::linear(width, cfg.context_dim, vb.pp("proj"))?,
+            sides,
             span: tracing::span!(tracing::Level::TRACE, "context_encoder"),
         })
     }
@@ -95,7 +107,9 @@ impl ContextEncoder {
             .broadcast_add(&one_minus.broadcast_mul(&self.v_weak.unsqueeze(0)?)?)
     }
 
-    /// Context tokens `(batch, pairs * p * p, context_dim)` and their key-padding mask.
+    /// Context tokens `(batch, pairs * p * p, context_dim)` (twice as many for
+    /// [`ContextLayout::Side`]: the preferred side's, then the other side's) and their
+    /// key-padding mask.
     pub fn forward(&self, ctx: &ContextBatch) -> Result<ContextTokens> {
         let _enter = self.span.enter();
         let (b, k, p, _, c) = ctx.preferred.dims5()?;
@@ -108,16 +122,34 @@ impl ContextEncoder {
             .reshape((b, k, 1, e))?
             .broadcast_as((b, k, p * p, e))?
             .reshape((b, n_tok, e))?;
-        let x = Tensor::cat(&[&pref, &other, &emb], 2)?;
-        let tokens = self.proj.forward(&x)?;
-        let mut bias = Vec::with_capacity(b * n_tok);
+        let (tokens, copies) = match &self.sides {
+            None => (
+                self.proj
+                    .forward(&Tensor::cat(&[&pref, &other, &emb], 2)?)?,
+                1,
+            ),
+            Some((side_pref, side_other)) => {
+                let tp = self
+                    .proj
+                    .forward(&Tensor::cat(&[&pref, &emb], 2)?)?
+                    .broadcast_add(side_pref)?;
+                let to = self
+                    .proj
+                    .forward(&Tensor::cat(&[&other, &emb], 2)?)?
+                    .broadcast_add(side_other)?;
+                (Tensor::cat(&[&tp, &to], 1)?, 2)
+            }
+        };
+        let mut bias = Vec::with_capacity(b * n_tok * copies);
         for &len in &ctx.lengths {
-            for i in 0..k {
-                let v = if i < len { 0.0 } else { MASKED };
-                bias.extend(std::iter::repeat_n(v, p * p));
+            for _ in 0..copies {
+                for i in 0..k {
+                    let v = if i < len { 0.0 } else { MASKED };
+                    bias.extend(std::iter::repeat_n(v, p * p));
+                }
             }
         }
-        let mask_bias = Tensor::from_vec(bias, (b, 1, 1, n_tok), ctx.preferred.device())?
+        let mask_bias = Tensor::from_vec(bias, (b, 1, 1, n_tok * copies), ctx.preferred.device())?
             .to_dtype(DType::F32)?;
         Ok(ContextTokens { tokens, mask_bias })
     }
@@ -139,6 +171,42 @@ mod tests {
         for ((mid, weak), strong) in rows[2].iter().zip(&rows[0]).zip(&rows[1]) {
             assert!((mid - 0.5 * (weak + strong)).abs() < 1e-6);
         }
+        Ok(())
+    }
+
+    #[test]
+    fn side_layout_gives_each_side_its_own_masked_tokens() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig {
+            context_layout: ContextLayout::Side,
+            ..ModelConfig::default()
+        };
+        let store = ParamStore::new(2);
+        let enc = ContextEncoder::new(store.var_builder(&dev), &cfg)?;
+        let lat = |v: f64| Tensor::ones((4, 4, 32), DType::F32, &dev)? * v;
+        let scenes = vec![
+            vec![(lat(1.0)?, lat(-1.0)?, 0.3)],
+            vec![(lat(0.5)?, lat(2.0)?, 0.1), (lat(1.0)?, lat(-1.0)?, 0.9)],
+        ];
+        let batch = ContextBatch::from_pairs(&scenes, &dev)?;
+        let t = enc.forward(&batch)?;
+        assert_eq!(t.tokens.dims(), &[2, 64, cfg.context_dim]);
+        let m = t.mask_bias.flatten_all()?.to_vec1::<f32>()?;
+        // Scene 0 has one pair of two: per side, 16 real tokens then 16 padded ones.
+        assert_eq!(
+            (m[15], m[16], m[32 + 15], m[32 + 16]),
+            (0.0, MASKED, 0.0, MASKED)
+        );
+        assert!(m[64..].iter().all(|&v| v == 0.0));
+        // Swapping the sides of a pair changes its tokens (the side embeddings differ).
+        let swapped = ContextBatch::from_pairs(&[vec![(lat(-1.0)?, lat(1.0)?, 0.3)]], &dev)?;
+        let a = enc.forward(&ContextBatch::from_pairs(&scenes[..1], &dev)?)?;
+        let b = enc.forward(&swapped)?;
+        let d = (a.tokens - b.tokens)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert!(d > 1e-3, "side embeddings had no effect ({d})");
         Ok(())
     }
 

@@ -39,7 +39,8 @@ pub use checkpoint::{
     WEIGHTS_FILE,
 };
 pub use config::{
-    HeadKind, LossMode, ModelConfig, TrainConfig, MODEL_CONFIG_VERSION, TRAIN_CONFIG_VERSION,
+    ContextLayout, HeadKind, LossMode, ModelConfig, TrainConfig, MODEL_CONFIG_VERSION,
+    TRAIN_CONFIG_VERSION,
 };
 pub use context_encoder::{ContextBatch, ContextEncoder};
 pub use infer::{load_taef2, resize_costmap, Costmap, MultiscaleConfig, Spacer};
