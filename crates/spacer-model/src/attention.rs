@@ -1,8 +1,9 @@
 //! Multi-head attention blocks on NHWC feature maps: self-attention over pixels and cross-attention to the context tokens (with a key-padding mask).
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::{Init, Linear, VarBuilder};
 
+use crate::config::MATCH_SCALE_INIT;
 use crate::nn::{silu, GroupNorm};
 
 /// Context tokens with their additive key mask.
@@ -12,18 +13,20 @@ pub struct ContextTokens {
     pub tokens: Tensor,
     /// `(batch, 1, 1, tokens)`: 0 for real tokens, a large negative number for padding.
     pub mask_bias: Tensor,
+    /// Mean frozen-encoder latent of each token's patch, `(batch, tokens, latent_channels)`,
+    /// for [`crate::ModelConfig::latent_matching`].
+    pub match_keys: Option<Tensor>,
 }
 
-/// Scaled dot-product attention of `q (b, h, n, d)` over `k, v (b, h, m, d)`, with an optional
-/// additive bias broadcast to `(b, h, n, m)`.
-fn attend(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+/// Scaled dot-product attention of `q (b, h, n, d)` over `k, v (b, h, m, d)`, with additive
+/// biases broadcast to `(b, h, n, m)`.
+fn attend(q: &Tensor, k: &Tensor, v: &Tensor, biases: &[&Tensor]) -> Result<Tensor> {
     let d = q.dim(D::Minus1)?;
     let scale = 1.0 / (d as f64).sqrt();
-    let scores = (q.matmul(&k.t()?.contiguous()?)? * scale)?;
-    let scores = match bias {
-        Some(b) => scores.broadcast_add(b)?,
-        None => scores,
-    };
+    let mut scores = (q.matmul(&k.t()?.contiguous()?)? * scale)?;
+    for b in biases {
+        scores = scores.broadcast_add(b)?;
+    }
     let weights = candle_nn::ops::softmax_last_dim(&scores)?;
     weights.matmul(v)
 }
@@ -74,7 +77,7 @@ impl Module for SelfAttention {
         let q = split_heads(&qkv.narrow(2, 0, c)?, self.heads)?;
         let k = split_heads(&qkv.narrow(2, c, c)?, self.heads)?;
         let v = split_heads(&qkv.narrow(2, 2 * c, c)?, self.heads)?;
-        let a = merge_heads(&attend(&q, &k, &v, None)?)?;
+        let a = merge_heads(&attend(&q, &k, &v, &[])?)?;
         let o = self.out.forward(&a)?.reshape((b, h, w, c))?;
         x + o
     }
@@ -91,20 +94,33 @@ pub struct CrossAttention {
     mlp_norm: GroupNorm,
     mlp_in: Linear,
     mlp_out: Linear,
+    /// Per-head scale `(1, heads, 1, 1)` of the latent-matching scores, when enabled.
+    match_scale: Option<Tensor>,
     heads: usize,
     span: tracing::Span,
 }
 
 impl CrossAttention {
-    /// Builds the block for `channels` channels attending to tokens of width `context_dim`.
+    /// Builds the block for `channels` channels attending to tokens of width `context_dim`;
+    /// `latent_matching` adds the learned per-head scale of the matching scores.
     pub fn new(
         vb: VarBuilder,
         channels: usize,
         context_dim: usize,
         heads: usize,
         groups: usize,
+        latent_matching: bool,
     ) -> Result<Self> {
+        let match_scale = if latent_matching {
+            Some(
+                vb.get_with_hints(heads, "match_scale", Init::Const(MATCH_SCALE_INIT))?
+                    .reshape((1, heads, 1, 1))?,
+            )
+        } else {
+            None
+        };
         Ok(Self {
+            match_scale,
             norm: GroupNorm::new(vb.pp("norm"), groups, channels, 1e-5)?,
             q: candle_nn::linear(channels, channels, vb.pp("q"))?,
             kv: candle_nn::linear(context_dim, 2 * channels, vb.pp("kv"))?,
@@ -117,8 +133,15 @@ impl CrossAttention {
         })
     }
 
-    /// Applies the block to `x (b, h, w, c)` with the context `ctx`.
-    pub fn forward(&self, x: &Tensor, ctx: &ContextTokens) -> Result<Tensor> {
+    /// Applies the block to `x (b, h, w, c)` with the context `ctx`; `similarity (b, 1, h*w,
+    /// tokens)` is the latent-matching cosine of every pixel and token (used when the block was
+    /// built with latent matching, and then required).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        ctx: &ContextTokens,
+        similarity: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let _enter = self.span.enter();
         let (b, h, w, c) = x.dims4()?;
         let t = self.norm.forward(x)?.reshape((b, h * w, c))?;
@@ -126,7 +149,18 @@ impl CrossAttention {
         let kv = self.kv.forward(&ctx.tokens)?;
         let k = split_heads(&kv.narrow(2, 0, c)?, self.heads)?;
         let v = split_heads(&kv.narrow(2, c, c)?, self.heads)?;
-        let a = merge_heads(&attend(&q, &k, &v, Some(&ctx.mask_bias))?)?;
+        let matching = match (&self.match_scale, similarity) {
+            (Some(scale), Some(sim)) => Some(sim.broadcast_mul(scale)?),
+            (Some(_), None) => {
+                candle_core::bail!(
+                    "this cross-attention block matches latents but got no similarity"
+                )
+            }
+            (None, _) => None,
+        };
+        let mut biases = vec![&ctx.mask_bias];
+        biases.extend(matching.as_ref());
+        let a = merge_heads(&attend(&q, &k, &v, &biases)?)?;
         let y = (x + self.out.forward(&a)?.reshape((b, h, w, c))?)?;
         let m = self.mlp_norm.forward(&y)?.reshape((b, h * w, c))?;
         let m = self
@@ -147,22 +181,27 @@ mod tests {
     fn padded_tokens_do_not_change_the_output() -> Result<()> {
         let dev = Device::Cpu;
         let store = ParamStore::new(3);
-        let block = CrossAttention::new(store.var_builder(&dev).pp("x"), 8, 6, 2, 4)?;
+        let block = CrossAttention::new(store.var_builder(&dev).pp("x"), 8, 6, 2, 4, false)?;
         let x = Tensor::randn(0f32, 1.0, (1, 2, 2, 8), &dev)?;
         let real = Tensor::randn(0f32, 1.0, (1, 3, 6), &dev)?;
         let junk = Tensor::randn(0f32, 5.0, (1, 2, 6), &dev)?;
         let short = ContextTokens {
             tokens: real.clone(),
             mask_bias: Tensor::zeros((1, 1, 1, 3), DType::F32, &dev)?,
+            match_keys: None,
         };
         let mask = Tensor::new(&[0f32, 0.0, 0.0, -1e9, -1e9], &dev)?.reshape((1, 1, 1, 5))?;
         let padded = ContextTokens {
             tokens: Tensor::cat(&[&real, &junk], 1)?,
             mask_bias: mask,
+            match_keys: None,
         };
-        let a = block.forward(&x, &short)?.flatten_all()?.to_vec1::<f32>()?;
+        let a = block
+            .forward(&x, &short, None)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let b = block
-            .forward(&x, &padded)?
+            .forward(&x, &padded, None)?
             .flatten_all()?
             .to_vec1::<f32>()?;
         for (p, q) in a.iter().zip(&b) {

@@ -50,7 +50,7 @@ pub struct TrainState {
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
-    serde_json::from_str(&text).map_err(|source| Error::Json {
+    crate::config::from_json_migrating(&text).map_err(|source| Error::Json {
         path: path.to_path_buf(),
         source,
     })

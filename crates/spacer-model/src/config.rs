@@ -6,8 +6,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
-/// Version of the on-disk model config format.
-pub const MODEL_CONFIG_VERSION: u32 = 1;
+/// Version of the on-disk model config format. Version 2 made the context layout
+/// [`ContextLayout::Side`] with [`ModelConfig::latent_matching`] the default; version 1 files
+/// (which predate both fields, or left them at their version-1 defaults) are read with
+/// [`migrate_model_configs`].
+pub const MODEL_CONFIG_VERSION: u32 = 2;
 /// Version of the on-disk training config format.
 pub const TRAIN_CONFIG_VERSION: u32 = 1;
 
@@ -73,13 +76,61 @@ pub struct ModelConfig {
     /// Channels of the light head's hidden layer (used by [`HeadKind::Light`] only).
     #[serde(default = "default_light_channels")]
     pub light_head_channels: usize,
-    /// Token layout of the context encoder (default: the paper's [`ContextLayout::Pair`]).
+    /// Token layout of the context encoder (default [`ContextLayout::Side`], which latent
+    /// matching needs; [`ContextLayout::Pair`] is the paper's tuple read literally).
     #[serde(default = "default_context_layout")]
     pub context_layout: ContextLayout,
+    /// Latent matching in the cross-attention (needs [`ContextLayout::Side`]): every block adds
+    /// `s_h * cos(z(x) - mu, z(t) - mu)` to its attention scores, the cosine between the frozen
+    /// encoder's latent at pixel `x` (average-pooled to the block's level) and the mean latent of
+    /// token `t`'s patch, both centred on the image's mean latent `mu`; `s_h` is a learned scale
+    /// per head (starts at [`MATCH_SCALE_INIT`]). See docs/MODEL.md, "Latent matching".
+    #[serde(default = "default_latent_matching")]
+    pub latent_matching: bool,
 }
 
+/// Initial value of the learned per-head scale of [`ModelConfig::latent_matching`].
+pub const MATCH_SCALE_INIT: f64 = 10.0;
+
 fn default_context_layout() -> ContextLayout {
-    ContextLayout::Pair
+    ContextLayout::Side
+}
+fn default_latent_matching() -> bool {
+    true
+}
+
+/// Upgrades every model config inside a parsed JSON document (the value of any `"model"` key,
+/// at any depth) from version 1 to the current version: a missing `context_layout` meant
+/// `"pair"` and a missing `latent_matching` meant `false` there. Later versions are left as
+/// they are (and rejected by [`ModelConfig::validate`] if unknown).
+pub fn migrate_model_configs(value: &mut serde_json::Value) {
+    let serde_json::Value::Object(map) = value else {
+        return;
+    };
+    if let Some(serde_json::Value::Object(model)) = map.get_mut("model") {
+        if model.get("version").and_then(serde_json::Value::as_u64) == Some(1) {
+            model
+                .entry("context_layout")
+                .or_insert_with(|| "pair".into());
+            model
+                .entry("latent_matching")
+                .or_insert_with(|| false.into());
+            model.insert("version".into(), MODEL_CONFIG_VERSION.into());
+        }
+    }
+    for child in map.values_mut() {
+        migrate_model_configs(child);
+    }
+}
+
+/// Parses a JSON document holding model configs, migrating old ones
+/// ([`migrate_model_configs`]).
+pub(crate) fn from_json_migrating<T: serde::de::DeserializeOwned>(
+    text: &str,
+) -> serde_json::Result<T> {
+    let mut value: serde_json::Value = serde_json::from_str(text)?;
+    migrate_model_configs(&mut value);
+    serde_json::from_value(value)
 }
 
 fn default_model_version() -> u32 {
@@ -131,6 +182,7 @@ impl Default for ModelConfig {
             head: default_head(),
             light_head_channels: default_light_channels(),
             context_layout: default_context_layout(),
+            latent_matching: default_latent_matching(),
         }
     }
 }
@@ -191,6 +243,13 @@ impl ModelConfig {
         }
         if self.light_head_channels == 0 {
             return bad("light_head_channels must be at least 1".into());
+        }
+        if self.latent_matching && self.context_layout != ContextLayout::Side {
+            return bad(
+                "latent_matching needs context_layout \"side\" (a token must show one patch); \
+                 set both, or turn latent_matching off"
+                    .into(),
+            );
         }
         Ok(())
     }
@@ -389,7 +448,7 @@ impl TrainConfig {
     /// Reads a config from a JSON file and validates it.
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
-        let cfg: Self = serde_json::from_str(&text).map_err(|source| Error::Json {
+        let cfg: Self = from_json_migrating(&text).map_err(|source| Error::Json {
             path: path.to_path_buf(),
             source,
         })?;
@@ -483,6 +542,43 @@ mod tests {
         assert!((cfg.lr_at(9) - cfg.lr).abs() < 1e-12);
         assert!(cfg.lr_at(50) < cfg.lr_at(10));
         assert!((cfg.lr_at(100) - cfg.lr * cfg.min_lr_fraction).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_version_1_model_config_reads_as_the_pair_layout_without_matching() {
+        let old = r#"{"version": 1, "model": {"version": 1, "head": "light"}, "seed": 3}"#;
+        let cfg: TrainConfig = from_json_migrating(old).expect("a version 1 config parses");
+        assert_eq!(cfg.model.version, MODEL_CONFIG_VERSION);
+        assert_eq!(cfg.model.context_layout, ContextLayout::Pair);
+        assert!(!cfg.model.latent_matching);
+        assert_eq!(cfg.model.head, HeadKind::Light);
+        // Fields a version 1 file does name are kept.
+        let named =
+            r#"{"model": {"version": 1, "context_layout": "side", "latent_matching": true}}"#;
+        let cfg: TrainConfig = from_json_migrating(named).expect("parses");
+        assert_eq!(cfg.model.context_layout, ContextLayout::Side);
+        assert!(cfg.model.latent_matching);
+        // A current file without the fields gets the current defaults.
+        let new: TrainConfig =
+            from_json_migrating(r#"{"model": {"head": "light"}}"#).expect("parses");
+        assert_eq!(new.model.context_layout, ContextLayout::Side);
+        assert!(new.model.latent_matching);
+    }
+
+    #[test]
+    fn latent_matching_needs_the_side_layout() {
+        let cfg = ModelConfig {
+            context_layout: ContextLayout::Pair,
+            ..ModelConfig::default()
+        };
+        let err = cfg.validate().expect_err("pair tokens show two patches");
+        assert!(err.to_string().contains("latent_matching"), "{err}");
+        let off = ModelConfig {
+            latent_matching: false,
+            ..cfg
+        };
+        off.validate()
+            .expect("the pair layout without matching is valid");
     }
 
     #[test]

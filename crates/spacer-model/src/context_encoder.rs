@@ -69,6 +69,8 @@ pub struct ContextEncoder {
     proj: Linear,
     /// Side embeddings `(preferred, other)` of [`ContextLayout::Side`].
     sides: Option<(Tensor, Tensor)>,
+    /// Whether the tokens carry their patches' mean latents ([`ModelConfig::latent_matching`]).
+    latent_matching: bool,
     span: tracing::Span,
 }
 
@@ -95,6 +97,7 @@ impl ContextEncoder {
             v_weak: vb.get_with_hints(cfg.strength_dim, "v_weak", init)?,
             proj: candle_nn::linear(width, cfg.context_dim, vb.pp("proj"))?,
             sides,
+            latent_matching: cfg.latent_matching,
             span: tracing::span!(tracing::Level::TRACE, "context_encoder"),
         })
     }
@@ -151,7 +154,26 @@ impl ContextEncoder {
         }
         let mask_bias = Tensor::from_vec(bias, (b, 1, 1, n_tok * copies), ctx.preferred.device())?
             .to_dtype(DType::F32)?;
-        Ok(ContextTokens { tokens, mask_bias })
+        let match_keys = if self.latent_matching {
+            // Each token's key is its patch's mean latent, in the token order above.
+            let mean = |t: &Tensor| -> Result<Tensor> {
+                t.reshape((b, k, p * p, c))?
+                    .mean_keepdim(2)?
+                    .broadcast_as((b, k, p * p, c))?
+                    .reshape((b, n_tok, c))
+            };
+            Some(Tensor::cat(
+                &[&mean(&ctx.preferred)?, &mean(&ctx.other)?],
+                1,
+            )?)
+        } else {
+            None
+        };
+        Ok(ContextTokens {
+            tokens,
+            mask_bias,
+            match_keys,
+        })
     }
 }
 
@@ -159,6 +181,7 @@ impl ContextEncoder {
 mod tests {
     use super::*;
     use crate::params::ParamStore;
+    use candle_core::IndexOp;
 
     #[test]
     fn strength_embedding_interpolates() -> Result<()> {
@@ -198,6 +221,11 @@ mod tests {
             (0.0, MASKED, 0.0, MASKED)
         );
         assert!(m[64..].iter().all(|&v| v == 0.0));
+        // Latent matching keys: each token carries its own patch's mean latent.
+        let keys = t.match_keys.as_ref().expect("matching is on by default");
+        assert_eq!(keys.dims(), &[2, 64, 32]);
+        let k = keys.i((1, .., 0))?.to_vec1::<f32>()?;
+        assert_eq!((k[0], k[16], k[32], k[48]), (0.5, 1.0, 2.0, -1.0));
         // Swapping the sides of a pair changes its tokens (the side embeddings differ).
         let swapped = ContextBatch::from_pairs(&[vec![(lat(-1.0)?, lat(1.0)?, 0.3)]], &dev)?;
         let a = enc.forward(&ContextBatch::from_pairs(&scenes[..1], &dev)?)?;
@@ -213,7 +241,11 @@ mod tests {
     #[test]
     fn tokens_and_mask_have_the_padded_shape() -> Result<()> {
         let dev = Device::Cpu;
-        let cfg = ModelConfig::default();
+        let cfg = ModelConfig {
+            context_layout: ContextLayout::Pair,
+            latent_matching: false,
+            ..ModelConfig::default()
+        };
         let store = ParamStore::new(1);
         let enc = ContextEncoder::new(store.var_builder(&dev), &cfg)?;
         let lat = || Tensor::zeros((4, 4, 32), DType::F32, &dev);

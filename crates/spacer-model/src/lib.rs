@@ -39,8 +39,8 @@ pub use checkpoint::{
     WEIGHTS_FILE,
 };
 pub use config::{
-    ContextLayout, HeadKind, LossMode, ModelConfig, TrainConfig, MODEL_CONFIG_VERSION,
-    TRAIN_CONFIG_VERSION,
+    migrate_model_configs, ContextLayout, HeadKind, LossMode, ModelConfig, TrainConfig,
+    MATCH_SCALE_INIT, MODEL_CONFIG_VERSION, TRAIN_CONFIG_VERSION,
 };
 pub use context_encoder::{ContextBatch, ContextEncoder};
 pub use infer::{load_taef2, resize_costmap, Costmap, MultiscaleConfig, Spacer};

@@ -1,6 +1,6 @@
 //! The latent conditional UNet `U` (NHWC): ResNet blocks with group norm and SiLU, cross-attention to the context on every level, self-attention where configured, skip connections.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::attention::{ContextTokens, CrossAttention, SelfAttention};
@@ -110,18 +110,52 @@ impl Stage {
                 cfg.context_dim,
                 cfg.heads,
                 cfg.groups,
+                cfg.latent_matching,
             )?,
         })
     }
 
-    fn forward(&self, x: &Tensor, ctx: &ContextTokens) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, ctx: &ContextTokens, sim: Option<&Tensor>) -> Result<Tensor> {
         let h = self.res.forward(x)?;
         let h = match &self.self_attn {
             Some(a) => a.forward(&h)?,
             None => h,
         };
-        self.cross.forward(&h, ctx)
+        self.cross.forward(&h, ctx, sim)
     }
+}
+
+/// Unit vectors along the last axis (a zero vector stays zero).
+fn unit(x: &Tensor) -> Result<Tensor> {
+    let norm = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.affine(1.0, 1e-6)?;
+    x.broadcast_div(&norm)
+}
+
+/// 2x2 average pooling of an NHWC map with even sides.
+fn avg_pool2x(x: &Tensor) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    x.reshape((b, h / 2, 2, w / 2, 2, c))?.mean(4)?.mean(2)
+}
+
+/// The latent-matching cosines of every level, finest first: `(b, 1, h_l * w_l, tokens)` between
+/// the image latents `z (b, h, w, c)`, average-pooled to the level, and the tokens' patch
+/// latents `keys (b, tokens, c)`, both centred on the image's mean latent. Constant with respect
+/// to the trainable weights (the latents are the frozen encoder's).
+fn matching_similarities(z: &Tensor, keys: &Tensor, levels: usize) -> Result<Vec<Tensor>> {
+    let (b, h, w, c) = z.dims4()?;
+    let mu = z.reshape((b, h * w, c))?.mean_keepdim(1)?; // (b, 1, c)
+    let keys_t = unit(&keys.broadcast_sub(&mu)?)?.t()?.contiguous()?; // (b, c, m)
+    let mut out = Vec::with_capacity(levels);
+    let mut zl = z.clone();
+    for l in 0..levels {
+        if l > 0 {
+            zl = avg_pool2x(&zl)?;
+        }
+        let (_, hl, wl, _) = zl.dims4()?;
+        let q = unit(&zl.reshape((b, hl * wl, c))?.broadcast_sub(&mu)?)?;
+        out.push(q.matmul(&keys_t)?.unsqueeze(1)?.detach());
+    }
+    Ok(out)
 }
 
 /// The latent UNet: `(b, h, w, latent_channels)` image latents and context tokens to output
@@ -196,20 +230,25 @@ impl LatentUnet {
     pub fn forward(&self, x: &Tensor, ctx: &ContextTokens) -> Result<Tensor> {
         let _enter = self.span.enter();
         let n = self.down.len();
+        let sims = match &ctx.match_keys {
+            Some(keys) => Some(matching_similarities(x, keys, n)?),
+            None => None,
+        };
+        let sim = |l: usize| sims.as_ref().map(|s| &s[l]);
         let mut h = self.conv_in.forward(x)?;
         let mut skips = Vec::with_capacity(n);
         for l in 0..n {
-            h = self.down[l].forward(&h, ctx)?;
+            h = self.down[l].forward(&h, ctx, sim(l))?;
             skips.push(h.clone());
             if l + 1 < n {
                 h = self.downsample[l].forward(&h)?;
             }
         }
-        h = self.mid.forward(&h, ctx)?;
+        h = self.mid.forward(&h, ctx, sim(n - 1))?;
         for l in (0..n).rev() {
             let skip = &skips[l];
             h = Tensor::cat(&[&h, skip], 3)?;
-            h = self.up[l].forward(&h, ctx)?;
+            h = self.up[l].forward(&h, ctx, sim(l))?;
             if l > 0 {
                 h = self.upsample[l - 1].forward(&upsample_nearest2x(&h)?)?;
             }
@@ -245,5 +284,46 @@ impl LightHead {
         let h = self.conv2.forward(&silu(&self.conv1.forward(latents)?)?)?;
         let h = upsample_nearest2x(&upsample_nearest2x(&upsample_nearest2x(&h)?)?)?;
         h.squeeze(3)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, IndexOp};
+
+    #[test]
+    fn matching_scores_are_highest_for_the_patch_a_pixel_looks_like() -> Result<()> {
+        let dev = Device::Cpu;
+        // Two terrains with orthogonal latents: the left half of a 4x4 latent is `a`, the
+        // right half `b`; tokens 0..2 show `a`, tokens 2..4 show `b` (slightly perturbed).
+        let a: Vec<f32> = (0..8).map(|i| if i < 4 { 1.0 } else { 0.0 }).collect();
+        let b: Vec<f32> = (0..8).map(|i| if i < 4 { 0.0 } else { 1.0 }).collect();
+        let mut z: Vec<f32> = Vec::new();
+        for _y in 0..4 {
+            for x in 0..4 {
+                z.extend_from_slice(if x < 2 { &a } else { &b });
+            }
+        }
+        let z = Tensor::from_vec(z, (1, 4, 4, 8), &dev)?;
+        let keys: Vec<f32> = [&a, &a, &b, &b]
+            .iter()
+            .enumerate()
+            .flat_map(|(t, v)| v.iter().map(move |x| x + 0.01 * t as f32))
+            .collect();
+        let keys = Tensor::from_vec(keys, (1, 4, 8), &dev)?;
+        let sims = matching_similarities(&z, &keys, 2)?;
+        assert_eq!(sims[0].dims(), &[1, 1, 16, 4]);
+        assert_eq!(sims[1].dims(), &[1, 1, 4, 4]);
+        let fine = sims[0].i((0, 0))?.to_vec2::<f32>()?;
+        for (p, row) in fine.iter().enumerate() {
+            let left = p % 4 < 2;
+            let (mine, theirs) = if left { (0, 2) } else { (2, 0) };
+            assert!(row[mine] > 0.9 && row[theirs] < -0.9, "pixel {p}: {row:?}");
+        }
+        // The coarse level pools 2x2 cells: its columns are pure `a` then pure `b` again.
+        let coarse = sims[1].i((0, 0))?.to_vec2::<f32>()?;
+        assert!(coarse[0][0] > 0.9 && coarse[1][3] > 0.9, "{coarse:?}");
+        Ok(())
     }
 }

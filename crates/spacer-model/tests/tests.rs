@@ -14,3 +14,5 @@ mod model;
 mod train;
 // Inference: any image size, patch kinds, multi-scale tiling (model helper).
 mod infer;
+// Properties of the shipped checkpoint: strength monotonicity, order swap (model helper).
+mod properties;
