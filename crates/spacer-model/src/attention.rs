@@ -27,7 +27,10 @@ fn attend(q: &Tensor, k: &Tensor, v: &Tensor, biases: &[&Tensor]) -> Result<Tens
     for b in biases {
         scores = scores.broadcast_add(b)?;
     }
-    let weights = candle_nn::ops::softmax_last_dim(&scores)?;
+    // Not `candle_nn::ops::softmax_last_dim`: that op has no backward (candle applies it with
+    // `apply_op1_no_bwd`), so no gradient would reach the query and key projections or the
+    // latent-matching scales. This one is built from differentiable ops.
+    let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
     weights.matmul(v)
 }
 
@@ -176,6 +179,38 @@ mod tests {
     use super::*;
     use crate::params::ParamStore;
     use candle_core::{DType, Device};
+
+    #[test]
+    fn gradients_reach_queries_keys_and_matching_scales() -> Result<()> {
+        let dev = Device::Cpu;
+        let store = ParamStore::new(5);
+        let block = CrossAttention::new(store.var_builder(&dev).pp("x"), 8, 6, 2, 4, true)?;
+        let x = Tensor::randn(0f32, 1.0, (1, 2, 2, 8), &dev)?;
+        let ctx = ContextTokens {
+            tokens: Tensor::randn(0f32, 1.0, (1, 3, 6), &dev)?,
+            mask_bias: Tensor::zeros((1, 1, 1, 3), DType::F32, &dev)?,
+            match_keys: None,
+        };
+        let sim = Tensor::randn(0f32, 1.0, (1, 1, 4, 3), &dev)?;
+        let target = Tensor::randn(0f32, 1.0, (1, 2, 2, 8), &dev)?;
+        let loss = (block.forward(&x, &ctx, Some(&sim))? - target)?
+            .sqr()?
+            .sum_all()?;
+        let grads = loss.backward()?;
+        let mut checked = 0;
+        for (name, var) in store.named() {
+            if ["x.q.weight", "x.kv.weight", "x.match_scale"].contains(&name.as_str()) {
+                checked += 1;
+                let g = grads
+                    .get(var.as_tensor())
+                    .unwrap_or_else(|| panic!("no gradient for {name}"));
+                let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+                assert!(norm > 1e-12, "zero gradient for {name}");
+            }
+        }
+        assert_eq!(checked, 3, "parameter names changed");
+        Ok(())
+    }
 
     #[test]
     fn padded_tokens_do_not_change_the_output() -> Result<()> {
