@@ -47,6 +47,23 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         EvalConfig::full(&root, eval_dir, args.seed)
     };
     let abs = |p: PathBuf| if p.is_absolute() { p } else { root.join(p) };
+    // The report names the flags that reproduce the run, as typed (no machine-specific paths).
+    let mut flag = |name: &str, value: String| {
+        cfg.extra_flags.push(name.to_string());
+        cfg.extra_flags.push(value);
+    };
+    if let Some(c) = &args.checkpoint {
+        flag("--checkpoint", c.display().to_string());
+    }
+    if let Some(c) = &args.checkpoints_root {
+        flag("--checkpoints-root", c.display().to_string());
+    }
+    if let Some(d) = &args.synth_data {
+        flag("--synth-data", d.display().to_string());
+    }
+    if let Some(s) = args.max_side {
+        flag("--max-side", s.to_string());
+    }
     if let Some(c) = args.checkpoint {
         cfg.checkpoint = Some(abs(c));
     }

@@ -78,6 +78,9 @@ pub struct EvalConfig {
     pub q2_strengths: Vec<f32>,
     /// The segmentation baseline's training.
     pub seg: SegConfig,
+    /// Command-line flags beyond `--seed`/`--quick` that reproduce this run (as the user typed
+    /// them, e.g. `["--checkpoints-root", "data/runs/ablations"]`); printed in the report.
+    pub extra_flags: Vec<String>,
 }
 
 impl EvalConfig {
@@ -103,6 +106,7 @@ impl EvalConfig {
                 seed,
                 ..SegConfig::default()
             },
+            extra_flags: Vec::new(),
         }
     }
 
@@ -608,10 +612,17 @@ mod erased {
 /// A line describing the run's settings for the report.
 fn cfg_summary(cfg: &EvalConfig) -> report::RunSettings {
     report::RunSettings {
-        command: if cfg.quick {
-            format!("cargo xtask eval --quick --seed {}", cfg.seed)
-        } else {
-            format!("cargo xtask eval --seed {}", cfg.seed)
+        command: {
+            let mut c = if cfg.quick {
+                format!("cargo xtask eval --quick --seed {}", cfg.seed)
+            } else {
+                format!("cargo xtask eval --seed {}", cfg.seed)
+            };
+            for f in &cfg.extra_flags {
+                c.push(' ');
+                c.push_str(f);
+            }
+            c
         },
         max_side: cfg.max_side,
         plan_max_side: cfg.plan.max_side,
