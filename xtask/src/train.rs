@@ -79,6 +79,15 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         println!("  pair-ordering accuracy   {:.4}", m.pair_accuracy);
         println!("  Spearman(strength, gap)  {:.4}", m.spearman);
         println!("  costmap MAE              {:.4}", m.mae);
+        println!(
+            "  MAE with region means    {:.4}  (diagnostic: region levels only)",
+            m.mae_region_means
+        );
+        println!(
+            "  MAE, region means normalised {:.4}  (diagnostic: stray pixels removed)",
+            m.mae_region_normalised
+        );
+        println!("  MAE of a flat costmap    {:.4}  (reference)", m.mae_flat);
         println!("{}", serde_json::to_string(&m)?);
         return Ok(());
     }

@@ -48,7 +48,7 @@ pub struct TrainState {
     pub data_key: String,
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
     crate::config::from_json_migrating(&text).map_err(|source| Error::Json {
         path: path.to_path_buf(),

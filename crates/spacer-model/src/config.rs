@@ -349,6 +349,17 @@ pub struct TrainConfig {
     /// this factor (1 = plain random initialisation). See docs/MODEL.md, "Initialisation".
     #[serde(default = "default_out_init_scale")]
     pub out_init_scale: f64,
+    /// Warm start: take the initial weights from this checkpoint directory (its model config
+    /// must equal `model`) instead of the seeded initialisation, with a fresh optimizer and
+    /// learning-rate schedule. With `lambda` unset, the checkpoint's lambda is kept. Ignored when
+    /// resuming (the resumed checkpoint already holds the weights).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<std::path::PathBuf>,
+    /// Precision of the frozen autoencoder's convolutions during training and validation:
+    /// `"f32"` (default) or `"bf16"` (AMX or AVX-512 BF16 products with f32 accumulation where
+    /// the CPU has them; docs/KERNELS.md, "bf16"). The trainable layers stay f32.
+    #[serde(default)]
+    pub frozen_precision: crate::FrozenPrecision,
 }
 
 fn default_out_init_scale() -> f64 {
@@ -440,6 +451,8 @@ impl Default for TrainConfig {
             checkpoint_every: default_ckpt_every(),
             log_every: default_log_every(),
             out_init_scale: default_out_init_scale(),
+            init_from: None,
+            frozen_precision: crate::FrozenPrecision::F32,
         }
     }
 }

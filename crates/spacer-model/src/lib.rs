@@ -25,9 +25,11 @@ mod weights;
 pub use autoencoder::{TaesdVariant, TinyAutoencoder, LATENT_SCALE};
 pub use error::{Error, Result};
 pub use nn::{
-    bench_train_step, flush_to_zero_enabled, format_bench_table, init_threads, ops_backend, relu,
-    set_flush_to_zero, set_ops_backend, silu, upsample_nearest2x, with_ops_backend, BenchConfig,
-    BenchRow, Conv2d, Conv2dConfig, Grad, GroupNorm, OpsBackend, STOCK_OPS_ENV,
+    bench_train_step, bf16_supported, flush_to_zero_enabled, format_bench_table, frozen_precision,
+    init_threads, ops_backend, relu, set_flush_to_zero, set_frozen_precision, set_ops_backend,
+    silu, upsample_nearest2x, with_frozen_precision, with_ops_backend, BenchConfig, BenchRow,
+    Conv2d, Conv2dConfig, FrozenPrecision, Grad, GroupNorm, OpsBackend, FROZEN_BF16_ENV,
+    STOCK_OPS_ENV,
 };
 pub use weights::{sha256_file, VaeSearch, VaeWeights, NO_DOWNLOAD_ENV, VAE_DIR_ENV};
 

@@ -96,6 +96,9 @@ fn nan_from_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error
 #[derive(Debug, Clone, Default)]
 pub struct MetricAccumulator {
     mae_sum: f64,
+    mae_region_sum: f64,
+    mae_region_norm_sum: f64,
+    mae_flat_sum: f64,
     scenes: usize,
     correct: usize,
     ordered_pairs: usize,
@@ -121,6 +124,39 @@ pub struct EvalMetrics {
     /// (NaN, written as JSON `null`, when undefined: fewer than two pairs or constant gaps).
     #[serde(deserialize_with = "nan_from_null")]
     pub spearman: f64,
+    /// Diagnostic: the MAE once every region of the normalised prediction is replaced by its
+    /// mean. What is left is the error of the region levels; `mae` minus this is roughly what
+    /// blur and noise inside the regions add.
+    #[serde(default = "nan", deserialize_with = "nan_from_null")]
+    pub mae_region_means: f64,
+    /// Diagnostic: the MAE when the raw prediction is first replaced by its region means and then
+    /// min/max normalised, so that stray pixels no longer set the normalisation's range.
+    #[serde(default = "nan", deserialize_with = "nan_from_null")]
+    pub mae_region_normalised: f64,
+    /// Reference: the MAE of a flat costmap at each scene's mean true cost.
+    #[serde(default = "nan", deserialize_with = "nan_from_null")]
+    pub mae_flat: f64,
+}
+
+fn nan() -> f64 {
+    f64::NAN
+}
+
+/// `costs` with every labelled region replaced by its mean.
+fn region_means(costs: &[f32], labels: &[u32]) -> Vec<f32> {
+    let mut sums: std::collections::BTreeMap<u32, (f64, usize)> = Default::default();
+    for (&c, &l) in costs.iter().zip(labels) {
+        let e = sums.entry(l).or_default();
+        e.0 += f64::from(c);
+        e.1 += 1;
+    }
+    labels
+        .iter()
+        .map(|l| {
+            let (s, n) = sums[l];
+            (s / n as f64) as f32
+        })
+        .collect()
 }
 
 impl MetricAccumulator {
@@ -135,6 +171,11 @@ impl MetricAccumulator {
     ) {
         let norm = normalize_min_max(pred, truth);
         self.mae_sum += mae(&norm, truth);
+        self.mae_region_sum += mae(&region_means(&norm, labels), truth);
+        let levels = normalize_min_max(&region_means(pred, labels), truth);
+        self.mae_region_norm_sum += mae(&levels, truth);
+        let mean = truth.iter().map(|&v| f64::from(v)).sum::<f64>() / truth.len().max(1) as f64;
+        self.mae_flat_sum += mae(&vec![mean as f32; truth.len()], truth);
         self.scenes += 1;
         for &(lp, lo, s) in pairs {
             let (Some(mp), Some(mo)) = (mask_mean(&norm, labels, lp), mask_mean(&norm, labels, lo))
@@ -161,6 +202,9 @@ impl MetricAccumulator {
             mae: self.mae_sum / self.scenes.max(1) as f64,
             pair_accuracy: self.correct as f64 / self.ordered_pairs.max(1) as f64,
             spearman: spearman(&self.strengths, &self.gaps),
+            mae_region_means: self.mae_region_sum / self.scenes.max(1) as f64,
+            mae_region_normalised: self.mae_region_norm_sum / self.scenes.max(1) as f64,
+            mae_flat: self.mae_flat_sum / self.scenes.max(1) as f64,
         }
     }
 }
@@ -201,6 +245,36 @@ mod tests {
         let m = acc.finish();
         assert_eq!(m.pair_accuracy, 1.0);
         assert!(m.mae < 1e-7);
+        assert!(m.mae_region_means < 1e-7);
         assert!(m.spearman > 0.8);
+        assert!(m.mae_flat > 0.1);
+    }
+
+    #[test]
+    fn region_means_remove_noise_inside_regions() {
+        let truth = [0.0f32, 0.0, 0.5, 0.5, 1.0, 1.0];
+        let labels = [0u32, 0, 1, 1, 2, 2];
+        let mut acc = MetricAccumulator::default();
+        // Noisy inside the middle region, with the right level on average.
+        acc.add_scene(&[0.0, 0.0, 0.3, 0.7, 1.0, 1.0], &truth, &labels, &[]);
+        let m = acc.finish();
+        assert!((m.mae - 0.4 / 6.0).abs() < 1e-6, "{}", m.mae);
+        assert!(m.mae_region_means < 1e-6, "{}", m.mae_region_means);
+        assert!(
+            m.mae_region_normalised < 1e-6,
+            "{}",
+            m.mae_region_normalised
+        );
+        assert!((m.mae_flat - 1.0 / 3.0).abs() < 1e-6, "{}", m.mae_flat);
+    }
+
+    #[test]
+    fn metrics_written_before_the_diagnostics_still_read() {
+        let m: EvalMetrics = serde_json::from_str(
+            r#"{"scenes":1,"pairs":0,"mae":0.1,"pair_accuracy":1.0,"spearman":null}"#,
+        )
+        .expect("an older eval.json");
+        assert!(m.spearman.is_nan() && m.mae_region_means.is_nan() && m.mae_flat.is_nan());
+        assert!(m.mae_region_normalised.is_nan());
     }
 }

@@ -13,8 +13,8 @@ use spacer_prefs::BradleyTerry;
 
 use crate::autoencoder::TinyAutoencoder;
 use crate::checkpoint::{
-    read_train_state, write_checkpoint, CheckpointConfig, CheckpointContents, TrainState,
-    CHECKPOINT_VERSION,
+    read_config, read_json, read_train_state, read_weights, write_checkpoint, CheckpointConfig,
+    CheckpointContents, TrainState, CHECKPOINT_VERSION, STATE_FILE,
 };
 use crate::config::{HeadKind, TrainConfig};
 use crate::context_encoder::ContextBatch;
@@ -483,6 +483,35 @@ pub fn init_network(
     Ok((store, net))
 }
 
+/// Overwrites the freshly initialised weights in `store` with those of the checkpoint `dir`,
+/// whose model config must equal `model`; returns the checkpoint's lambda when it has a training
+/// state.
+fn warm_start(
+    store: &ParamStore,
+    dir: &Path,
+    model: &crate::ModelConfig,
+    device: &Device,
+) -> Result<Option<f64>> {
+    let source = read_config(dir)?;
+    if &source.model != model {
+        return Err(Error::Checkpoint {
+            path: dir.to_path_buf(),
+            reason: "its model config differs from the training config's `model`; copy the \
+                     checkpoint's config.json `model` section into the training config"
+                .into(),
+        });
+    }
+    store.assign(&read_weights(dir, device)?)?;
+    let state_path = dir.join(STATE_FILE);
+    let lambda = if state_path.is_file() {
+        Some(read_json::<TrainState>(&state_path)?.lambda)
+    } else {
+        None
+    };
+    tracing::info!(checkpoint = %dir.display(), ?lambda, "warm start");
+    Ok(lambda)
+}
+
 /// Sets the UNet's output convolution to emit the latent of a 0.5 grey image (its bias) plus
 /// `scale` times its random initial response.
 fn start_at_grey(
@@ -509,6 +538,19 @@ fn start_at_grey(
 /// under `checkpoints/`, the final checkpoint `final/` and `loss_curve.png` into
 /// `opts.out_dir`.
 pub fn train(
+    cfg: &TrainConfig,
+    train_set: &LatentSet,
+    val_set: Option<&LatentSet>,
+    vae: Option<&TinyAutoencoder>,
+    opts: &TrainOptions,
+) -> Result<TrainReport> {
+    // The frozen layers dispatch on the calling thread, so this covers the whole run.
+    crate::with_frozen_precision(cfg.frozen_precision, || {
+        train_with_precision_set(cfg, train_set, val_set, vae, opts)
+    })
+}
+
+fn train_with_precision_set(
     cfg: &TrainConfig,
     train_set: &LatentSet,
     val_set: Option<&LatentSet>,
@@ -563,7 +605,14 @@ pub fn train(
             (state.step, state.lambda, log)
         }
         _ => {
-            let lambda = calibrate_lambda(cfg, &net, vae, train_set)?;
+            let inherited = match &cfg.init_from {
+                Some(dir) => warm_start(&store, dir, &cfg.model, &device)?,
+                None => None,
+            };
+            let lambda = match (cfg.lambda, inherited) {
+                (None, Some(l)) => l,
+                _ => calibrate_lambda(cfg, &net, vae, train_set)?,
+            };
             write_log(&log_path, &[])?;
             (0, lambda, Vec::new())
         }

@@ -8,8 +8,9 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use spacer_model::{
-    relu, silu, upsample_nearest2x, with_ops_backend, Conv2d, Conv2dConfig, Grad, GroupNorm,
-    OpsBackend, TaesdVariant, TinyAutoencoder, VaeWeights,
+    bf16_supported, relu, silu, upsample_nearest2x, with_frozen_precision, with_ops_backend,
+    Conv2d, Conv2dConfig, FrozenPrecision, Grad, GroupNorm, OpsBackend, TaesdVariant,
+    TinyAutoencoder, VaeWeights,
 };
 
 const FAST: OpsBackend = OpsBackend::Fast;
@@ -209,15 +210,96 @@ fn activations_and_upsampling_match_stock() {
     );
 }
 
+/// `rel_err` of bf16 against f32 results, and a check that the bf16 path really ran: on a CPU
+/// with AVX-512 BF16 the results must differ from f32 (else they must be identical).
+fn assert_bf16_close(what: &str, bf16: &Tensor, f32_: &Tensor, tol: f32) {
+    let e = rel_err(bf16, f32_);
+    if bf16_supported() {
+        assert!(
+            e > 0.0,
+            "{what}: bf16 equals f32 exactly; did the bf16 path run?"
+        );
+        assert!(
+            e <= tol,
+            "{what}: bf16 vs f32 relative error {e:e} > {tol:e}"
+        );
+    } else {
+        assert_eq!(
+            e, 0.0,
+            "{what}: without AVX-512 BF16 the bf16 setting must run in f32"
+        );
+    }
+}
+
 #[test]
-fn whole_taef2_decoder_matches_stock_within_1e_4() {
+fn frozen_conv_in_bf16_is_close_to_f32() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for (i, &(n, h, w, ci, co, k, stride, padding, bias)) in CONV_CASES.iter().enumerate() {
+        let mut ts = HashMap::new();
+        ts.insert("weight".to_string(), random(&mut rng, &[co, ci, k, k], 0.3));
+        if bias {
+            ts.insert("bias".to_string(), random(&mut rng, &[co], 0.3));
+        }
+        let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
+        let cfg = Conv2dConfig {
+            kernel: k,
+            stride,
+            padding,
+            bias,
+        };
+        let conv = Conv2d::new(vb, ci, co, cfg, Grad::Frozen).expect("conv");
+        let x = random(&mut rng, &[n, h, w, ci], 1.0);
+        let f = |x: &Tensor| conv.forward(x).expect("forward");
+        let (y32, g32, _) = fwd_bwd(FAST, &x, 200 + i as u64, &[], &f);
+        let (y16, g16, _) = with_frozen_precision(FrozenPrecision::Bf16, || {
+            fwd_bwd(FAST, &x, 200 + i as u64, &[], &f)
+        });
+        // bf16 keeps 8 significant bits: each product is off by up to about 2^-8 relative.
+        assert_bf16_close(&format!("bf16 case {i} output"), &y16, &y32, 2e-2);
+        assert_bf16_close(&format!("bf16 case {i} input grad"), &g16, &g32, 2e-2);
+    }
+}
+
+fn taef2() -> TinyAutoencoder {
     let dir = std::env::var_os("SPACER_VAE_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| {
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models/taef2")
         });
     let weights = VaeWeights::from_dir(&dir, TaesdVariant::Taef2).expect("taef2 weights");
-    let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load");
+    TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load")
+}
+
+#[test]
+fn whole_taef2_decoder_in_bf16_is_close_to_f32() {
+    let vae = taef2();
+    let z = random(&mut ChaCha8Rng::seed_from_u64(7), &[2, 6, 5, 32], 2.0);
+    let f = |z: &Tensor| vae.decode(z).expect("decode");
+    let (y32, g32, _) = fwd_bwd(FAST, &z, 13, &[], &f);
+    let (y16, g16, _) =
+        with_frozen_precision(FrozenPrecision::Bf16, || fwd_bwd(FAST, &z, 13, &[], &f));
+    assert_bf16_close("bf16 decoder output", &y16, &y32, 3e-2);
+    // The gradient of a random projection of the output cancels heavily through some twenty
+    // layers, and bf16 rounds the operands of the partial sums, not the small result: single
+    // entries move by up to about 10 % of the largest, the gradient as a whole by about 10 % in
+    // L2 (measured: 0.084 and 0.102), still pointing the same way.
+    let (a, b) = (values(&g16), values(&g32));
+    let dot: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let diff: Vec<f32> = a.iter().zip(&b).map(|(x, y)| x - y).collect();
+    let (l2, cos) = (norm(&diff) / norm(&b), dot / (norm(&a) * norm(&b)));
+    eprintln!("bf16 decoder latent gradient: relative L2 error {l2}, cosine {cos}");
+    assert_bf16_close("bf16 decoder latent gradient", &g16, &g32, 0.2);
+    assert!(
+        l2 <= 0.15,
+        "bf16 decoder latent gradient: relative L2 error {l2:e}"
+    );
+    assert!(cos >= 0.99, "bf16 decoder latent gradient: cosine {cos}");
+}
+
+#[test]
+fn whole_taef2_decoder_matches_stock_within_1e_4() {
+    let vae = taef2();
     let z = random(&mut ChaCha8Rng::seed_from_u64(5), &[2, 6, 5, 32], 2.0);
     let f = |z: &Tensor| vae.decode(z).expect("decode");
     let (yf, gf, _) = fwd_bwd(FAST, &z, 11, &[], &f);

@@ -177,3 +177,53 @@ fn the_latent_cache_keeps_each_patch_with_its_scene_and_terrain() {
     }
     assert!(rect_patches > 0, "no in-image patch was checked");
 }
+
+#[test]
+fn a_warm_start_begins_from_the_checkpoint_weights_and_lambda() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    tiny_dataset(&data, 6, 32, 5);
+    let vae = vae();
+    let a =
+        spacer_model::train_on_datasets(&job(&data, &tmp.path().join("a"), 3, None, false), &vae)
+            .expect("source run");
+    let source = a.final_checkpoint.expect("source final checkpoint");
+
+    // A warm start with a vanishing learning rate ends where it began: the source weights.
+    let mut warm = job(&data, &tmp.path().join("b"), 1, None, false);
+    warm.config.seed = 12;
+    warm.config.lr = 1e-12;
+    warm.config.init_from = Some(source.clone());
+    let b = spacer_model::train_on_datasets(&warm, &vae).expect("warm start");
+    assert_eq!(b.lambda, a.lambda, "lambda is inherited");
+    let read = |dir: &std::path::Path| {
+        candle_core::safetensors::load(dir.join("model.safetensors"), &candle_core::Device::Cpu)
+            .expect("weights")
+    };
+    let (wa, wb) = (
+        read(&source),
+        read(&b.final_checkpoint.expect("warm final")),
+    );
+    assert_eq!(wa.len(), wb.len());
+    for (name, ta) in &wa {
+        let as_f32 = |t: &candle_core::Tensor| {
+            t.to_dtype(candle_core::DType::F32)
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("f32 values")
+        };
+        let diff = as_f32(ta)
+            .iter()
+            .zip(as_f32(&wb[name]))
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert_eq!(diff, 0.0, "{name} moved");
+    }
+
+    // A different architecture is refused with a message that says so.
+    let mut other = job(&data, &tmp.path().join("c"), 1, None, false);
+    other.config.model.heads = 1;
+    other.config.init_from = Some(source);
+    let err = spacer_model::train_on_datasets(&other, &vae).expect_err("mismatched config");
+    assert!(err.to_string().contains("model config differs"), "{err}");
+}

@@ -6,8 +6,8 @@ use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 
 use super::{
-    relu, silu, upsample_nearest2x, with_ops_backend, Conv2d, Conv2dConfig, Grad, GroupNorm,
-    OpsBackend,
+    bf16_supported, relu, silu, upsample_nearest2x, with_frozen_precision, with_ops_backend,
+    Conv2d, Conv2dConfig, FrozenPrecision, Grad, GroupNorm, OpsBackend,
 };
 use crate::TinyAutoencoder;
 
@@ -39,6 +39,9 @@ pub struct BenchRow {
     pub torch_f32_ms: Option<f64>,
     /// PyTorch bf16 autocast (filled in by the caller).
     pub torch_bf16_ms: Option<f64>,
+    /// Median milliseconds of the fast backend with the frozen convolutions in bf16 (rows with
+    /// frozen layers, on CPUs with AVX-512 BF16).
+    pub fast_bf16_ms: Option<f64>,
 }
 
 /// Median and minimum of `reps` timed runs after one warm-up, in milliseconds.
@@ -160,6 +163,7 @@ pub fn bench_train_step(vae: &TinyAutoencoder, a: &BenchConfig) -> crate::Result
     let dec_g = decoder_gflop(b, s);
     let mut rows = Vec::new();
     type Work<'a> = Box<dyn FnMut() -> candle_core::Result<()> + 'a>;
+    // Workloads whose names start with "decoder" or "train" run the frozen decoder.
     let mut workloads: Vec<(&str, Option<f64>, Work)> = vec![
         (
             "conv3x3_fwd",
@@ -251,12 +255,18 @@ pub fn bench_train_step(vae: &TinyAutoencoder, a: &BenchConfig) -> crate::Result
         row.fast_ms = Some(with_ops_backend(OpsBackend::Fast, || {
             time_ms(a.reps, &mut *work)
         })?);
+        let frozen = name.starts_with("decoder") || name.starts_with("train");
+        if frozen && bf16_supported() {
+            row.fast_bf16_ms = Some(with_ops_backend(OpsBackend::Fast, || {
+                with_frozen_precision(FrozenPrecision::Bf16, || time_ms(a.reps, &mut *work))
+            })?);
+        }
         if a.stock {
             row.stock_ms = Some(with_ops_backend(OpsBackend::Stock, || {
                 time_ms(a.reps, &mut *work)
             })?);
         }
-        tracing::info!(workload = %name, fast_ms = ?row.fast_ms, stock_ms = ?row.stock_ms, "timed");
+        tracing::info!(workload = %name, fast_ms = ?row.fast_ms, fast_bf16_ms = ?row.fast_bf16_ms, stock_ms = ?row.stock_ms, "timed");
         rows.push(row);
     }
 
@@ -271,28 +281,32 @@ pub fn format_bench_table(rows: &[BenchRow]) -> String {
         _ => String::new(),
     };
     let mut out = String::from(
-        "| workload | candle stock ms | candle fast ms | PyTorch f32 ms | PyTorch bf16 ms | fast / torch f32 | stock / fast |\n|---|---|---|---|---|---|---|\n",
+        "| workload | candle stock ms | candle fast ms | candle fast, frozen bf16 ms | PyTorch f32 ms | PyTorch bf16 ms | fast / torch f32 | fast bf16 / torch bf16 | stock / fast |\n|---|---|---|---|---|---|---|---|---|\n",
     );
+    let ratio = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => format!("{:.2}", a / b),
+        _ => "-".to_string(),
+    };
     for r in rows {
-        let ratio = match (r.fast_ms, r.torch_f32_ms) {
-            (Some(f), Some(t)) => format!("{:.2}", f / t),
-            _ => "-".to_string(),
-        };
         let speedup = match (r.fast_ms, r.stock_ms) {
             (Some(f), Some(s)) => format!("{:.1}x", s / f),
             _ => "-".to_string(),
         };
         out += &format!(
-            "| {} | {}{} | {}{} | {}{} | {}{} | {ratio} | {speedup} |\n",
+            "| {} | {}{} | {}{} | {}{} | {}{} | {}{} | {} | {} | {speedup} |\n",
             r.name,
             ms(r.stock_ms),
             gf(r.gflop, r.stock_ms),
             ms(r.fast_ms),
             gf(r.gflop, r.fast_ms),
+            ms(r.fast_bf16_ms),
+            gf(r.gflop, r.fast_bf16_ms),
             ms(r.torch_f32_ms),
             gf(r.gflop, r.torch_f32_ms),
             ms(r.torch_bf16_ms),
             gf(r.gflop, r.torch_bf16_ms),
+            ratio(r.fast_ms, r.torch_f32_ms),
+            ratio(r.fast_bf16_ms, r.torch_bf16_ms),
         );
     }
     out

@@ -1,4 +1,4 @@
-//! Fast NHWC convolution: im2col over tiles of output pixels + `gemm`, as candle custom ops with an input-only (frozen) or input + weight + bias (trainable) backward.
+//! Fast NHWC convolution: im2col over tiles of output pixels + `gemm` (or bf16 products for frozen layers), as candle custom ops with an input-only (frozen) or input + weight + bias (trainable) backward.
 //!
 //! Layouts: activations NHWC; the weight matrix `wk` is `(k*k*in_c, out_c)` with row index
 //! `(ky*k + kx)*in_c + ci`, matching the im2col columns, so a forward tile is
@@ -12,6 +12,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::bf16::{bf16_supported, frozen_precision, gemm_bf16, FrozenPrecision, PackedBf16};
 use super::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
 
 /// Output pixels per tile: keeps a 3x3x64 column tile (256 x 576 floats, 590 kB) in L2.
@@ -120,8 +121,20 @@ fn fill_cols(src: &[f32], g: &ConvGeom, p0: usize, rows: usize, cols: &mut [f32]
     }
 }
 
+/// The weight matrix `(kc, c_out)` of a convolution: f32, or packed bf16 (frozen layers only).
+#[derive(Clone, Copy)]
+enum Weights<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a PackedBf16),
+}
+
 /// Forward convolution: `x` NHWC (`g.n, g.h, g.w, g.c_in`), `wk` `(kc, c_out)` -> NHWC output.
 fn forward(x: &[f32], g: &ConvGeom, wk: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    forward_with(x, g, Weights::F32(wk), bias)
+}
+
+/// [`forward`] with either precision of the weight matrix.
+fn forward_with(x: &[f32], g: &ConvGeom, wk: Weights, bias: Option<&[f32]>) -> Vec<f32> {
     let (co, kc) = (g.c_out, g.kc());
     let mut out = vec![0f32; g.pixels() * co];
     out.par_chunks_mut(TILE * co)
@@ -135,13 +148,18 @@ fn forward(x: &[f32], g: &ConvGeom, wk: &[f32], bias: Option<&[f32]>) -> Vec<f32
                 }
             }
             let acc = bias.is_some();
+            let product = |lhs: &[f32], o: &mut [f32]| match wk {
+                Weights::F32(wk) => {
+                    gemm(rows, co, kc, o, acc, Mat::rows(lhs, kc), Mat::rows(wk, co))
+                }
+                Weights::Bf16(packed) => gemm_bf16(rows, lhs, packed, o, acc),
+            };
             if g.pointwise() {
-                let lhs = &x[p0 * kc..(p0 + rows) * kc];
-                gemm(rows, co, kc, o, acc, Mat::rows(lhs, kc), Mat::rows(wk, co));
+                product(&x[p0 * kc..(p0 + rows) * kc], o);
             } else {
                 with_cols(rows * kc, |cols| {
                     fill_cols(x, g, p0, rows, cols);
-                    gemm(rows, co, kc, o, acc, Mat::rows(cols, kc), Mat::rows(wk, co));
+                    product(cols, o);
                 });
             }
         });
@@ -168,6 +186,11 @@ fn flip_transpose(wk: &[f32], k: usize, ci: usize, co: usize) -> Vec<f32> {
 /// Input gradient of a convolution with geometry `g`, from the output gradient `dy` (NHWC
 /// `g.out_dims()`) and the flipped kernel.
 fn input_grad(dy: &[f32], g: &ConvGeom, w_flip: &[f32]) -> Vec<f32> {
+    input_grad_with(dy, g, Weights::F32(w_flip))
+}
+
+/// [`input_grad`] with either precision of the flipped kernel.
+fn input_grad_with(dy: &[f32], g: &ConvGeom, w_flip: Weights) -> Vec<f32> {
     // Spatial size of the (dilated) gradient so that a stride-1 conv with padding k-1-pad
     // returns exactly h x w.
     let (hd, wd) = (g.h + 2 * g.pad + 1 - g.k, g.w + 2 * g.pad + 1 - g.k);
@@ -203,7 +226,7 @@ fn input_grad(dy: &[f32], g: &ConvGeom, w_flip: &[f32]) -> Vec<f32> {
         oh: g.h,
         ow: g.w,
     };
-    forward(d, &back, w_flip, None)
+    forward_with(d, &back, w_flip, None)
 }
 
 /// Weight gradient `(kc, c_out)` and bias gradient `(c_out,)` from the input `x` and `dy`.
@@ -271,6 +294,8 @@ pub(super) fn weight_matrix(weight_oihw: &Tensor) -> Result<Tensor> {
 struct FrozenData {
     wk: Vec<f32>,
     w_flip: Vec<f32>,
+    /// `wk` and `w_flip` packed for bf16 products, on CPUs that have them.
+    bf16: Option<(PackedBf16, PackedBf16)>,
     bias: Option<Vec<f32>>,
     c_in: usize,
     c_out: usize,
@@ -295,9 +320,16 @@ impl FrozenConv {
         let wk = to_vec(&weight_matrix(weight_oihw)?)?;
         let w_flip = flip_transpose(&wk, k, c_in, c_out);
         let bias = bias.map(to_vec).transpose()?;
+        let bf16 = bf16_supported().then(|| {
+            (
+                PackedBf16::new(&wk, k * k * c_in, c_out),
+                PackedBf16::new(&w_flip, k * k * c_out, c_in),
+            )
+        });
         Ok(Self(Arc::new(FrozenData {
             wk,
             w_flip,
+            bf16,
             bias,
             c_in,
             c_out,
@@ -319,6 +351,14 @@ impl FrozenConv {
         }
         Ok(g)
     }
+
+    /// The packed bf16 matrices when this thread asks for bf16 and the CPU has it.
+    fn bf16(&self) -> Option<&(PackedBf16, PackedBf16)> {
+        match frozen_precision() {
+            FrozenPrecision::Bf16 => self.0.bf16.as_ref(),
+            FrozenPrecision::F32 => None,
+        }
+    }
 }
 
 impl CustomOp1 for FrozenConv {
@@ -328,13 +368,21 @@ impl CustomOp1 for FrozenConv {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = self.geom(l.dims())?;
-        let y = forward(storage_slice(s, l)?, &g, &self.0.wk, self.0.bias.as_deref());
+        let wk = match self.bf16() {
+            Some((packed, _)) => Weights::Bf16(packed),
+            None => Weights::F32(&self.0.wk),
+        };
+        let y = forward_with(storage_slice(s, l)?, &g, wk, self.0.bias.as_deref());
         Ok((CpuStorage::F32(y), Shape::from(g.out_dims().to_vec())))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let g = self.geom(arg.dims())?;
-        let dx = with_slice(grad, |dy| input_grad(dy, &g, &self.0.w_flip))?;
+        let w_flip = match self.bf16() {
+            Some((_, packed)) => Weights::Bf16(packed),
+            None => Weights::F32(&self.0.w_flip),
+        };
+        let dx = with_slice(grad, |dy| input_grad_with(dy, &g, w_flip))?;
         Ok(Some(tensor(dx, arg.dims())?))
     }
 }

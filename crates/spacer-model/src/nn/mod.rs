@@ -5,6 +5,7 @@
 
 mod backend;
 mod bench;
+mod bf16;
 mod conv;
 mod cpu;
 mod layers;
@@ -15,5 +16,9 @@ mod threads;
 
 pub use backend::{ops_backend, set_ops_backend, with_ops_backend, OpsBackend, STOCK_OPS_ENV};
 pub use bench::{bench_train_step, format_bench_table, BenchConfig, BenchRow};
+pub use bf16::{
+    bf16_supported, frozen_precision, set_frozen_precision, with_frozen_precision, FrozenPrecision,
+    FROZEN_BF16_ENV,
+};
 pub use layers::{relu, silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
 pub use threads::{flush_to_zero_enabled, init_threads, set_flush_to_zero};

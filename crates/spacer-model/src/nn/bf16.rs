@@ -1,0 +1,646 @@
+//! bf16 matrix products for the frozen convolutions (AMX tiles, else AVX-512 BF16 dot products; f32 in and out, f32 accumulation) and the switch that turns them on.
+//!
+//! A product `out (rows x n) = a (rows x k) @ b (k x n)` rounds `a` and `b` to bf16 (round to
+//! nearest even) and accumulates in f32, as PyTorch's bf16 autocast does on this CPU. `b` is a
+//! constant (a frozen weight matrix), packed once: `k` is padded to a multiple of 32, `n` to a
+//! multiple of 16, and word `[j][c]` of a column panel holds `(b[2j][c], b[2j+1][c])` as two bf16
+//! halves of one `u32` (low half the even row). That is the operand layout of both `vdpbf16ps` and
+//! AMX's `tdpbf16ps` (a 16-row B tile is 16 pairs of rows by 16 columns). `a` is rounded into a
+//! per-thread buffer whose row `r` word `j` holds `(a[r][2j], a[r][2j+1])` (an AMX A tile is 16
+//! such rows of 16 words), with rows padded to a multiple of 32.
+//!
+//! AMX needs the kernel's permission for its tile state, asked once per process
+//! (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`); where it is refused or absent, the
+//! AVX-512 BF16 kernel runs (about the f32 speed on this CPU: one `vdpbf16ps` per cycle does the
+//! work of two f32 FMAs, which issue two per cycle).
+
+use std::cell::{Cell, RefCell};
+use std::sync::atomic::{AtomicU8, Ordering};
+
+/// Environment variable that, set to `1`, makes frozen convolutions compute in bf16.
+pub const FROZEN_BF16_ENV: &str = "SPACER_FROZEN_BF16";
+
+/// Precision of the frozen convolutions (the autoencoder's): the trainable layers always run
+/// in f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrozenPrecision {
+    /// f32 products (the default; equal to stock candle within 1e-4).
+    #[default]
+    F32,
+    /// bf16 products with f32 accumulation on CPUs with AVX-512 BF16; f32 elsewhere.
+    Bf16,
+}
+
+const UNSET: u8 = 0;
+const F32: u8 = 1;
+const BF16: u8 = 2;
+
+static PRECISION: AtomicU8 = AtomicU8::new(UNSET);
+
+thread_local! {
+    static OVERRIDE: Cell<u8> = const { Cell::new(UNSET) };
+    /// Per-thread bf16 row buffer of the left operand.
+    static A_BF16: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
+    /// Per-thread f32 result tile (rows padded to the micro-kernel height, columns to 16).
+    static C_TILE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+fn code(p: FrozenPrecision) -> u8 {
+    match p {
+        FrozenPrecision::F32 => F32,
+        FrozenPrecision::Bf16 => BF16,
+    }
+}
+
+/// The precision frozen convolutions use on this thread: a [`with_frozen_precision`]
+/// override, else the last [`set_frozen_precision`], else `Bf16` when `SPACER_FROZEN_BF16=1`,
+/// else `F32`.
+pub fn frozen_precision() -> FrozenPrecision {
+    let from = |c: u8| match c {
+        F32 => Some(FrozenPrecision::F32),
+        BF16 => Some(FrozenPrecision::Bf16),
+        _ => None,
+    };
+    if let Some(p) = from(OVERRIDE.with(Cell::get)) {
+        return p;
+    }
+    if let Some(p) = from(PRECISION.load(Ordering::Relaxed)) {
+        return p;
+    }
+    let bf16 = std::env::var(FROZEN_BF16_ENV).is_ok_and(|v| v == "1");
+    let c = if bf16 { BF16 } else { F32 };
+    let _ = PRECISION.compare_exchange(UNSET, c, Ordering::Relaxed, Ordering::Relaxed);
+    frozen_precision()
+}
+
+/// Selects the frozen convolutions' precision for the whole process from now on.
+pub fn set_frozen_precision(p: FrozenPrecision) {
+    PRECISION.store(code(p), Ordering::Relaxed);
+}
+
+struct Restore(u8);
+
+impl Drop for Restore {
+    fn drop(&mut self) {
+        OVERRIDE.with(|o| o.set(self.0));
+    }
+}
+
+/// Runs `f` with frozen convolutions in precision `p` on this thread (they dispatch on the
+/// calling thread, so tests and benches can time both side by side).
+pub fn with_frozen_precision<R>(p: FrozenPrecision, f: impl FnOnce() -> R) -> R {
+    let _restore = Restore(OVERRIDE.with(|o| o.replace(code(p))));
+    f()
+}
+
+/// Whether this CPU has the AVX-512 BF16 dot product (else the bf16 precision runs in f32).
+pub fn bf16_supported() -> bool {
+    avx512_bf16()
+}
+
+fn avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `x` rounded to bf16 (round to nearest, ties to even; NaN stays NaN), as its 16 bits.
+pub(super) fn bf16_bits(x: f32) -> u16 {
+    if x.is_nan() {
+        return 0x7fc0;
+    }
+    let b = x.to_bits();
+    let round = 0x7fff + ((b >> 16) & 1);
+    (b.wrapping_add(round) >> 16) as u16
+}
+
+/// The f32 value of bf16 bits.
+#[cfg(test)]
+fn bf16_value(h: u16) -> f32 {
+    f32::from_bits(u32::from(h) << 16)
+}
+
+/// Columns per panel of the packed right operand: two 16-lane vectors, or two AMX tiles.
+const PANEL: usize = 32;
+/// Rows of the AVX-512 micro-kernel.
+const MR: usize = 8;
+/// Row padding of the left operand: two AMX tiles of 16 rows.
+const ROW_PAD: usize = 32;
+/// Pair padding of both operands: one AMX tile row holds 16 pairs.
+const PAIR_PAD: usize = 16;
+
+/// Whether AMX bf16 tiles are available and this process may use them (asked once).
+fn amx_enabled() -> bool {
+    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ENABLED.get_or_init(|| {
+        #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+        {
+            avx512_bf16() && amx::request_permission()
+        }
+        #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+        {
+            false
+        }
+    })
+}
+
+/// A constant `(k, n)` f32 matrix rounded to bf16 and packed for [`gemm_bf16`].
+#[derive(Debug, Clone)]
+pub(super) struct PackedBf16 {
+    /// Panels of `PANEL` columns (the last one `n_pad % PANEL` wide when that is 16), each
+    /// `pairs x width` words, concatenated.
+    words: Vec<u32>,
+    k: usize,
+    /// Row pairs, padded to a multiple of [`PAIR_PAD`].
+    pairs: usize,
+    n: usize,
+    n_pad: usize,
+}
+
+impl PackedBf16 {
+    /// Packs the row-major `(k, n)` matrix `b`.
+    pub(super) fn new(b: &[f32], k: usize, n: usize) -> Self {
+        assert_eq!(b.len(), k * n, "PackedBf16: matrix size");
+        let pairs = k.div_ceil(2 * PAIR_PAD) * PAIR_PAD;
+        let n_pad = n.div_ceil(16) * 16;
+        let at = |r: usize, c: usize| {
+            if r < k && c < n {
+                u32::from(bf16_bits(b[r * n + c]))
+            } else {
+                0
+            }
+        };
+        let mut words = Vec::with_capacity(pairs * n_pad);
+        let mut c0 = 0;
+        while c0 < n_pad {
+            let width = PANEL.min(n_pad - c0);
+            for j in 0..pairs {
+                for c in c0..c0 + width {
+                    words.push(at(2 * j, c) | (at(2 * j + 1, c) << 16));
+                }
+            }
+            c0 += width;
+        }
+        Self {
+            words,
+            k,
+            pairs,
+            n,
+            n_pad,
+        }
+    }
+}
+
+/// Rounds the row-major `(rows, k)` f32 matrix `a` into `dst`, `pairs` words per row (zeros past
+/// `k`), then zero rows up to `rows_pad`.
+fn round_rows(a: &[f32], rows: usize, k: usize, pairs: usize, rows_pad: usize, dst: &mut [u32]) {
+    let used = k.div_ceil(2);
+    for r in 0..rows {
+        let src = &a[r * k..(r + 1) * k];
+        let out = &mut dst[r * pairs..(r + 1) * pairs];
+        round_row(src, &mut out[..used]);
+        out[used..].fill(0);
+    }
+    dst[rows * pairs..rows_pad * pairs].fill(0);
+}
+
+fn round_row(src: &[f32], out: &mut [u32]) {
+    #[cfg(target_arch = "x86_64")]
+    if bf16_supported() {
+        // SAFETY: the CPU has AVX-512F and AVX-512 BF16 (checked just above).
+        unsafe { avx512::round_row(src, out) };
+        return;
+    }
+    round_row_scalar(src, out);
+}
+
+fn round_row_scalar(src: &[f32], out: &mut [u32]) {
+    for (j, w) in out.iter_mut().enumerate() {
+        let lo = u32::from(bf16_bits(src[2 * j]));
+        let hi = src.get(2 * j + 1).map_or(0, |&v| u32::from(bf16_bits(v)));
+        *w = lo | (hi << 16);
+    }
+}
+
+/// `out (rows x n)` = (or `+=` with `accumulate`) `a (rows x k) @ b`, `a` row-major f32, in
+/// bf16 with f32 accumulation. Single-threaded (callers split rows over rayon). Needs
+/// [`bf16_supported`]; panics otherwise or on mismatched sizes (internal callers check both).
+pub(super) fn gemm_bf16(rows: usize, a: &[f32], b: &PackedBf16, out: &mut [f32], accumulate: bool) {
+    assert!(bf16_supported(), "gemm_bf16 needs AVX-512 BF16");
+    assert!(
+        a.len() >= rows * b.k && out.len() >= rows * b.n,
+        "gemm_bf16: operand sizes"
+    );
+    let pairs = b.pairs;
+    let rows_pad = rows.div_ceil(ROW_PAD) * ROW_PAD;
+    A_BF16.with(|abuf| {
+        C_TILE.with(|cbuf| {
+            let (mut abuf, mut cbuf) = (abuf.borrow_mut(), cbuf.borrow_mut());
+            if abuf.len() < rows_pad * pairs {
+                abuf.resize(rows_pad * pairs, 0);
+            }
+            if cbuf.len() < rows_pad * b.n_pad {
+                cbuf.resize(rows_pad * b.n_pad, 0.0);
+            }
+            round_rows(a, rows, b.k, pairs, rows_pad, &mut abuf);
+            let c = &mut cbuf[..rows_pad * b.n_pad];
+            let a = &abuf[..rows_pad * pairs];
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: AVX-512F and BF16 are present (asserted above), and AMX is used only once
+            // the kernel granted it; `a` holds `rows_pad` (a multiple of 32) rows of `pairs` (a
+            // multiple of 16) words, every panel of `b.words` holds `pairs` rows of its width,
+            // and `c` holds `rows_pad` rows of `n_pad` floats: the kernels read and write only
+            // inside these (see `avx512::panels` and `amx::panels`).
+            unsafe {
+                if amx_enabled() {
+                    amx::panels(a, pairs, rows_pad, b, c);
+                } else {
+                    avx512::panels(a, pairs, rows_pad, b, c);
+                }
+            };
+            for r in 0..rows {
+                let src = &c[r * b.n_pad..r * b.n_pad + b.n];
+                let dst = &mut out[r * b.n..(r + 1) * b.n];
+                if accumulate {
+                    dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+                } else {
+                    dst.copy_from_slice(src);
+                }
+            }
+        })
+    });
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{PackedBf16, MR, PANEL};
+
+    /// Rounds `src` into bf16 pairs, 32 floats per conversion.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn round_row(src: &[f32], out: &mut [u32]) {
+        let full = src.len() / 32;
+        for i in 0..full {
+            // SAFETY: `32 * i + 32 <= src.len()` and `16 * i + 16 <= out.len()` (out holds
+            // `ceil(len / 2)` words); unaligned loads and stores.
+            unsafe {
+                let lo = _mm512_loadu_ps(src.as_ptr().add(32 * i));
+                let hi = _mm512_loadu_ps(src.as_ptr().add(32 * i + 16));
+                let h: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                _mm512_storeu_si512(out.as_mut_ptr().add(16 * i).cast(), h);
+            }
+        }
+        super::round_row_scalar(&src[32 * full..], &mut out[16 * full..]);
+    }
+
+    /// All panels of `b` against all `rows_pad` rows of `a` (`pairs` words per row) into `c`
+    /// (`rows_pad x b.n_pad`, overwritten).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and AVX-512 BF16; `a.len() >= rows_pad * pairs` with
+    /// `rows_pad % MR == 0`, `c.len() >= rows_pad * b.n_pad`, and `pairs == b.pairs`.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn panels(
+        a: &[u32],
+        pairs: usize,
+        rows_pad: usize,
+        b: &PackedBf16,
+        c: &mut [f32],
+    ) {
+        debug_assert!(a.len() >= rows_pad * pairs && c.len() >= rows_pad * b.n_pad);
+        let mut c0 = 0;
+        let mut off = 0;
+        while c0 < b.n_pad {
+            let width = PANEL.min(b.n_pad - c0);
+            let panel = &b.words[off..off + pairs * width];
+            for r0 in (0..rows_pad).step_by(MR) {
+                let a_rows = &a[r0 * pairs..(r0 + MR) * pairs];
+                let c_at = r0 * b.n_pad + c0;
+                // SAFETY: `a_rows` holds MR rows of `pairs` words, `panel` `pairs` rows of
+                // `width` words, and rows `r0..r0 + MR` of `c` have columns `c0..c0 + width`
+                // inside `n_pad`; the features are enabled on this function.
+                unsafe {
+                    if width == PANEL {
+                        tile::<2>(a_rows, pairs, panel, c.as_mut_ptr().add(c_at), b.n_pad);
+                    } else {
+                        tile::<1>(a_rows, pairs, panel, c.as_mut_ptr().add(c_at), b.n_pad);
+                    }
+                }
+            }
+            off += pairs * width;
+            c0 += width;
+        }
+    }
+
+    /// One `MR x 16V` tile: `c[r][..] = sum_j a[r][j] . panel[j][..]`.
+    ///
+    /// # Safety
+    /// AVX-512F and BF16; `a` holds `MR * pairs` words, `panel` `pairs * 16V`, and `c` points at
+    /// `MR` rows of at least `16V` writable floats, `ldc` apart.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    #[inline]
+    unsafe fn tile<const V: usize>(
+        a: &[u32],
+        pairs: usize,
+        panel: &[u32],
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); V]; MR];
+        let (ap, bp) = (a.as_ptr(), panel.as_ptr());
+        for j in 0..pairs {
+            // SAFETY: `j < pairs`, so `bp + j*16V + 16v` and `ap + r*pairs + j` are in bounds.
+            unsafe {
+                let mut bv = [_mm512_setzero_si512(); V];
+                for (v, slot) in bv.iter_mut().enumerate() {
+                    *slot = _mm512_loadu_si512(bp.add(j * 16 * V + 16 * v).cast());
+                }
+                for (r, row) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_epi32(*ap.add(r * pairs + j) as i32);
+                    for (v, slot) in row.iter_mut().enumerate() {
+                        // The bf16 vector types are plain 512-bit vectors: a transmute only
+                        // reinterprets the bits.
+                        *slot = _mm512_dpbf16_ps(
+                            *slot,
+                            std::mem::transmute::<__m512i, __m512bh>(av),
+                            std::mem::transmute::<__m512i, __m512bh>(bv[v]),
+                        );
+                    }
+                }
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (v, slot) in row.iter().enumerate() {
+                // SAFETY: row `r < MR` of `c` has `16V` writable floats from column 0.
+                unsafe { _mm512_storeu_ps(c.add(r * ldc + 16 * v), *slot) };
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod amx {
+    use std::arch::asm;
+
+    use super::{PackedBf16, PANEL, ROW_PAD};
+
+    /// Asks Linux for this process's permission to use the AMX tile data state.
+    #[cfg(target_os = "linux")]
+    pub(super) fn request_permission() -> bool {
+        // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE.
+        let leaf = std::arch::x86_64::__cpuid_count(7, 0);
+        if leaf.edx & (1 << 22) == 0 || leaf.edx & (1 << 24) == 0 {
+            return false;
+        }
+        const SYS_ARCH_PRCTL: i64 = 158;
+        const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+        const XFEATURE_XTILEDATA: i64 = 18;
+        let ret: i64;
+        // SAFETY: `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)` only changes which
+        // register state the kernel lets this process use; it reads and writes no memory. The
+        // `syscall` instruction clobbers rcx and r11, declared here.
+        unsafe {
+            asm!(
+                "syscall",
+                inlateout("rax") SYS_ARCH_PRCTL => ret,
+                in("rdi") ARCH_REQ_XCOMP_PERM,
+                in("rsi") XFEATURE_XTILEDATA,
+                lateout("rcx") _,
+                lateout("r11") _,
+                options(nostack),
+            );
+        }
+        ret == 0
+    }
+
+    /// The tile configuration: palette 1, eight tiles of 16 rows by 64 bytes.
+    #[repr(C, align(64))]
+    struct TileConfig {
+        palette: u8,
+        start_row: u8,
+        reserved: [u8; 14],
+        colsb: [u16; 16],
+        rows: [u8; 16],
+    }
+
+    const CONFIG: TileConfig = TileConfig {
+        palette: 1,
+        start_row: 0,
+        reserved: [0; 14],
+        colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+        rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+    };
+
+    /// [`super::avx512::panels`] with AMX tiles: blocks of 32 rows by one panel, four (or two)
+    /// 16 x 16 f32 accumulator tiles, 32 products per tile instruction.
+    ///
+    /// # Safety
+    /// AMX-TILE and AMX-BF16 present and permitted; `a.len() >= rows_pad * pairs` with
+    /// `rows_pad % 32 == 0`, `pairs % 16 == 0`, `pairs == b.pairs`, and
+    /// `c.len() >= rows_pad * b.n_pad`.
+    pub(super) unsafe fn panels(
+        a: &[u32],
+        pairs: usize,
+        rows_pad: usize,
+        b: &PackedBf16,
+        c: &mut [f32],
+    ) {
+        debug_assert!(
+            rows_pad.is_multiple_of(ROW_PAD) && pairs.is_multiple_of(16) && pairs == b.pairs
+        );
+        debug_assert!(a.len() >= rows_pad * pairs && c.len() >= rows_pad * b.n_pad);
+        // SAFETY: CONFIG is a valid 64-byte palette-1 configuration; loading it only sets this
+        // thread's tile shapes.
+        unsafe { asm!("ldtilecfg [{0}]", in(reg) &CONFIG, options(nostack, readonly)) };
+        let lda = pairs * 4;
+        let ldc = b.n_pad * 4;
+        let (mut c0, mut off) = (0, 0);
+        while c0 < b.n_pad {
+            let width = PANEL.min(b.n_pad - c0);
+            let ldb = width * 4;
+            for r0 in (0..rows_pad).step_by(ROW_PAD) {
+                let a0 = a[r0 * pairs..].as_ptr();
+                let a1 = a[(r0 + 16) * pairs..].as_ptr();
+                let cp = c[r0 * b.n_pad + c0..].as_mut_ptr();
+                let bp = b.words[off..].as_ptr();
+                // SAFETY (all tile loads and stores below): an A tile reads 16 rows of 64 bytes
+                // `lda` apart from row r0 or r0 + 16, word j (a multiple of 16), inside `a`'s
+                // rows_pad x pairs words; a B tile reads 16 panel rows of 64 bytes (16 words at
+                // column 0 or 16 of a `width`-word row) from pair j, inside the panel's
+                // pairs x width words; a C tile writes 16 rows of 16 floats at column c0 or
+                // c0 + 16 < n_pad, `ldc` apart, from row r0 or r0 + 16 < rows_pad.
+                unsafe {
+                    if width == PANEL {
+                        asm!(
+                            "tilezero tmm0",
+                            "tilezero tmm1",
+                            "tilezero tmm2",
+                            "tilezero tmm3",
+                            options(nostack, nomem)
+                        );
+                    } else {
+                        asm!("tilezero tmm0", "tilezero tmm2", options(nostack, nomem));
+                    }
+                    for j in (0..pairs).step_by(16) {
+                        let (pa0, pa1) = (a0.add(j), a1.add(j));
+                        let pb0 = bp.add(j * width);
+                        if width == PANEL {
+                            asm!(
+                                "tileloadd tmm4, [{a0} + {lda}*1]",
+                                "tileloadd tmm5, [{a1} + {lda}*1]",
+                                "tileloadd tmm6, [{b0} + {ldb}*1]",
+                                "tileloadd tmm7, [{b1} + {ldb}*1]",
+                                "tdpbf16ps tmm0, tmm4, tmm6",
+                                "tdpbf16ps tmm1, tmm4, tmm7",
+                                "tdpbf16ps tmm2, tmm5, tmm6",
+                                "tdpbf16ps tmm3, tmm5, tmm7",
+                                a0 = in(reg) pa0,
+                                a1 = in(reg) pa1,
+                                b0 = in(reg) pb0,
+                                b1 = in(reg) pb0.add(16),
+                                lda = in(reg) lda,
+                                ldb = in(reg) ldb,
+                                options(nostack, readonly),
+                            );
+                        } else {
+                            asm!(
+                                "tileloadd tmm4, [{a0} + {lda}*1]",
+                                "tileloadd tmm5, [{a1} + {lda}*1]",
+                                "tileloadd tmm6, [{b0} + {ldb}*1]",
+                                "tdpbf16ps tmm0, tmm4, tmm6",
+                                "tdpbf16ps tmm2, tmm5, tmm6",
+                                a0 = in(reg) pa0,
+                                a1 = in(reg) pa1,
+                                b0 = in(reg) pb0,
+                                lda = in(reg) lda,
+                                ldb = in(reg) ldb,
+                                options(nostack, readonly),
+                            );
+                        }
+                    }
+                    let c1 = cp.add(16 * b.n_pad);
+                    if width == PANEL {
+                        asm!(
+                            "tilestored [{c00} + {ldc}*1], tmm0",
+                            "tilestored [{c01} + {ldc}*1], tmm1",
+                            "tilestored [{c10} + {ldc}*1], tmm2",
+                            "tilestored [{c11} + {ldc}*1], tmm3",
+                            c00 = in(reg) cp,
+                            c01 = in(reg) cp.add(16),
+                            c10 = in(reg) c1,
+                            c11 = in(reg) c1.add(16),
+                            ldc = in(reg) ldc,
+                            options(nostack),
+                        );
+                    } else {
+                        asm!(
+                            "tilestored [{c00} + {ldc}*1], tmm0",
+                            "tilestored [{c10} + {ldc}*1], tmm2",
+                            c00 = in(reg) cp,
+                            c10 = in(reg) c1,
+                            ldc = in(reg) ldc,
+                            options(nostack),
+                        );
+                    }
+                }
+            }
+            off += pairs * width;
+            c0 += width;
+        }
+        // SAFETY: returns this thread's tile state to its initial (unused) state.
+        unsafe { asm!("tilerelease", options(nostack, nomem)) };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rounding_is_to_nearest_even() {
+        // 1 + 2^-8 lies halfway between two bf16 values; ties go to the even one (1.0).
+        assert_eq!(bf16_value(bf16_bits(1.0 + 1.0 / 256.0)), 1.0);
+        // 1 + 3 * 2^-8 lies halfway between 1 + 2^-7 (odd) and 1 + 2^-6 (even).
+        assert_eq!(bf16_value(bf16_bits(1.0 + 3.0 / 256.0)), 1.0 + 1.0 / 64.0);
+        assert_eq!(bf16_value(bf16_bits(-2.5)), -2.5);
+        assert!(bf16_value(bf16_bits(f32::NAN)).is_nan());
+    }
+
+    #[test]
+    fn simd_rounding_equals_scalar_rounding() {
+        if !bf16_supported() {
+            return;
+        }
+        let src: Vec<f32> = (0..75).map(|i| ((i as f32) * 0.7311).sin() * 3.1).collect();
+        let mut simd = vec![0u32; 38];
+        let mut scalar = vec![0u32; 38];
+        round_row(&src, &mut simd);
+        round_row_scalar(&src, &mut scalar);
+        assert_eq!(simd, scalar);
+    }
+
+    #[test]
+    fn products_equal_f64_products_of_the_rounded_operands() {
+        if !bf16_supported() {
+            eprintln!("no AVX-512 BF16 on this CPU: skipped");
+            return;
+        }
+        // Odd k, n neither a multiple of 16 nor of 32, rows not a multiple of the kernel height.
+        eprintln!("AMX tiles: {}", amx_enabled());
+        for (rows, k, n) in [
+            (13, 9, 3),
+            (8, 64, 32),
+            (21, 75, 48),
+            (3, 576, 64),
+            (256, 576, 64),
+            (40, 27, 16),
+        ] {
+            let a: Vec<f32> = (0..rows * k).map(|i| ((i as f32) * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i as f32) * 0.11).cos()).collect();
+            let packed = PackedBf16::new(&b, k, n);
+            let mut out = vec![1.0f32; rows * n];
+            gemm_bf16(rows, &a, &packed, &mut out, true);
+            // The AVX-512 kernel alone (the AMX one, where present, ran above).
+            let rows_pad = rows.div_ceil(ROW_PAD) * ROW_PAD;
+            let mut abuf = vec![0u32; rows_pad * packed.pairs];
+            round_rows(&a, rows, k, packed.pairs, rows_pad, &mut abuf);
+            let mut c = vec![0f32; rows_pad * packed.n_pad];
+            // SAFETY: AVX-512 BF16 is present (checked above) and the buffers have the sizes
+            // `panels` asks for.
+            unsafe { avx512::panels(&abuf, packed.pairs, rows_pad, &packed, &mut c) };
+            for r in 0..rows {
+                for col in 0..n {
+                    let got = c[r * packed.n_pad + col] + 1.0;
+                    assert!(
+                        (got - out[r * n + col]).abs() < 1e-4 * (1.0 + got.abs()),
+                        "avx512 [{r}][{col}]"
+                    );
+                }
+            }
+            for r in 0..rows {
+                for c in 0..n {
+                    let want: f64 = (0..k)
+                        .map(|i| {
+                            f64::from(bf16_value(bf16_bits(a[r * k + i])))
+                                * f64::from(bf16_value(bf16_bits(b[i * n + c])))
+                        })
+                        .sum::<f64>()
+                        + 1.0;
+                    let got = f64::from(out[r * n + c]);
+                    assert!(
+                        (got - want).abs() < 1e-4 * (1.0 + want.abs()),
+                        "{rows}x{k}x{n} [{r}][{c}]: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}
