@@ -38,6 +38,13 @@ enum Task {
     Demo(demo::Args),
 }
 
+/// mimalloc keeps freed pages for reuse: the kernels' large activation buffers (33 MB at batch 8,
+/// 128 px, 64 channels) are above glibc's largest mmap threshold (32 MB), so with the system
+/// allocator every one of them is a fresh mapping whose pages fault in on first touch (about a
+/// fifth of a bf16 decoder pass; docs/KERNELS.md, "Allocation").
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -65,9 +65,10 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
                 .unwrap_or_else(|| PathBuf::from("eval-cache"))
         });
         let started = std::time::Instant::now();
-        let m =
+        let ev =
             spacer_model::evaluate_checkpoint(&checkpoint, &val, args.eval_scenes, &cache, &vae)
                 .with_context(|| format!("evaluating {}", checkpoint.display()))?;
+        let m = ev.metrics;
         println!(
             "eval {} on {} ({} scenes, {} pairs, {:.1} s), after min/max normalisation:",
             checkpoint.display(),
@@ -88,7 +89,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             m.mae_region_normalised
         );
         println!("  MAE of a flat costmap    {:.4}  (reference)", m.mae_flat);
-        println!("{}", serde_json::to_string(&m)?);
+        if let Some(f) = &ev.decoder_floor {
+            println!(
+                "  the frozen decoder's floor (true costmap encoded and decoded): \
+                 accuracy {:.4}, Spearman {:.4}, MAE {:.4}",
+                f.pair_accuracy, f.spearman, f.mae
+            );
+        }
+        println!("{}", serde_json::to_string(&ev)?);
         return Ok(());
     }
 

@@ -11,7 +11,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{relu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
+use crate::nn::{Conv2d, Conv2dConfig, FrozenNet, FrozenStep, Grad, GroupNorm};
 use crate::weights::VaeWeights;
 use crate::{Error, Result};
 
@@ -107,123 +107,71 @@ fn conv1(vb: VarBuilder, in_c: usize, out_c: usize) -> candle_core::Result<Conv2
     Conv2d::new(vb, in_c, out_c, cfg, Grad::Frozen)
 }
 
-/// The group-norm branch of taef2's mid blocks: 1x1 conv c->4c, GroupNorm(4), ReLU, 1x1 conv 4c->c.
+/// The group-norm branch of taef2's mid blocks, `x + pool(x)`: 1x1 conv c->4c, GroupNorm(4),
+/// ReLU, 1x1 conv 4c->c.
+fn pool_branch(vb: VarBuilder, c: usize) -> candle_core::Result<FrozenStep> {
+    Ok(FrozenStep::Residual(vec![
+        FrozenStep::Conv(conv1(vb.pp("0"), c, 4 * c)?),
+        FrozenStep::GroupNorm(GroupNorm::new(vb.pp("1"), POOL_GROUPS, 4 * c, GN_EPS)?),
+        FrozenStep::Relu,
+        FrozenStep::Conv(conv1(vb.pp("3"), 4 * c, c)?),
+    ]))
+}
+
+/// The steps of `Block(c, c)`: optionally `x + pool(x)` first, then three 3x3 convs with ReLUs
+/// and an identity skip, then a ReLU.
+fn block(vb: VarBuilder, c: usize, group_norm: bool) -> candle_core::Result<Vec<FrozenStep>> {
+    let vc = vb.pp("conv");
+    let mut steps = Vec::with_capacity(3);
+    if group_norm {
+        steps.push(pool_branch(vb.pp("pool"), c)?);
+    }
+    steps.push(FrozenStep::Residual(vec![
+        FrozenStep::Conv(conv3(vc.pp("0"), c, c, 1, true)?),
+        FrozenStep::Relu,
+        FrozenStep::Conv(conv3(vc.pp("2"), c, c, 1, true)?),
+        FrozenStep::Relu,
+        FrozenStep::Conv(conv3(vc.pp("4"), c, c, 1, true)?),
+    ]));
+    steps.push(FrozenStep::Relu);
+    Ok(steps)
+}
+
+/// One half of the autoencoder with its tracing span.
 #[derive(Debug, Clone)]
-struct PoolBranch {
-    expand: Conv2d,
-    norm: GroupNorm,
-    project: Conv2d,
-}
-
-impl PoolBranch {
-    fn new(vb: VarBuilder, c: usize) -> candle_core::Result<Self> {
-        Ok(Self {
-            expand: conv1(vb.pp("0"), c, 4 * c)?,
-            norm: GroupNorm::new(vb.pp("1"), POOL_GROUPS, 4 * c, GN_EPS)?,
-            project: conv1(vb.pp("3"), 4 * c, c)?,
-        })
-    }
-}
-
-impl Module for PoolBranch {
-    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self.norm.forward(&self.expand.forward(xs)?)?;
-        self.project.forward(&relu(&h)?)
-    }
-}
-
-/// `Block(c, c)`: three 3x3 convs with ReLUs, identity skip, ReLU fuse; optionally `x + pool(x)` first.
-#[derive(Debug, Clone)]
-struct Block {
-    convs: [Conv2d; 3],
-    pool: Option<PoolBranch>,
-}
-
-impl Block {
-    fn new(vb: VarBuilder, c: usize, group_norm: bool) -> candle_core::Result<Self> {
-        let vc = vb.pp("conv");
-        let convs = [
-            conv3(vc.pp("0"), c, c, 1, true)?,
-            conv3(vc.pp("2"), c, c, 1, true)?,
-            conv3(vc.pp("4"), c, c, 1, true)?,
-        ];
-        let pool = if group_norm {
-            Some(PoolBranch::new(vb.pp("pool"), c)?)
-        } else {
-            None
-        };
-        Ok(Self { convs, pool })
-    }
-}
-
-impl Module for Block {
-    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let xs = match &self.pool {
-            Some(pool) => (xs + pool.forward(xs)?)?,
-            None => xs.clone(),
-        };
-        let h = relu(&self.convs[0].forward(&xs)?)?;
-        let h = relu(&self.convs[1].forward(&h)?)?;
-        let h = self.convs[2].forward(&h)?;
-        relu(&(h + xs)?)
-    }
-}
-
-/// One entry of an `nn.Sequential`.
-#[derive(Debug, Clone)]
-enum Layer {
-    Conv(Conv2d),
-    Block(Box<Block>),
-    Relu,
-    /// `tanh(x / 3) * 3`, the decoder's soft clamp of its input.
-    Clamp,
-    Upsample,
-}
-
-impl Module for Layer {
-    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        match self {
-            Self::Conv(c) => c.forward(xs),
-            Self::Block(b) => b.forward(xs),
-            Self::Relu => relu(xs),
-            Self::Clamp => (xs / 3.0)?.tanh()? * 3.0,
-            Self::Upsample => upsample_nearest2x(xs),
-        }
-    }
-}
-
-/// A sequence of layers whose state-dict names are their indices.
-#[derive(Debug, Clone)]
-struct Sequential {
-    layers: Vec<Layer>,
+struct Half {
+    net: FrozenNet,
     span: tracing::Span,
 }
 
-impl Module for Sequential {
+impl Half {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let _enter = self.span.enter();
-        self.layers
-            .iter()
-            .try_fold(xs.clone(), |x, l| l.forward(&x))
+        self.net.forward(xs)
     }
 }
 
-/// Builds layers in order, naming each by its index like `nn.Sequential`.
+/// Builds the steps of an `nn.Sequential` in order, naming each entry by its index (a block is
+/// one entry of several steps).
 struct SeqBuilder<'a> {
     vb: VarBuilder<'a>,
-    layers: Vec<Layer>,
+    entries: usize,
+    steps: Vec<FrozenStep>,
 }
 
 impl<'a> SeqBuilder<'a> {
     fn new(vb: VarBuilder<'a>) -> Self {
         Self {
             vb,
-            layers: Vec::new(),
+            entries: 0,
+            steps: Vec::new(),
         }
     }
 
-    fn next_vb(&self) -> VarBuilder<'a> {
-        self.vb.pp(self.layers.len().to_string())
+    fn next_vb(&mut self) -> VarBuilder<'a> {
+        let vb = self.vb.pp(self.entries.to_string());
+        self.entries += 1;
+        vb
     }
 
     fn conv(
@@ -233,33 +181,36 @@ impl<'a> SeqBuilder<'a> {
         stride: usize,
         bias: bool,
     ) -> candle_core::Result<()> {
-        let c = conv3(self.next_vb(), in_c, out_c, stride, bias)?;
-        self.layers.push(Layer::Conv(c));
+        let vb = self.next_vb();
+        self.steps
+            .push(FrozenStep::Conv(conv3(vb, in_c, out_c, stride, bias)?));
         Ok(())
     }
 
     fn blocks(&mut self, n: usize, group_norm: bool) -> candle_core::Result<()> {
         for _ in 0..n {
-            let b = Block::new(self.next_vb(), HIDDEN, group_norm)?;
-            self.layers.push(Layer::Block(Box::new(b)));
+            let vb = self.next_vb();
+            self.steps.extend(block(vb, HIDDEN, group_norm)?);
         }
         Ok(())
     }
 
-    fn push(&mut self, l: Layer) {
-        self.layers.push(l);
+    /// A parameter-free entry (ReLU, clamp, upsampling).
+    fn push(&mut self, step: FrozenStep) {
+        self.entries += 1;
+        self.steps.push(step);
     }
 
-    fn finish(self, name: &'static str) -> Sequential {
-        Sequential {
-            layers: self.layers,
+    fn finish(self, name: &'static str) -> candle_core::Result<Half> {
+        Ok(Half {
+            net: FrozenNet::new(self.steps)?,
             span: tracing::span!(tracing::Level::TRACE, "taesd", part = name),
-        }
+        })
     }
 }
 
 /// Encoder: images NHWC in [0, 1] -> latents at 1/8 resolution.
-fn build_encoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<Sequential> {
+fn build_encoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<Half> {
     let gn = variant.midblock_group_norm();
     let mut s = SeqBuilder::new(vb);
     s.conv(3, HIDDEN, 1, true)?;
@@ -269,32 +220,32 @@ fn build_encoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<S
         s.blocks(3, gn && stage == 2)?;
     }
     s.conv(HIDDEN, variant.latent_channels(), 1, true)?;
-    Ok(s.finish("encoder"))
+    s.finish("encoder")
 }
 
 /// Decoder: latents -> images NHWC (about [0, 1]).
-fn build_decoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<Sequential> {
+fn build_decoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<Half> {
     let gn = variant.midblock_group_norm();
     let mut s = SeqBuilder::new(vb);
-    s.push(Layer::Clamp);
+    s.push(FrozenStep::SoftClamp3);
     s.conv(variant.latent_channels(), HIDDEN, 1, true)?;
-    s.push(Layer::Relu);
+    s.push(FrozenStep::Relu);
     for stage in 0..3 {
         s.blocks(3, gn && stage == 0)?;
-        s.push(Layer::Upsample);
+        s.push(FrozenStep::Upsample2x);
         s.conv(HIDDEN, HIDDEN, 1, false)?;
     }
     s.blocks(1, false)?;
     s.conv(HIDDEN, 3, 1, true)?;
-    Ok(s.finish("decoder"))
+    s.finish("decoder")
 }
 
 /// A frozen TAESD-family autoencoder on NHWC `f32` tensors.
 #[derive(Debug, Clone)]
 pub struct TinyAutoencoder {
     variant: TaesdVariant,
-    encoder: Sequential,
-    decoder: Sequential,
+    encoder: Half,
+    decoder: Half,
 }
 
 impl TinyAutoencoder {
@@ -336,6 +287,16 @@ impl TinyAutoencoder {
     /// The variant.
     pub fn variant(&self) -> TaesdVariant {
         self.variant
+    }
+
+    /// The encoder's steps (for running them layer by layer, as the tests do).
+    pub fn encoder_net(&self) -> &FrozenNet {
+        &self.encoder.net
+    }
+
+    /// The decoder's steps.
+    pub fn decoder_net(&self) -> &FrozenNet {
+        &self.decoder.net
     }
 
     /// Latent channels (32 for taef2).

@@ -360,6 +360,13 @@ pub struct TrainConfig {
     /// the CPU has them; docs/KERNELS.md, "bf16"). The trainable layers stay f32.
     #[serde(default)]
     pub frozen_precision: crate::FrozenPrecision,
+    /// Weight of an auxiliary term that is not in the paper (0, the default, trains the paper's
+    /// loss exactly): the mean Huber distance between the UNet's output latents and the frozen
+    /// encoder's latents of the target costmap drawn as a grey image. It keeps the decoder's
+    /// input on the encoder's manifold, where the decoder paints no dot grid and no overshoot.
+    /// See docs/MODEL.md, "The latent term". Needs the decoder head.
+    #[serde(default)]
+    pub latent_weight: f64,
 }
 
 fn default_out_init_scale() -> f64 {
@@ -453,6 +460,7 @@ impl Default for TrainConfig {
             out_init_scale: default_out_init_scale(),
             init_from: None,
             frozen_precision: crate::FrozenPrecision::F32,
+            latent_weight: 0.0,
         }
     }
 }
@@ -514,6 +522,19 @@ impl TrainConfig {
         }
         if !(self.l1_over_l2.is_finite() && self.l1_over_l2 > 0.0) {
             return bad("l1_over_l2 must be finite and > 0".into());
+        }
+        if !(self.latent_weight.is_finite() && self.latent_weight >= 0.0) {
+            return bad(format!(
+                "latent_weight must be finite and >= 0, got {}",
+                self.latent_weight
+            ));
+        }
+        if self.latent_weight > 0.0 && self.model.head != HeadKind::Decoder {
+            return bad(
+                "latent_weight > 0 needs head \"decoder\": the light head has no decoder latents; \
+                 set latent_weight to 0"
+                    .into(),
+            );
         }
         Ok(())
     }

@@ -57,6 +57,11 @@ pub struct LatentSet {
     pub scenes: Vec<SceneRecord>,
     /// Bradley-Terry scale of the dataset.
     pub beta: f32,
+    /// `(n_scenes, h, w, c)` encoder latents of the target costmaps drawn as grey images, for
+    /// the auxiliary latent term (`None` until [`attach_target_latents`] fills them).
+    pub target_latents: Option<Tensor>,
+    /// The cache key of the dataset ([`dataset_key`]).
+    pub key: String,
 }
 
 /// An RGB image as a `(1, h, w, 3)` NHWC tensor in [0, 1].
@@ -225,6 +230,8 @@ pub fn load_or_build(
                     patch_latents: pat.to_dtype(DType::F32)?,
                     scenes,
                     beta,
+                    target_latents: None,
+                    key,
                 });
             }
         }
@@ -275,7 +282,70 @@ pub fn load_or_build(
         patch_latents,
         scenes,
         beta,
+        target_latents: None,
+        key,
     })
+}
+
+/// A costmap (row-major, costs in [0, 1]) as the grey RGB image whose mean of channels it is.
+pub fn costmap_as_grey(costmap: &[f32], (width, height): (u32, u32)) -> RgbImage {
+    let raw = costmap
+        .iter()
+        .flat_map(|&c| {
+            let v = (c.clamp(0.0, 1.0) * 255.0).round() as u8;
+            [v, v, v]
+        })
+        .collect();
+    RgbImage::from_raw(width, height, raw).unwrap_or_else(|| RgbImage::new(width, height))
+}
+
+/// Fills `set.target_latents`: the frozen encoder's latents of every scene's target costmap drawn
+/// as a grey image. With `cache_dir`, they are read from (or written atomically to)
+/// `target-latents-<key>.safetensors` there.
+pub fn attach_target_latents(
+    set: &mut LatentSet,
+    vae: &TinyAutoencoder,
+    cache_dir: Option<&Path>,
+) -> Result<()> {
+    let device = set.image_latents.device().clone();
+    let n = set.scenes.len();
+    let path = cache_dir.map(|d| d.join(format!("target-latents-{}.safetensors", set.key)));
+    if let Some(path) = path.as_ref().filter(|p| p.is_file()) {
+        let t = candle_core::safetensors::load(path, &device)?;
+        if let Some(z) = t.get("target_latents") {
+            if z.dims() == set.image_latents.dims() {
+                tracing::info!(path = %path.display(), "target latent cache hit");
+                set.target_latents = Some(z.to_dtype(DType::F32)?);
+                return Ok(());
+            }
+        }
+        tracing::warn!(path = %path.display(), "target latent cache does not fit; rebuilding");
+    }
+    tracing::info!(scenes = n, "encoding the target costmaps once");
+    let mut parts = Vec::new();
+    for chunk in set.scenes.chunks(IMAGE_CHUNK) {
+        let imgs: Vec<RgbImage> = chunk
+            .iter()
+            .map(|r| costmap_as_grey(&r.costmap, r.size))
+            .collect();
+        parts.push(encode_images(vae, &imgs, IMAGE_CHUNK, &device)?);
+    }
+    let z = Tensor::cat(&parts, 0)?;
+    if z.dims() != set.image_latents.dims() {
+        return Err(Error::Dataset(format!(
+            "target latents {:?} do not match the image latents {:?}: scenes differ in size",
+            z.dims(),
+            set.image_latents.dims()
+        )));
+    }
+    if let (Some(path), Some(dir)) = (path.as_ref(), cache_dir) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io("create", dir, e))?;
+        let mut map = HashMap::new();
+        map.insert("target_latents".to_string(), z.clone());
+        save_safetensors_atomic(&map, path)?;
+    }
+    set.target_latents = Some(z);
+    Ok(())
 }
 
 /// Writes tensors to `path` through a temporary file in the same directory and a rename.

@@ -28,8 +28,8 @@ pub use nn::{
     bench_train_step, bf16_supported, flush_to_zero_enabled, format_bench_table, frozen_precision,
     init_threads, ops_backend, relu, set_flush_to_zero, set_frozen_precision, set_ops_backend,
     silu, upsample_nearest2x, with_frozen_precision, with_ops_backend, BenchConfig, BenchRow,
-    Conv2d, Conv2dConfig, FrozenPrecision, Grad, GroupNorm, OpsBackend, FROZEN_BF16_ENV,
-    STOCK_OPS_ENV,
+    Conv2d, Conv2dConfig, FrozenNet, FrozenPrecision, FrozenStep, Grad, GroupNorm, OpsBackend,
+    FROZEN_BF16_ENV, STOCK_OPS_ENV,
 };
 pub use weights::{sha256_file, VaeSearch, VaeWeights, NO_DOWNLOAD_ENV, VAE_DIR_ENV};
 
@@ -47,8 +47,8 @@ pub use config::{
 pub use context_encoder::{ContextBatch, ContextEncoder};
 pub use infer::{load_taef2, resize_costmap, Costmap, MultiscaleConfig, Spacer};
 pub use latent_cache::{
-    dataset_key, encode_images, image_to_tensor, load_or_build, patch_image, CachedPair, LatentSet,
-    SceneRecord,
+    attach_target_latents, costmap_as_grey, dataset_key, encode_images, image_to_tensor,
+    load_or_build, patch_image, CachedPair, LatentSet, SceneRecord,
 };
 pub use loss::{huber, spacer_loss, LossConfig, LossPair, LossParts, SceneTarget};
 pub use metrics::{mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator};
@@ -60,7 +60,8 @@ pub use optim::{AdamW, AdamWParams, GradAccumulator};
 pub use params::ParamStore;
 pub use plot::write_loss_curve;
 pub use train::{
-    batch_loss, evaluate, evaluate_checkpoint, init_network, latest_checkpoint, train,
-    train_on_datasets, LogRecord, TrainJob, TrainOptions, TrainReport, CURVE_FILE, LOG_FILE,
+    batch_loss, decoder_floor, evaluate, evaluate_checkpoint, init_network, latest_checkpoint,
+    train, train_on_datasets, CheckpointEval, LogRecord, TrainJob, TrainOptions, TrainReport,
+    CURVE_FILE, LOG_FILE,
 };
 pub use unet::{LatentUnet, LightHead, ResBlock};

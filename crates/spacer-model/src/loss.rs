@@ -38,6 +38,8 @@ pub struct LossParts {
     pub l2: Tensor,
     /// Pairs that entered L1 (both masks present in the decoded area).
     pub n_pairs: usize,
+    /// The auxiliary latent term, unweighted (`None` when it is off or has no targets).
+    pub latent: Option<Tensor>,
 }
 
 /// Huber loss `L_delta(x - y)` elementwise (PyTorch's `HuberLoss(reduction='none')`).
@@ -59,6 +61,9 @@ pub struct LossConfig {
     pub delta: f64,
     /// The Bradley-Terry model of the dataset (target gap `logit((alpha + 1) / 2) / beta`).
     pub bradley_terry: BradleyTerry,
+    /// Weight of the auxiliary latent term (0: the paper's loss); see
+    /// [`crate::TrainConfig::latent_weight`].
+    pub latent_weight: f64,
 }
 
 /// Computes the loss of predicted costmaps `pred (b, h, w)` against `targets` (one per scene,
@@ -128,6 +133,7 @@ pub fn spacer_loss(pred: &Tensor, targets: &[SceneTarget], cfg: &LossConfig) -> 
         l1,
         l2,
         n_pairs,
+        latent: None,
     })
 }
 
@@ -170,6 +176,7 @@ mod tests {
             lambda: 1.0,
             delta: 1.0,
             bradley_terry: bt,
+            latent_weight: 0.0,
         };
         let parts = spacer_loss(&pred, std::slice::from_ref(&t), &cfg)?;
         assert!(parts.total.to_scalar::<f32>()?.abs() < 1e-6);

@@ -51,6 +51,9 @@ pub struct LogRecord {
     pub l1: f64,
     /// Reconstruction term.
     pub l2: f64,
+    /// The auxiliary latent term, unweighted (train records of runs with `latent_weight > 0`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latent: Option<f64>,
     /// Global gradient norm before clipping (train records).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grad_norm: Option<f64>,
@@ -197,6 +200,7 @@ pub fn batch_loss(
         .index_select(&index_tensor(scene_ids, &dev)?, 0)?;
     let ctx = context_batch(set, scene_ids, &dev)?;
     let out = net.output_latents(&latents, &ctx)?;
+    let out_full = out.clone();
     let (_, lh, lw, _) = out.dims4()?;
     let (decoded_in, windows): (Tensor, Vec<(usize, usize, usize)>) = match crop {
         Some((k, offsets)) if k < lh || k < lw => {
@@ -243,7 +247,13 @@ pub fn batch_loss(
             pairs: &pair_targets[b],
         })
         .collect();
-    let parts = spacer_loss(&pred, &targets, loss_cfg)?;
+    let mut parts = spacer_loss(&pred, &targets, loss_cfg)?;
+    if let (true, Some(z)) = (loss_cfg.latent_weight > 0.0, set.target_latents.as_ref()) {
+        let target = z.index_select(&index_tensor(scene_ids, &dev)?, 0)?;
+        let lz = crate::loss::huber(&out_full, &target, loss_cfg.delta)?.mean_all()?;
+        parts.total = (&parts.total + (&lz * loss_cfg.latent_weight)?)?;
+        parts.latent = Some(lz);
+    }
     Ok((pred, parts))
 }
 
@@ -298,6 +308,7 @@ fn loss_config(cfg: &TrainConfig, beta: f32, lambda: f64) -> Result<LossConfig> 
         lambda,
         delta: cfg.huber_delta,
         bradley_terry: BradleyTerry::new(beta).map_err(|e| Error::Config(e.to_string()))?,
+        latent_weight: cfg.latent_weight,
     })
 }
 
@@ -566,6 +577,13 @@ fn train_with_precision_set(
     if train_set.scenes.is_empty() {
         return Err(Error::Dataset("the training set is empty".into()));
     }
+    if cfg.latent_weight > 0.0 && train_set.target_latents.is_none() {
+        return Err(Error::Config(
+            "latent_weight > 0 needs the training set's target latents; \
+             fill them with attach_target_latents first"
+                .into(),
+        ));
+    }
     let device = train_set.image_latents.device().clone();
     let out = &opts.out_dir;
     std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
@@ -665,6 +683,7 @@ fn train_with_precision_set(
         let lr = cfg.lr_at(step);
         let mut acc = GradAccumulator::new(vars.len());
         let (mut l_sum, mut l1_sum, mut l2_sum) = (0f64, 0f64, 0f64);
+        let mut lz_sum: Option<f64> = None;
         for m in 0..cfg.grad_accum {
             let (ids, offsets) = micro_batch(cfg, &mut order, train_set, step, m)?;
             let crop = cfg.decode_crop.map(|k| (k, offsets.as_slice()));
@@ -674,6 +693,9 @@ fn train_with_precision_set(
             l_sum += f64::from(parts.total.to_scalar::<f32>()?);
             l1_sum += f64::from(parts.l1.to_scalar::<f32>()?);
             l2_sum += f64::from(parts.l2.to_scalar::<f32>()?);
+            if let Some(lz) = &parts.latent {
+                *lz_sum.get_or_insert(0.0) += f64::from(lz.to_scalar::<f32>()?);
+            }
         }
         let k = cfg.grad_accum as f64;
         let (grads, grad_norm) = acc.finish(1.0 / k, cfg.grad_clip)?;
@@ -686,6 +708,7 @@ fn train_with_precision_set(
             loss: l_sum / k,
             l1: l1_sum / k,
             l2: l2_sum / k,
+            latent: lz_sum.map(|v| v / k),
             grad_norm: Some(grad_norm),
             secs: t0.elapsed().as_secs_f64(),
             metrics: None,
@@ -723,6 +746,7 @@ fn train_with_precision_set(
                     loss,
                     l1,
                     l2,
+                    latent: None,
                     grad_norm: None,
                     secs: t.elapsed().as_secs_f64(),
                     metrics: Some(metrics),
@@ -812,7 +836,7 @@ pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainR
         .map_or(ds.len(), |m| m.min(ds.len()));
     let key = crate::latent_cache::dataset_key(&ds, n_train, patch_px)?;
     let t = Instant::now();
-    let train_set = crate::latent_cache::load_or_build(
+    let mut train_set = crate::latent_cache::load_or_build(
         &ds,
         job.config.max_train_scenes,
         patch_px,
@@ -820,6 +844,9 @@ pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainR
         &cache,
         &device,
     )?;
+    if job.config.latent_weight > 0.0 {
+        crate::latent_cache::attach_target_latents(&mut train_set, vae, Some(&cache))?;
+    }
     tracing::info!(
         scenes = train_set.scenes.len(),
         secs = t.elapsed().as_secs_f64(),
@@ -857,22 +884,77 @@ pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainR
     train(&job.config, &train_set, val_set.as_ref(), Some(vae), &opts)
 }
 
+/// What `--eval-only` measures: the checkpoint's metrics and, for the decoder head, the frozen
+/// decoder's own floor on the same scenes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointEval {
+    /// The checkpoint's metrics (whole costmaps, the paper's min/max normalisation).
+    pub metrics: EvalMetrics,
+    /// The same metrics for the true costmap drawn grey, encoded and decoded by the frozen
+    /// autoencoder ([`decoder_floor`]); `None` for the light head.
+    pub decoder_floor: Option<EvalMetrics>,
+}
+
+/// The metrics of a perfect UNet for the decoder head: every scene's target costmap drawn as a
+/// grey image, encoded by the frozen encoder and decoded again (mean of the three channels), then
+/// scored like a prediction. No model whose costmap comes out of this decoder can be expected to
+/// beat it by much: what it loses is the decoder's own blur and overshoot at region borders,
+/// which the min/max normalisation turns into a range error.
+pub fn decoder_floor(set: &LatentSet, vae: &TinyAutoencoder, n: usize) -> Result<EvalMetrics> {
+    let n = n.min(set.scenes.len());
+    let z = match &set.target_latents {
+        Some(z) => z.clone(),
+        None => {
+            let mut own = set.clone();
+            crate::latent_cache::attach_target_latents(&mut own, vae, None)?;
+            own.target_latents
+                .ok_or_else(|| Error::Dataset("no target latents were made".into()))?
+        }
+    };
+    let mut acc = MetricAccumulator::default();
+    for start in (0..n).step_by(EVAL_BATCH) {
+        let len = EVAL_BATCH.min(n - start);
+        let decoded = vae.decode(&z.narrow(0, start, len)?)?;
+        let preds = decoded
+            .to_dtype(DType::F32)?
+            .mean(3)?
+            .flatten_from(1)?
+            .to_vec2::<f32>()?;
+        for (b, pred) in preds.iter().enumerate() {
+            let rec = &set.scenes[start + b];
+            let pairs: Vec<(u32, u32, f32)> = rec
+                .pairs
+                .iter()
+                .map(|p| {
+                    (
+                        p.target.preferred_label,
+                        p.target.other_label,
+                        p.target.strength,
+                    )
+                })
+                .collect();
+            acc.add_scene(pred, &rec.costmap, &rec.labels, &pairs);
+        }
+    }
+    Ok(acc.finish())
+}
+
 /// Evaluates a checkpoint on the first `n` scenes of a dataset folder (whole costmaps, the
-/// paper's min/max normalisation).
+/// paper's min/max normalisation), and the frozen decoder's floor on the same scenes.
 pub fn evaluate_checkpoint(
     checkpoint: &Path,
     data: &Path,
     n: usize,
     cache: &Path,
     vae: &TinyAutoencoder,
-) -> Result<EvalMetrics> {
+) -> Result<CheckpointEval> {
     let device = Device::Cpu;
     let ck = crate::checkpoint::read_config(checkpoint)?;
     let weights = crate::checkpoint::read_weights(checkpoint, &device)?;
     let vb = candle_nn::VarBuilder::from_tensors(weights, DType::F32, &device);
     let net = SpacerNet::new(vb, &ck.model)?;
     let ds = spacer_synth::Dataset::open(data).map_err(|e| Error::Dataset(e.to_string()))?;
-    let set =
+    let mut set =
         crate::latent_cache::load_or_build(&ds, Some(n), ck.model.patch_px, vae, cache, &device)?;
     let loss_cfg = loss_config(&ck.train, ck.beta, ck.train.lambda.unwrap_or(1.0))?;
     let decoder = match ck.model.head {
@@ -880,5 +962,15 @@ pub fn evaluate_checkpoint(
         HeadKind::Light => None,
     };
     let (_, _, _, metrics) = evaluate(&net, decoder, &set, n, &loss_cfg)?;
-    Ok(metrics)
+    let decoder_floor = match decoder {
+        Some(vae) => {
+            crate::latent_cache::attach_target_latents(&mut set, vae, Some(cache))?;
+            Some(decoder_floor(&set, vae, n)?)
+        }
+        None => None,
+    };
+    Ok(CheckpointEval {
+        metrics,
+        decoder_floor,
+    })
 }

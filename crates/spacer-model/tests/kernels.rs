@@ -231,6 +231,18 @@ fn assert_bf16_close(what: &str, bf16: &Tensor, f32_: &Tensor, tol: f32) {
     }
 }
 
+/// `t` rounded to bf16 (round to nearest even) and back to f32.
+fn round_bf16(t: &Tensor) -> Tensor {
+    t.to_dtype(DType::BF16)
+        .and_then(|t| t.to_dtype(DType::F32))
+        .expect("bf16 round trip")
+}
+
+fn frozen_conv(ts: HashMap<String, Tensor>, ci: usize, co: usize, cfg: Conv2dConfig) -> Conv2d {
+    let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
+    Conv2d::new(vb, ci, co, cfg, Grad::Frozen).expect("conv")
+}
+
 #[test]
 fn frozen_conv_in_bf16_is_close_to_f32() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -240,14 +252,17 @@ fn frozen_conv_in_bf16_is_close_to_f32() {
         if bias {
             ts.insert("bias".to_string(), random(&mut rng, &[co], 0.3));
         }
-        let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
         let cfg = Conv2dConfig {
             kernel: k,
             stride,
             padding,
             bias,
         };
-        let conv = Conv2d::new(vb, ci, co, cfg, Grad::Frozen).expect("conv");
+        // The same layer with its weights rounded to bf16 beforehand, run in f32.
+        let mut rounded = ts.clone();
+        rounded.insert("weight".to_string(), round_bf16(&ts["weight"]));
+        let conv = frozen_conv(ts, ci, co, cfg);
+        let conv_r = frozen_conv(rounded, ci, co, cfg);
         let x = random(&mut rng, &[n, h, w, ci], 1.0);
         let f = |x: &Tensor| conv.forward(x).expect("forward");
         let (y32, g32, _) = fwd_bwd(FAST, &x, 200 + i as u64, &[], &f);
@@ -257,6 +272,16 @@ fn frozen_conv_in_bf16_is_close_to_f32() {
         // bf16 keeps 8 significant bits: each product is off by up to about 2^-8 relative.
         assert_bf16_close(&format!("bf16 case {i} output"), &y16, &y32, 2e-2);
         assert_bf16_close(&format!("bf16 case {i} input grad"), &g16, &g32, 2e-2);
+        if bf16_supported() {
+            // Exactly what bf16 means: the f32 convolution of the rounded input and weights
+            // (products of bf16 values are exact in f32; only the order of the sums differs).
+            let want = with_ops_backend(FAST, || conv_r.forward(&round_bf16(&x))).expect("f32");
+            let e = rel_err(&y16, &want);
+            assert!(
+                e <= 1e-5,
+                "bf16 case {i}: {e:e} off the rounded-operand product"
+            );
+        }
     }
 }
 
@@ -312,6 +337,52 @@ fn whole_taef2_decoder_matches_stock_within_1e_4() {
     let ef = with_ops_backend(FAST, || vae.encode(&x)).expect("encode");
     let es = with_ops_backend(STOCK, || vae.encode(&x)).expect("encode");
     assert_close("encoder output", &ef, &es, 1e-4);
+}
+
+#[test]
+fn both_taef2_halves_run_fused_and_equal_their_layers() {
+    // The fast backend runs each half as one op (native forward, input-only backward); the
+    // reference is the same steps as separate candle ops, and since both do the same arithmetic
+    // in the same order, they must agree to the bit (a near miss would flip ReLU decisions at
+    // zero and move single gradient entries far).
+    let vae = taef2();
+    assert!(vae.decoder_net().fused() && vae.encoder_net().fused());
+    let z = random(&mut ChaCha8Rng::seed_from_u64(8), &[2, 6, 5, 32], 2.0);
+    for p in [FrozenPrecision::F32, FrozenPrecision::Bf16] {
+        let fused = |z: &Tensor| vae.decode(z).expect("decode");
+        let layered = |z: &Tensor| vae.decoder_net().forward_layered(z).expect("layers");
+        let (yf, gf, _) = with_frozen_precision(p, || fwd_bwd(FAST, &z, 17, &[], &fused));
+        let (yl, gl, _) = with_frozen_precision(p, || fwd_bwd(FAST, &z, 17, &[], &layered));
+        assert_eq!(values(&yf), values(&yl), "{p:?} fused decoder output");
+        assert_eq!(
+            values(&gf),
+            values(&gl),
+            "{p:?} fused decoder latent gradient"
+        );
+    }
+    let x = (random(&mut ChaCha8Rng::seed_from_u64(9), &[1, 40, 48, 3], 0.5) + 0.5).expect("img");
+    let (ef, egf, _) = fwd_bwd(FAST, &x, 19, &[], &|x| vae.encode(x).expect("encode"));
+    let (el, egl, _) = fwd_bwd(FAST, &x, 19, &[], &|x| {
+        vae.encoder_net().forward_layered(x).expect("layers")
+    });
+    assert_eq!(values(&ef), values(&el), "fused encoder output");
+    assert_eq!(values(&egf), values(&egl), "fused encoder image gradient");
+
+    // A second backward through the same graph (its saved state already used) recomputes it.
+    with_ops_backend(FAST, || {
+        let zv = Var::from_tensor(&z).expect("var");
+        let loss = vae
+            .decode(zv.as_tensor())
+            .and_then(|y| y.sum_all())
+            .expect("loss");
+        let g1 = loss.backward().expect("first backward");
+        let g2 = loss.backward().expect("second backward");
+        let (a, b) = (
+            g1.get(zv.as_tensor()).expect("g1"),
+            g2.get(zv.as_tensor()).expect("g2"),
+        );
+        assert_eq!(values(a), values(b));
+    });
 }
 
 #[test]

@@ -227,3 +227,108 @@ fn a_warm_start_begins_from_the_checkpoint_weights_and_lambda() {
     let err = spacer_model::train_on_datasets(&other, &vae).expect_err("mismatched config");
     assert!(err.to_string().contains("model config differs"), "{err}");
 }
+
+#[test]
+fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    tiny_dataset(&data, 4, 32, 7);
+    let vae = vae();
+    let dev = candle_core::Device::Cpu;
+    let ds = spacer_synth::Dataset::open(&data).expect("dataset");
+    let cache = tmp.path().join("cache");
+    let mut set = spacer_model::load_or_build(&ds, None, 16, &vae, &cache, &dev).expect("latents");
+
+    // The targets are the encoder's latents of each target costmap drawn grey, and they are
+    // cached: a second call reads the same values back from the file.
+    spacer_model::attach_target_latents(&mut set, &vae, Some(&cache)).expect("target latents");
+    let z = set.target_latents.clone().expect("filled");
+    let rec = &set.scenes[2];
+    let grey = spacer_model::costmap_as_grey(&rec.costmap, rec.size);
+    let want = spacer_model::encode_images(&vae, &[grey], 1, &dev).expect("encode");
+    let diff = (want.squeeze(0).expect("squeeze") - z.get(2).expect("scene 2"))
+        .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+        .expect("difference");
+    assert!(diff < 1e-5, "target latent of scene 2 is off by {diff}");
+    let mut again = set.clone();
+    again.target_latents = None;
+    spacer_model::attach_target_latents(&mut again, &vae, Some(&cache)).expect("cache hit");
+    let same = (again.target_latents.expect("filled") - &z)
+        .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+        .expect("difference");
+    assert_eq!(same, 0.0);
+
+    // The decoder's floor scores the decoded targets: far better than a flat costmap, not
+    // perfect (the decoder blurs and overshoots at region borders), and the same whether the
+    // targets were attached or are made on the spot.
+    let floor = spacer_model::decoder_floor(&set, &vae, 4).expect("floor");
+    assert_eq!(floor.scenes, 4);
+    assert!(floor.mae > 0.0 && floor.mae < floor.mae_flat, "{floor:?}");
+    assert!(floor.pair_accuracy > 0.9, "{floor:?}");
+    let mut bare = set.clone();
+    bare.target_latents = None;
+    assert_eq!(
+        spacer_model::decoder_floor(&bare, &vae, 4).expect("floor"),
+        floor
+    );
+
+    // The term is an addition to the paper's loss: total(w) - total(0) = w * latent.
+    let cfg = tiny_train(HeadKind::Decoder, 1);
+    let (_, net) = spacer_model::init_network(&cfg, Some(&vae), &dev).expect("network");
+    let bt = spacer_prefs::BradleyTerry::new(set.beta).expect("beta");
+    let loss_cfg = |w: f64| spacer_model::LossConfig {
+        mode: cfg.loss,
+        lambda: 1.0,
+        delta: cfg.huber_delta,
+        bradley_terry: bt,
+        latent_weight: w,
+    };
+    let ids = [0usize, 1, 2, 3];
+    let (_, paper) =
+        spacer_model::batch_loss(&net, Some(&vae), &set, &ids, None, &loss_cfg(0.0)).expect("w=0");
+    assert!(paper.latent.is_none(), "weight 0 is the paper's loss alone");
+    let (_, with) =
+        spacer_model::batch_loss(&net, Some(&vae), &set, &ids, None, &loss_cfg(0.5)).expect("w>0");
+    let scalar = |t: &candle_core::Tensor| t.to_scalar::<f32>().expect("scalar");
+    let lz = scalar(with.latent.as_ref().expect("latent term"));
+    assert!(lz > 0.0, "an untrained network is not at its targets");
+    let added = scalar(&with.total) - scalar(&paper.total);
+    assert!(
+        (added - 0.5 * lz).abs() < 1e-5 * (1.0 + lz.abs()),
+        "added {added}, expected 0.5 x {lz}"
+    );
+
+    // Training with it logs the term, and it falls on this tiny set.
+    let mut j = job(&data, &tmp.path().join("run"), 12, None, false);
+    j.config.latent_weight = 1.0;
+    j.config.lr = 3e-3;
+    let report = spacer_model::train_on_datasets(&j, &vae).expect("train");
+    let lat: Vec<f64> = report
+        .log
+        .iter()
+        .filter(|r| r.kind == "train")
+        .map(|r| r.latent.expect("train records carry the latent term"))
+        .collect();
+    assert_eq!(lat.len(), 12);
+    assert!(
+        lat[9..].iter().sum::<f64>() < lat[..3].iter().sum::<f64>(),
+        "the latent term did not fall: {lat:?}"
+    );
+
+    // Without targets, training refuses rather than silently dropping the term.
+    let err = spacer_model::train(
+        &j.config,
+        &spacer_model::load_or_build(&ds, None, 16, &vae, &cache, &dev).expect("latents"),
+        None,
+        Some(&vae),
+        &spacer_model::TrainOptions {
+            out_dir: tmp.path().join("refused"),
+            resume: false,
+            stop_at: None,
+            progress: false,
+            data_key: String::new(),
+        },
+    )
+    .expect_err("no target latents");
+    assert!(err.to_string().contains("attach_target_latents"), "{err}");
+}

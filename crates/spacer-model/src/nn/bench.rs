@@ -236,6 +236,20 @@ pub fn bench_train_step(vae: &TinyAutoencoder, a: &BenchConfig) -> crate::Result
             }),
         ),
         (
+            // The same pass with the decoder's layers as separate candle ops (before the fused
+            // frozen net): what the fusion saves, side by side.
+            "decoder_fwd_bwd_layered",
+            Some(3.0 * dec_g),
+            Box::new(|| {
+                let zv = Var::from_tensor(&z)?;
+                vae.decoder_net()
+                    .forward_layered(zv.as_tensor())?
+                    .sum_all()?
+                    .backward()?;
+                Ok(())
+            }),
+        ),
+        (
             "train_step",
             None,
             Box::new(|| {

@@ -165,6 +165,11 @@ pub(super) struct PackedBf16 {
 }
 
 impl PackedBf16 {
+    /// Rows `k` of the matrix packed (before padding).
+    pub(super) fn depth(&self) -> usize {
+        self.k
+    }
+
     /// Packs the row-major `(k, n)` matrix `b`.
     pub(super) fn new(b: &[f32], k: usize, n: usize) -> Self {
         assert_eq!(b.len(), k * n, "PackedBf16: matrix size");
@@ -198,6 +203,7 @@ impl PackedBf16 {
     }
 }
 
+#[cfg(test)]
 /// Rounds the row-major `(rows, k)` f32 matrix `a` into `dst`, `pairs` words per row (zeros past
 /// `k`), then zero rows up to `rows_pad`.
 fn round_rows(a: &[f32], rows: usize, k: usize, pairs: usize, rows_pad: usize, dst: &mut [u32]) {
@@ -229,52 +235,110 @@ fn round_row_scalar(src: &[f32], out: &mut [u32]) {
     }
 }
 
+/// `x` rounded to bf16, element `i` in half `i % 2` (low first) of word `i / 2`: byte for byte a
+/// `[u16]` of the rounded values ([`as_halves`]), so convolutions round their input once rather
+/// than once per im2col copy. In parallel, with the SIMD rounding where the CPU has it.
+pub(super) fn round_to_words(x: &[f32]) -> Vec<u32> {
+    use rayon::prelude::*;
+    /// Floats per parallel chunk (even, so that chunks start on a word).
+    const CHUNK: usize = 1 << 14;
+    let mut words = vec![0u32; x.len().div_ceil(2)];
+    words
+        .par_chunks_mut(CHUNK / 2)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(w, src)| round_row(src, w));
+    words
+}
+
+/// The bf16 halves of `words` as a slice of 16-bit values (twice as many).
+pub(super) fn as_halves(words: &[u32]) -> &[u16] {
+    bytemuck::cast_slice(words)
+}
+
+/// [`as_halves`] for writing.
+pub(super) fn as_halves_mut(words: &mut [u32]) -> &mut [u16] {
+    bytemuck::cast_slice_mut(words)
+}
+
+/// The layout of the left operand [`gemm_bf16_words`] takes for `rows` rows against `b`:
+/// `(pairs per row, padded rows)`, so `pairs * rows_pad` words in all.
+pub(super) fn left_layout(rows: usize, b: &PackedBf16) -> (usize, usize) {
+    (b.pairs, rows.div_ceil(ROW_PAD) * ROW_PAD)
+}
+
+/// Runs `f` on this thread's left-operand buffer of at least `len` words (contents left from
+/// earlier calls: `f` must write every word it uses). `f` must not re-enter rayon.
+pub(super) fn with_left_buffer<R>(len: usize, f: impl FnOnce(&mut [u32]) -> R) -> R {
+    A_BF16.with(|abuf| {
+        let mut abuf = abuf.borrow_mut();
+        if abuf.len() < len {
+            abuf.resize(len, 0);
+        }
+        f(&mut abuf[..len])
+    })
+}
+
 /// `out (rows x n)` = (or `+=` with `accumulate`) `a (rows x k) @ b`, `a` row-major f32, in
-/// bf16 with f32 accumulation. Single-threaded (callers split rows over rayon). Needs
+/// bf16 with f32 accumulation (the reference the tests hold [`gemm_bf16_words`] to; the
+/// convolutions round their input once and call that directly). Single-threaded (callers split rows over rayon). Needs
 /// [`bf16_supported`]; panics otherwise or on mismatched sizes (internal callers check both).
+#[cfg(test)]
 pub(super) fn gemm_bf16(rows: usize, a: &[f32], b: &PackedBf16, out: &mut [f32], accumulate: bool) {
-    assert!(bf16_supported(), "gemm_bf16 needs AVX-512 BF16");
     assert!(
         a.len() >= rows * b.k && out.len() >= rows * b.n,
         "gemm_bf16: operand sizes"
     );
-    let pairs = b.pairs;
-    let rows_pad = rows.div_ceil(ROW_PAD) * ROW_PAD;
-    A_BF16.with(|abuf| {
-        C_TILE.with(|cbuf| {
-            let (mut abuf, mut cbuf) = (abuf.borrow_mut(), cbuf.borrow_mut());
-            if abuf.len() < rows_pad * pairs {
-                abuf.resize(rows_pad * pairs, 0);
+    let (pairs, rows_pad) = left_layout(rows, b);
+    with_left_buffer(rows_pad * pairs, |abuf| {
+        round_rows(a, rows, b.k, pairs, rows_pad, abuf);
+        gemm_bf16_words(rows, abuf, b, out, accumulate);
+    });
+}
+
+/// [`gemm_bf16`] with the left operand already rounded: `a` holds [`left_layout`]`(rows, b)`,
+/// row `r` word `j` = `(a[r][2j], a[r][2j + 1])`, zeros past `k` and in the padding rows.
+pub(super) fn gemm_bf16_words(
+    rows: usize,
+    a: &[u32],
+    b: &PackedBf16,
+    out: &mut [f32],
+    accumulate: bool,
+) {
+    assert!(bf16_supported(), "gemm_bf16 needs AVX-512 BF16");
+    let (pairs, rows_pad) = left_layout(rows, b);
+    assert!(
+        a.len() >= rows_pad * pairs && out.len() >= rows * b.n,
+        "gemm_bf16_words: operand sizes"
+    );
+    C_TILE.with(|cbuf| {
+        let mut cbuf = cbuf.borrow_mut();
+        if cbuf.len() < rows_pad * b.n_pad {
+            cbuf.resize(rows_pad * b.n_pad, 0.0);
+        }
+        let c = &mut cbuf[..rows_pad * b.n_pad];
+        let a = &a[..rows_pad * pairs];
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F and BF16 are present (asserted above), and AMX is used only once
+        // the kernel granted it; `a` holds `rows_pad` (a multiple of 32) rows of `pairs` (a
+        // multiple of 16) words, every panel of `b.words` holds `pairs` rows of its width,
+        // and `c` holds `rows_pad` rows of `n_pad` floats: the kernels read and write only
+        // inside these (see `avx512::panels` and `amx::panels`).
+        unsafe {
+            if amx_enabled() {
+                amx::panels(a, pairs, rows_pad, b, c);
+            } else {
+                avx512::panels(a, pairs, rows_pad, b, c);
             }
-            if cbuf.len() < rows_pad * b.n_pad {
-                cbuf.resize(rows_pad * b.n_pad, 0.0);
+        };
+        for r in 0..rows {
+            let src = &c[r * b.n_pad..r * b.n_pad + b.n];
+            let dst = &mut out[r * b.n..(r + 1) * b.n];
+            if accumulate {
+                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+            } else {
+                dst.copy_from_slice(src);
             }
-            round_rows(a, rows, b.k, pairs, rows_pad, &mut abuf);
-            let c = &mut cbuf[..rows_pad * b.n_pad];
-            let a = &abuf[..rows_pad * pairs];
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: AVX-512F and BF16 are present (asserted above), and AMX is used only once
-            // the kernel granted it; `a` holds `rows_pad` (a multiple of 32) rows of `pairs` (a
-            // multiple of 16) words, every panel of `b.words` holds `pairs` rows of its width,
-            // and `c` holds `rows_pad` rows of `n_pad` floats: the kernels read and write only
-            // inside these (see `avx512::panels` and `amx::panels`).
-            unsafe {
-                if amx_enabled() {
-                    amx::panels(a, pairs, rows_pad, b, c);
-                } else {
-                    avx512::panels(a, pairs, rows_pad, b, c);
-                }
-            };
-            for r in 0..rows {
-                let src = &c[r * b.n_pad..r * b.n_pad + b.n];
-                let dst = &mut out[r * b.n..(r + 1) * b.n];
-                if accumulate {
-                    dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
-                } else {
-                    dst.copy_from_slice(src);
-                }
-            }
-        })
+        }
     });
 }
 

@@ -12,7 +12,10 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::bf16::{bf16_supported, frozen_precision, gemm_bf16, FrozenPrecision, PackedBf16};
+use super::bf16::{
+    as_halves, as_halves_mut, bf16_supported, frozen_precision, gemm_bf16_words, left_layout,
+    round_to_words, with_left_buffer, FrozenPrecision, PackedBf16,
+};
 use super::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
 
 /// Output pixels per tile: keeps a 3x3x64 column tile (256 x 576 floats, 590 kB) in L2.
@@ -94,30 +97,41 @@ impl ConvGeom {
     }
 }
 
-/// Writes the im2col rows of output pixels `p0 .. p0 + rows` into `cols` (zeros for padding).
-fn fill_cols(src: &[f32], g: &ConvGeom, p0: usize, rows: usize, cols: &mut [f32]) {
+/// Writes the im2col rows of output pixels `p0 .. p0 + rows` into `cols`, `row_len >= kc`
+/// values per row (`zero` for padding and past `kc`). Generic so that the bf16 path copies its
+/// once-rounded 16-bit input the same way the f32 path copies floats.
+fn fill_cols<T: Copy>(
+    src: &[T],
+    g: &ConvGeom,
+    p0: usize,
+    rows: usize,
+    row_len: usize,
+    zero: T,
+    cols: &mut [T],
+) {
     let (k, c) = (g.k, g.c_in);
     let kc = g.kc();
-    for (i, row) in cols[..rows * kc].chunks_exact_mut(kc).enumerate() {
+    for (i, row) in cols[..rows * row_len].chunks_exact_mut(row_len).enumerate() {
         let p = p0 + i;
         let (b, oy, ox) = (p / (g.oh * g.ow), (p / g.ow) % g.oh, p % g.ow);
         for ky in 0..k {
             let seg = &mut row[ky * k * c..(ky + 1) * k * c];
             let iy = (oy * g.stride + ky).wrapping_sub(g.pad);
             if iy >= g.h {
-                seg.fill(0.0);
+                seg.fill(zero);
                 continue;
             }
             let src_row = &src[(b * g.h + iy) * g.w * c..][..g.w * c];
             for (kx, dst) in seg.chunks_exact_mut(c).enumerate() {
                 let ix = (ox * g.stride + kx).wrapping_sub(g.pad);
                 if ix >= g.w {
-                    dst.fill(0.0);
+                    dst.fill(zero);
                 } else {
                     dst.copy_from_slice(&src_row[ix * c..(ix + 1) * c]);
                 }
             }
         }
+        row[kc..].fill(zero);
     }
 }
 
@@ -135,6 +149,10 @@ fn forward(x: &[f32], g: &ConvGeom, wk: &[f32], bias: Option<&[f32]>) -> Vec<f32
 
 /// [`forward`] with either precision of the weight matrix.
 fn forward_with(x: &[f32], g: &ConvGeom, wk: Weights, bias: Option<&[f32]>) -> Vec<f32> {
+    let wk = match wk {
+        Weights::F32(wk) => wk,
+        Weights::Bf16(packed) => return forward_bf16(x, g, packed, bias),
+    };
     let (co, kc) = (g.c_out, g.kc());
     let mut out = vec![0f32; g.pixels() * co];
     out.par_chunks_mut(TILE * co)
@@ -142,26 +160,60 @@ fn forward_with(x: &[f32], g: &ConvGeom, wk: Weights, bias: Option<&[f32]>) -> V
         .for_each(|(t, o)| {
             let rows = o.len() / co;
             let p0 = t * TILE;
-            if let Some(b) = bias {
-                for r in o.chunks_exact_mut(co) {
-                    r.copy_from_slice(b);
-                }
-            }
-            let acc = bias.is_some();
-            let product = |lhs: &[f32], o: &mut [f32]| match wk {
-                Weights::F32(wk) => {
-                    gemm(rows, co, kc, o, acc, Mat::rows(lhs, kc), Mat::rows(wk, co))
-                }
-                Weights::Bf16(packed) => gemm_bf16(rows, lhs, packed, o, acc),
+            let acc = start_with_bias(o, bias);
+            let product = |lhs: &[f32], o: &mut [f32]| {
+                gemm(rows, co, kc, o, acc, Mat::rows(lhs, kc), Mat::rows(wk, co))
             };
             if g.pointwise() {
                 product(&x[p0 * kc..(p0 + rows) * kc], o);
             } else {
                 with_cols(rows * kc, |cols| {
-                    fill_cols(x, g, p0, rows, cols);
+                    fill_cols(x, g, p0, rows, kc, 0.0, cols);
                     product(cols, o);
                 });
             }
+        });
+    out
+}
+
+/// Fills every output row of the tile `o` with `bias`; whether the product must add to it.
+fn start_with_bias(o: &mut [f32], bias: Option<&[f32]>) -> bool {
+    if let Some(b) = bias {
+        for r in o.chunks_exact_mut(b.len()) {
+            r.copy_from_slice(b);
+        }
+    }
+    bias.is_some()
+}
+
+/// The bf16 forward: the input is rounded to bf16 once, then each tile's im2col rows are copied
+/// as 16-bit values straight into the product's left-operand layout (rows padded to the kernel's
+/// height, each row to the packed weight's depth), so nothing is rounded twice and no f32 column
+/// tile is written.
+fn forward_bf16(x: &[f32], g: &ConvGeom, packed: &PackedBf16, bias: Option<&[f32]>) -> Vec<f32> {
+    let co = g.c_out;
+    assert_eq!(
+        packed.depth(),
+        g.kc(),
+        "bf16 conv: packed weights for another geometry"
+    );
+    let words = round_to_words(x);
+    let xh = &as_halves(&words)[..x.len()];
+    let mut out = vec![0f32; g.pixels() * co];
+    out.par_chunks_mut(TILE * co)
+        .enumerate()
+        .for_each(|(t, o)| {
+            let rows = o.len() / co;
+            let p0 = t * TILE;
+            let acc = start_with_bias(o, bias);
+            let (pairs, rows_pad) = left_layout(rows, packed);
+            with_left_buffer(rows_pad * pairs, |a| {
+                let halves = as_halves_mut(a);
+                let row_len = 2 * pairs;
+                fill_cols(xh, g, p0, rows, row_len, 0u16, halves);
+                halves[rows * row_len..].fill(0);
+                gemm_bf16_words(rows, a, packed, o, acc);
+            });
         });
     out
 }
@@ -254,7 +306,7 @@ fn weight_grad(x: &[f32], g: &ConvGeom, dy: &[f32]) -> (Vec<f32>, Vec<f32>) {
                 );
             } else {
                 with_cols(rows * kc, |cols| {
-                    fill_cols(x, g, p0, rows, cols);
+                    fill_cols(x, g, p0, rows, kc, 0.0, cols);
                     gemm(
                         kc,
                         co,
@@ -361,28 +413,54 @@ impl FrozenConv {
     }
 }
 
+impl FrozenConv {
+    /// The forward on raw NHWC data of shape `x_dims`: the output and its shape.
+    pub(super) fn forward_slice(
+        &self,
+        x: &[f32],
+        x_dims: &[usize],
+    ) -> Result<(Vec<f32>, [usize; 4])> {
+        let g = self.geom(x_dims)?;
+        let wk = match self.bf16() {
+            Some((packed, _)) => Weights::Bf16(packed),
+            None => Weights::F32(&self.0.wk),
+        };
+        Ok((
+            forward_with(x, &g, wk, self.0.bias.as_deref()),
+            g.out_dims(),
+        ))
+    }
+
+    /// The input gradient on raw data: `dy` of the output of an input shaped `x_dims`.
+    pub(super) fn input_grad_slice(&self, dy: &[f32], x_dims: &[usize]) -> Result<Vec<f32>> {
+        let g = self.geom(x_dims)?;
+        if dy.len() != g.pixels() * g.c_out {
+            candle_core::bail!(
+                "conv2d backward: gradient of {} values for an output of shape {:?}",
+                dy.len(),
+                g.out_dims()
+            )
+        }
+        let w_flip = match self.bf16() {
+            Some((_, packed)) => Weights::Bf16(packed),
+            None => Weights::F32(&self.0.w_flip),
+        };
+        Ok(input_grad_with(dy, &g, w_flip))
+    }
+}
+
 impl CustomOp1 for FrozenConv {
     fn name(&self) -> &'static str {
         "nhwc-frozen-conv2d"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = self.geom(l.dims())?;
-        let wk = match self.bf16() {
-            Some((packed, _)) => Weights::Bf16(packed),
-            None => Weights::F32(&self.0.wk),
-        };
-        let y = forward_with(storage_slice(s, l)?, &g, wk, self.0.bias.as_deref());
-        Ok((CpuStorage::F32(y), Shape::from(g.out_dims().to_vec())))
+        let (y, dims) = self.forward_slice(storage_slice(s, l)?, l.dims())?;
+        Ok((CpuStorage::F32(y), Shape::from(dims.to_vec())))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let g = self.geom(arg.dims())?;
-        let w_flip = match self.bf16() {
-            Some((_, packed)) => Weights::Bf16(packed),
-            None => Weights::F32(&self.0.w_flip),
-        };
-        let dx = with_slice(grad, |dy| input_grad_with(dy, &g, w_flip))?;
+        let dx = with_slice(grad, |dy| self.input_grad_slice(dy, arg.dims()))??;
         Ok(Some(tensor(dx, arg.dims())?))
     }
 }

@@ -136,6 +136,11 @@ impl Conv2d {
         self.grad
     }
 
+    /// The frozen fast kernel of a [`Grad::Frozen`] layer (`None` when trainable or unsupported).
+    pub(super) fn frozen_op(&self) -> Option<&FrozenConv> {
+        self.frozen.as_ref()
+    }
+
     /// The fast kernels handle padding below the kernel size (every conv of this project).
     fn fast_supported(cfg: Conv2dConfig) -> bool {
         cfg.padding < cfg.kernel
@@ -198,6 +203,21 @@ impl GroupNorm {
             eps,
             span: tracing::span!(tracing::Level::TRACE, "group_norm"),
         })
+    }
+}
+
+impl GroupNorm {
+    /// The op with the scale and shift copied out, for the native pass of a frozen network.
+    pub(super) fn native(&self) -> Result<(GroupNormOp, Vec<f32>, Vec<f32>)> {
+        let op = GroupNormOp {
+            groups: self.groups,
+            eps: self.eps,
+        };
+        Ok((
+            op,
+            super::cpu::to_vec(&self.weight)?,
+            super::cpu::to_vec(&self.bias)?,
+        ))
     }
 }
 

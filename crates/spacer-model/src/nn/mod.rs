@@ -8,6 +8,7 @@ mod bench;
 mod bf16;
 mod conv;
 mod cpu;
+mod frozen_net;
 mod layers;
 mod norm;
 mod pointwise;
@@ -20,5 +21,6 @@ pub use bf16::{
     bf16_supported, frozen_precision, set_frozen_precision, with_frozen_precision, FrozenPrecision,
     FROZEN_BF16_ENV,
 };
+pub use frozen_net::{FrozenNet, FrozenStep};
 pub use layers::{relu, silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
 pub use threads::{flush_to_zero_enabled, init_threads, set_flush_to_zero};

@@ -1,0 +1,491 @@
+//! A frozen network (the autoencoder's encoder or decoder) run as one candle op: a native forward that keeps only what its input-only backward needs, so that candle's autograd does no work per layer.
+//!
+//! Why: candle's backward gives every node of the graph a zero tensor the size of its input and
+//! adds the node's gradient to it, so a layer at full resolution costs two extra passes over its
+//! activation (an allocation, a `memset` and an add) on top of its own kernels; over the taef2
+//! decoder's forty-odd full-resolution nodes that was about a third of a training step. Run as
+//! one op, the network's backward walks its own steps in reverse with plain buffers, in place
+//! where it can:
+//! - a ReLU keeps one bit per element, and its backward zeroes the gradient in place;
+//! - a convolution keeps only its input's shape (its weights are constants);
+//! - a residual `x + body(x)` adds the two gradients in place;
+//! - the soft clamp keeps its (latent-sized) output, a group norm its input.
+//!
+//! On the stock backend, or when a convolution has no frozen fast kernel, the same steps run as
+//! ordinary candle ops one by one.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Module, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::backend::{ops_backend, OpsBackend};
+use super::bf16::{frozen_precision, with_frozen_precision, FrozenPrecision};
+use super::conv::FrozenConv;
+use super::cpu::{storage_slice, tensor, with_slice};
+use super::layers::{relu, upsample_nearest2x, Conv2d, GroupNorm};
+use super::norm::GroupNormOp;
+use super::pointwise::{down2_sum_slice, relu_grad_in_place, relu_in_place, upsample2x_slice};
+
+/// Elements per parallel chunk of the in-place adds and scales.
+const CHUNK: usize = 1 << 14;
+/// `1 / 3` as candle's `x / 3.0` multiplies by it (`affine(1 / 3, 0)`, the f64 reciprocal
+/// rounded to f32).
+const THIRD: f32 = (1.0f64 / 3.0) as f32;
+
+/// One step of a frozen network.
+#[derive(Debug, Clone)]
+pub enum FrozenStep {
+    /// A convolution built with [`super::Grad::Frozen`].
+    Conv(Conv2d),
+    /// `max(x, 0)`.
+    Relu,
+    /// `3 tanh(x / 3)`: the TAESD decoder's soft clamp of its input.
+    SoftClamp3,
+    /// Nearest-neighbour 2x upsampling.
+    Upsample2x,
+    /// Group norm with constant scale and shift.
+    GroupNorm(GroupNorm),
+    /// `x + body(x)`.
+    Residual(Vec<FrozenStep>),
+}
+
+impl FrozenStep {
+    /// The step as ordinary candle ops.
+    fn forward_layered(&self, xs: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Conv(c) => c.forward(xs),
+            Self::Relu => relu(xs),
+            Self::SoftClamp3 => (xs / 3.0)?.tanh()? * 3.0,
+            Self::Upsample2x => upsample_nearest2x(xs),
+            Self::GroupNorm(g) => g.forward(xs),
+            Self::Residual(body) => {
+                let f = body
+                    .iter()
+                    .try_fold(xs.clone(), |x, s| s.forward_layered(&x))?;
+                xs + f
+            }
+        }
+    }
+}
+
+/// A step with its constants in the form the native pass uses.
+#[derive(Debug)]
+enum Native {
+    Conv(FrozenConv),
+    Relu,
+    SoftClamp3,
+    Upsample2x,
+    GroupNorm {
+        op: GroupNormOp,
+        gamma: Vec<f32>,
+        beta: Vec<f32>,
+    },
+    Residual(Vec<Native>),
+}
+
+/// The native form of `steps`, or `None` when a convolution has no frozen fast kernel.
+fn to_native(steps: &[FrozenStep]) -> Result<Option<Vec<Native>>> {
+    let mut out = Vec::with_capacity(steps.len());
+    for s in steps {
+        out.push(match s {
+            FrozenStep::Conv(c) => match c.frozen_op() {
+                Some(op) => Native::Conv(op.clone()),
+                None => return Ok(None),
+            },
+            FrozenStep::Relu => Native::Relu,
+            FrozenStep::SoftClamp3 => Native::SoftClamp3,
+            FrozenStep::Upsample2x => Native::Upsample2x,
+            FrozenStep::GroupNorm(g) => {
+                let (op, gamma, beta) = g.native()?;
+                Native::GroupNorm { op, gamma, beta }
+            }
+            FrozenStep::Residual(body) => match to_native(body)? {
+                Some(b) => Native::Residual(b),
+                None => return Ok(None),
+            },
+        });
+    }
+    Ok(Some(out))
+}
+
+/// A network of frozen steps; see the module documentation for how it runs.
+#[derive(Debug, Clone)]
+pub struct FrozenNet {
+    steps: Arc<[FrozenStep]>,
+    native: Option<Arc<[Native]>>,
+}
+
+impl FrozenNet {
+    /// A network running `steps` in order.
+    pub fn new(steps: Vec<FrozenStep>) -> Result<Self> {
+        let native = to_native(&steps)?.map(Arc::from);
+        Ok(Self {
+            steps: Arc::from(steps),
+            native,
+        })
+    }
+
+    /// Whether the fast backend runs this network as one op (every convolution has a frozen fast
+    /// kernel).
+    pub fn fused(&self) -> bool {
+        self.native.is_some()
+    }
+
+    /// The steps one by one as candle ops, whatever the backend (the reference the fused op is
+    /// tested against).
+    pub fn forward_layered(&self, xs: &Tensor) -> Result<Tensor> {
+        self.steps
+            .iter()
+            .try_fold(xs.clone(), |x, s| s.forward_layered(&x))
+    }
+}
+
+impl Module for FrozenNet {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        match &self.native {
+            Some(native) if ops_backend() == OpsBackend::Fast => {
+                xs.dims4()?;
+                xs.contiguous()?.apply_op1(FusedOp {
+                    net: native.clone(),
+                    precision: frozen_precision(),
+                    tape: Mutex::new(None),
+                })
+            }
+            _ => self.forward_layered(xs),
+        }
+    }
+}
+
+/// What the backward of one native step needs, pushed in forward order.
+#[derive(Debug)]
+enum Saved {
+    /// The input shape (convolution, upsampling).
+    Shape([usize; 4]),
+    /// Which ReLU outputs are positive.
+    Mask(Vec<u64>),
+    /// The soft clamp's `tanh(x / 3)`.
+    Tanh(Vec<f32>),
+    /// A group norm's input and its shape.
+    NormInput(Vec<f32>, [usize; 4]),
+}
+
+/// A step's input: borrowed where the step only reads it (so a residual keeps its own copy
+/// without cloning), owned where the step works in place.
+enum Input<'a> {
+    Owned(Vec<f32>),
+    Borrowed(&'a [f32]),
+}
+
+impl Input<'_> {
+    fn as_slice(&self) -> &[f32] {
+        match self {
+            Self::Owned(v) => v,
+            Self::Borrowed(s) => s,
+        }
+    }
+
+    fn into_owned(self) -> Vec<f32> {
+        match self {
+            Self::Owned(v) => v,
+            Self::Borrowed(s) => s.to_vec(),
+        }
+    }
+}
+
+/// `a += b`, in parallel.
+fn add_in_place(a: &mut [f32], b: &[f32]) {
+    a.par_chunks_mut(CHUNK)
+        .zip(b.par_chunks(CHUNK))
+        .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, b)| *a += b));
+}
+
+fn shape_error(what: &str) -> candle_core::Error {
+    candle_core::Error::Msg(format!("frozen net: {what}"))
+}
+
+/// The forward of `steps` from `x` (shape `dims`), pushing what the backward needs onto `tape`.
+fn run(
+    steps: &[Native],
+    x: Input,
+    dims: [usize; 4],
+    tape: &mut Vec<Saved>,
+) -> Result<(Vec<f32>, [usize; 4])> {
+    let mut cur = x;
+    let mut dims = dims;
+    for s in steps {
+        let (y, d) = match s {
+            Native::Conv(c) => {
+                tape.push(Saved::Shape(dims));
+                c.forward_slice(cur.as_slice(), &dims)?
+            }
+            Native::Relu => {
+                let mut v = cur.into_owned();
+                tape.push(Saved::Mask(relu_in_place(&mut v)));
+                (v, dims)
+            }
+            Native::SoftClamp3 => {
+                // The arithmetic of the layered ops exactly (candle divides by multiplying with
+                // the reciprocal), so that both paths give the same bits.
+                let mut t = cur.into_owned();
+                t.par_chunks_mut(CHUNK)
+                    .for_each(|c| c.iter_mut().for_each(|x| *x = (*x * THIRD).tanh()));
+                let y = t.iter().map(|t| t * 3.0).collect();
+                tape.push(Saved::Tanh(t));
+                (y, dims)
+            }
+            Native::Upsample2x => {
+                tape.push(Saved::Shape(dims));
+                let [n, h, w, c] = dims;
+                (upsample2x_slice(cur.as_slice(), dims), [n, 2 * h, 2 * w, c])
+            }
+            Native::GroupNorm { op, gamma, beta } => {
+                let y = op.forward_slice(cur.as_slice(), &dims, gamma, beta)?;
+                tape.push(Saved::NormInput(cur.into_owned(), dims));
+                (y, dims)
+            }
+            Native::Residual(body) => {
+                let (mut f, fd) = run(body, Input::Borrowed(cur.as_slice()), dims, tape)?;
+                if fd != dims {
+                    return Err(shape_error("a residual body changes the shape"));
+                }
+                add_in_place(&mut f, cur.as_slice());
+                (f, dims)
+            }
+        };
+        cur = Input::Owned(y);
+        dims = d;
+    }
+    Ok((cur.into_owned(), dims))
+}
+
+/// The input gradient of `steps` from the output gradient `dy`, popping `tape`.
+fn back(steps: &[Native], dy: Input, tape: &mut Vec<Saved>) -> Result<Vec<f32>> {
+    let mut cur = dy;
+    for s in steps.iter().rev() {
+        let saved = || shape_error("the saved forward state does not match the network");
+        let g = match s {
+            Native::Conv(c) => match tape.pop() {
+                Some(Saved::Shape(d)) => c.input_grad_slice(cur.as_slice(), &d)?,
+                _ => return Err(saved()),
+            },
+            Native::Relu => match tape.pop() {
+                Some(Saved::Mask(m)) => {
+                    let mut g = cur.into_owned();
+                    relu_grad_in_place(&mut g, &m);
+                    g
+                }
+                _ => return Err(saved()),
+            },
+            Native::SoftClamp3 => match tape.pop() {
+                Some(Saved::Tanh(t)) => {
+                    // d/dx 3 tanh(x / 3) = (1 - tanh^2(x / 3)), in candle's order of operations:
+                    // the scale by 3, tanh' as -(t^2 - 1), the scale by 1/3.
+                    let mut g = cur.into_owned();
+                    g.par_chunks_mut(CHUNK)
+                        .zip(t.par_chunks(CHUNK))
+                        .for_each(|(g, t)| {
+                            g.iter_mut().zip(t).for_each(|(g, t)| {
+                                let d = 0.0 - (*g * 3.0) * (t * t - 1.0);
+                                *g = d * THIRD;
+                            })
+                        });
+                    g
+                }
+                _ => return Err(saved()),
+            },
+            Native::Upsample2x => match tape.pop() {
+                Some(Saved::Shape([n, h, w, c])) => {
+                    down2_sum_slice(cur.as_slice(), [n, 2 * h, 2 * w, c])
+                }
+                _ => return Err(saved()),
+            },
+            Native::GroupNorm { op, gamma, .. } => match tape.pop() {
+                Some(Saved::NormInput(x, d)) => op.backward_slice(&x, &d, gamma, cur.as_slice())?.0,
+                _ => return Err(saved()),
+            },
+            Native::Residual(body) => {
+                let mut g = back(body, Input::Borrowed(cur.as_slice()), tape)?;
+                add_in_place(&mut g, cur.as_slice());
+                g
+            }
+        };
+        cur = Input::Owned(g);
+    }
+    Ok(cur.into_owned())
+}
+
+/// One forward of a fused network; it keeps its tape for the backward.
+struct FusedOp {
+    net: Arc<[Native]>,
+    /// The frozen precision of the forward, used again by the backward.
+    precision: FrozenPrecision,
+    tape: Mutex<Option<Vec<Saved>>>,
+}
+
+fn dims4(d: &[usize]) -> Result<[usize; 4]> {
+    <[usize; 4]>::try_from(d).map_err(|_| shape_error("expects an NHWC input"))
+}
+
+impl FusedOp {
+    fn forward(&self, x: &[f32], dims: [usize; 4]) -> Result<(Vec<f32>, [usize; 4], Vec<Saved>)> {
+        let mut tape = Vec::new();
+        let (y, d) = with_frozen_precision(self.precision, || {
+            run(&self.net, Input::Borrowed(x), dims, &mut tape)
+        })?;
+        Ok((y, d, tape))
+    }
+}
+
+impl CustomOp1 for FusedOp {
+    fn name(&self) -> &'static str {
+        "frozen-net"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (y, d, tape) = self.forward(storage_slice(s, l)?, dims4(l.dims())?)?;
+        *self
+            .tape
+            .lock()
+            .map_err(|_| shape_error("a panic poisoned the saved state"))? = Some(tape);
+        Ok((CpuStorage::F32(y), Shape::from(d.to_vec())))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let saved = self
+            .tape
+            .lock()
+            .map_err(|_| shape_error("a panic poisoned the saved state"))?
+            .take();
+        // A second backward through the same graph finds the tape used: run the forward again.
+        let mut tape = match saved {
+            Some(t) => t,
+            None => with_slice(arg, |x| self.forward(x, dims4(arg.dims())?))??.2,
+        };
+        let dx = with_slice(grad, |dy| {
+            with_frozen_precision(self.precision, || {
+                back(&self.net, Input::Borrowed(dy), &mut tape)
+            })
+        })??;
+        if !tape.is_empty() {
+            return Err(shape_error("the backward left saved state unused"));
+        }
+        Ok(Some(tensor(dx, arg.dims())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use candle_core::{DType, Device, Tensor, Var};
+    use candle_nn::VarBuilder;
+
+    use super::super::backend::with_ops_backend;
+    use super::super::layers::{Conv2dConfig, Grad};
+    use super::*;
+
+    fn seeded(shape: &[usize], seed: u64, scale: f32) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let v: Vec<f32> = (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
+    }
+
+    fn conv(ci: usize, co: usize, k: usize, stride: usize, seed: u64) -> FrozenStep {
+        let mut ts = HashMap::new();
+        ts.insert("weight".to_string(), seeded(&[co, ci, k, k], seed, 0.4));
+        ts.insert("bias".to_string(), seeded(&[co], seed + 1, 0.2));
+        let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
+        let cfg = Conv2dConfig {
+            kernel: k,
+            stride,
+            padding: k / 2,
+            bias: true,
+        };
+        FrozenStep::Conv(Conv2d::new(vb, ci, co, cfg, Grad::Frozen).expect("conv"))
+    }
+
+    fn norm(c: usize) -> FrozenStep {
+        let mut ts = HashMap::new();
+        ts.insert(
+            "weight".to_string(),
+            (seeded(&[c], 5, 0.5) + 1.0).expect("w"),
+        );
+        ts.insert("bias".to_string(), seeded(&[c], 6, 0.5));
+        let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
+        FrozenStep::GroupNorm(GroupNorm::new(vb, 2, c, 1e-5).expect("norm"))
+    }
+
+    /// Output and input gradient of `sum(net(x) * r)`, fused or layered.
+    fn run_net(net: &FrozenNet, x: &Tensor, fused: bool) -> (Vec<f32>, Vec<f32>) {
+        with_ops_backend(OpsBackend::Fast, || {
+            let xv = Var::from_tensor(x).expect("var");
+            let y = if fused {
+                net.forward(xv.as_tensor())
+            } else {
+                net.forward_layered(xv.as_tensor())
+            }
+            .expect("forward");
+            let r = seeded(y.dims(), 99, 1.0);
+            let g = (&y * &r)
+                .and_then(|l| l.sum_all())
+                .and_then(|l| l.backward())
+                .expect("backward");
+            let flat = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("v");
+            (
+                flat(&y),
+                flat(g.get(xv.as_tensor()).expect("input gradient")),
+            )
+        })
+    }
+
+    #[test]
+    fn every_step_kind_fused_equals_its_layers() {
+        let cases: Vec<(&str, Vec<FrozenStep>)> = vec![
+            ("conv", vec![conv(4, 6, 3, 1, 1)]),
+            ("strided conv", vec![conv(4, 6, 3, 2, 2)]),
+            ("relu", vec![conv(4, 6, 3, 1, 3), FrozenStep::Relu]),
+            ("clamp", vec![FrozenStep::SoftClamp3, conv(4, 6, 1, 1, 4)]),
+            (
+                "upsample",
+                vec![FrozenStep::Upsample2x, conv(4, 6, 3, 1, 5)],
+            ),
+            ("norm", vec![conv(4, 6, 1, 1, 6), norm(6)]),
+            (
+                "residual",
+                vec![FrozenStep::Residual(vec![
+                    conv(4, 4, 3, 1, 7),
+                    FrozenStep::Relu,
+                    conv(4, 4, 3, 1, 8),
+                ])],
+            ),
+            (
+                "nested",
+                vec![
+                    FrozenStep::Residual(vec![conv(4, 4, 1, 1, 9), norm(4), FrozenStep::Relu]),
+                    FrozenStep::Residual(vec![conv(4, 4, 3, 1, 10), FrozenStep::Relu]),
+                    FrozenStep::Relu,
+                    FrozenStep::Upsample2x,
+                ],
+            ),
+        ];
+        let x = seeded(&[2, 5, 7, 4], 42, 2.0);
+        for (name, steps) in cases {
+            let net = FrozenNet::new(steps).expect("net");
+            assert!(net.fused(), "{name}: not fused");
+            let (yf, gf) = run_net(&net, &x, true);
+            let (yl, gl) = run_net(&net, &x, false);
+            // The same arithmetic in the same order: the same bits.
+            assert_eq!(yf, yl, "{name}: outputs differ");
+            assert_eq!(gf, gl, "{name}: gradients differ");
+        }
+    }
+}
