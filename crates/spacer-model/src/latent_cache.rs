@@ -46,6 +46,23 @@ pub struct SceneRecord {
     pub pairs: Vec<CachedPair>,
 }
 
+impl SceneRecord {
+    /// `(preferred label, other label, strength)` of each pair, as
+    /// [`crate::MetricAccumulator::add_scene`] takes them.
+    pub fn metric_pairs(&self) -> Vec<(u32, u32, f32)> {
+        self.pairs
+            .iter()
+            .map(|p| {
+                (
+                    p.target.preferred_label,
+                    p.target.other_label,
+                    p.target.strength,
+                )
+            })
+            .collect()
+    }
+}
+
 /// Latents and supervision of a set of scenes, all in memory.
 #[derive(Debug, Clone)]
 pub struct LatentSet {

@@ -284,18 +284,7 @@ pub fn evaluate(
             .to_vec2::<f32>()?;
         for (b, &i) in chunk.iter().enumerate() {
             let rec = &set.scenes[i];
-            let pairs: Vec<(u32, u32, f32)> = rec
-                .pairs
-                .iter()
-                .map(|p| {
-                    (
-                        p.target.preferred_label,
-                        p.target.other_label,
-                        p.target.strength,
-                    )
-                })
-                .collect();
-            acc.add_scene(&preds[b], &rec.costmap, &rec.labels, &pairs);
+            acc.add_scene(&preds[b], &rec.costmap, &rec.labels, &rec.metric_pairs());
         }
     }
     let d = batches.max(1) as f64;
@@ -922,18 +911,7 @@ pub fn decoder_floor(set: &LatentSet, vae: &TinyAutoencoder, n: usize) -> Result
             .to_vec2::<f32>()?;
         for (b, pred) in preds.iter().enumerate() {
             let rec = &set.scenes[start + b];
-            let pairs: Vec<(u32, u32, f32)> = rec
-                .pairs
-                .iter()
-                .map(|p| {
-                    (
-                        p.target.preferred_label,
-                        p.target.other_label,
-                        p.target.strength,
-                    )
-                })
-                .collect();
-            acc.add_scene(pred, &rec.costmap, &rec.labels, &pairs);
+            acc.add_scene(pred, &rec.costmap, &rec.labels, &rec.metric_pairs());
         }
     }
     Ok(acc.finish())
