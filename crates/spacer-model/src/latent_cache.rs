@@ -316,6 +316,24 @@ pub fn costmap_as_grey(costmap: &[f32], (width, height): (u32, u32)) -> RgbImage
     RgbImage::from_raw(width, height, raw).unwrap_or_else(|| RgbImage::new(width, height))
 }
 
+/// The frozen encoder's latents of each scene's target costmap drawn as a grey image
+/// ([`costmap_as_grey`]): `(scenes.len(), h / 8, w / 8, c)`.
+pub(crate) fn encode_target_costmaps(
+    scenes: &[SceneRecord],
+    vae: &TinyAutoencoder,
+    device: &Device,
+) -> Result<Tensor> {
+    let mut parts = Vec::new();
+    for chunk in scenes.chunks(IMAGE_CHUNK) {
+        let imgs: Vec<RgbImage> = chunk
+            .iter()
+            .map(|r| costmap_as_grey(&r.costmap, r.size))
+            .collect();
+        parts.push(encode_images(vae, &imgs, IMAGE_CHUNK, device)?);
+    }
+    Ok(Tensor::cat(&parts, 0)?)
+}
+
 /// Fills `set.target_latents`: the frozen encoder's latents of every scene's target costmap drawn
 /// as a grey image. With `cache_dir`, they are read from (or written atomically to)
 /// `target-latents-<key>.safetensors` there.
@@ -339,15 +357,7 @@ pub fn attach_target_latents(
         tracing::warn!(path = %path.display(), "target latent cache does not fit; rebuilding");
     }
     tracing::info!(scenes = n, "encoding the target costmaps once");
-    let mut parts = Vec::new();
-    for chunk in set.scenes.chunks(IMAGE_CHUNK) {
-        let imgs: Vec<RgbImage> = chunk
-            .iter()
-            .map(|r| costmap_as_grey(&r.costmap, r.size))
-            .collect();
-        parts.push(encode_images(vae, &imgs, IMAGE_CHUNK, &device)?);
-    }
-    let z = Tensor::cat(&parts, 0)?;
+    let z = encode_target_costmaps(&set.scenes, vae, &device)?;
     if z.dims() != set.image_latents.dims() {
         return Err(Error::Dataset(format!(
             "target latents {:?} do not match the image latents {:?}: scenes differ in size",

@@ -893,12 +893,11 @@ pub fn decoder_floor(set: &LatentSet, vae: &TinyAutoencoder, n: usize) -> Result
     let n = n.min(set.scenes.len());
     let z = match &set.target_latents {
         Some(z) => z.clone(),
-        None => {
-            let mut own = set.clone();
-            crate::latent_cache::attach_target_latents(&mut own, vae, None)?;
-            own.target_latents
-                .ok_or_else(|| Error::Dataset("no target latents were made".into()))?
-        }
+        None => crate::latent_cache::encode_target_costmaps(
+            &set.scenes[..n],
+            vae,
+            set.image_latents.device(),
+        )?,
     };
     let mut acc = MetricAccumulator::default();
     for start in (0..n).step_by(EVAL_BATCH) {
