@@ -34,6 +34,10 @@ pub(crate) struct Args {
     /// Scenes of `--val` to evaluate with `--eval-only`.
     #[arg(long, default_value_t = 500)]
     eval_scenes: usize,
+    /// With `--eval-only`: also score the mean costmap of this many test-time views (2, 4 or 8
+    /// flips and rotations, `spacer_model::View`), read from the images; 1 skips it.
+    #[arg(long, default_value_t = 1)]
+    views: usize,
     /// Latent cache folder (default: `<out>/cache`, or `<checkpoint>/../cache` for `--eval-only`).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -89,6 +93,10 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             m.mae_region_normalised
         );
         println!("  MAE of a flat costmap    {:.4}  (reference)", m.mae_flat);
+        println!(
+            "  Spearman of raw gaps     {:.4}  (diagnostic: before normalisation)",
+            m.spearman_raw
+        );
         if let Some(f) = &ev.decoder_floor {
             println!(
                 "  the frozen decoder's floor (true costmap encoded and decoded): \
@@ -97,6 +105,30 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             );
         }
         println!("{}", serde_json::to_string(&ev)?);
+        if args.views > 1 {
+            let views = spacer_model::View::first(args.views)?;
+            let spacer = spacer_model::Spacer::load(&checkpoint, &weights)
+                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            let dataset = spacer_synth::Dataset::open(&val)
+                .with_context(|| format!("opening {}", val.display()))?;
+            let started = std::time::Instant::now();
+            let m = spacer_model::evaluate_views(&spacer, &dataset, args.eval_scenes, views)
+                .context("evaluating the test-time views")?;
+            println!(
+                "mean of {} test-time views ({:.1} s): accuracy {:.4}, Spearman {:.4}, MAE {:.4}, \
+                 region means normalised {:.4}",
+                views.len(),
+                started.elapsed().as_secs_f64(),
+                m.pair_accuracy,
+                m.spearman,
+                m.mae,
+                m.mae_region_normalised
+            );
+            println!(
+                "{}",
+                serde_json::json!({ "views": views.len(), "metrics": m })
+            );
+        }
         return Ok(());
     }
 

@@ -367,6 +367,13 @@ pub struct TrainConfig {
     /// See docs/MODEL.md, "The latent term". Needs the decoder head.
     #[serde(default)]
     pub latent_weight: f64,
+    /// Weight of an auxiliary term that is not in the paper (0, the default, trains the paper's
+    /// loss exactly): the paper's evaluation metric itself, the MAE between the target and the
+    /// decoded costmap after min/max normalisation (`spacer_model::normalised_mae`), over the
+    /// decoded crop. It pulls in the stray extreme pixels that set the normalisation's range.
+    /// See docs/MODEL.md, "The normalised term".
+    #[serde(default)]
+    pub normalised_weight: f64,
 }
 
 fn default_out_init_scale() -> f64 {
@@ -461,6 +468,7 @@ impl Default for TrainConfig {
             init_from: None,
             frozen_precision: crate::FrozenPrecision::F32,
             latent_weight: 0.0,
+            normalised_weight: 0.0,
         }
     }
 }
@@ -527,6 +535,12 @@ impl TrainConfig {
             return bad(format!(
                 "latent_weight must be finite and >= 0, got {}",
                 self.latent_weight
+            ));
+        }
+        if !(self.normalised_weight.is_finite() && self.normalised_weight >= 0.0) {
+            return bad(format!(
+                "normalised_weight must be finite and >= 0, got {}",
+                self.normalised_weight
             ));
         }
         if self.latent_weight > 0.0 && self.model.head != HeadKind::Decoder {
@@ -624,5 +638,30 @@ mod tests {
         };
         let err = cfg.validate().expect_err("100 is not a multiple of 32");
         assert!(err.to_string().contains("100"));
+    }
+
+    #[test]
+    fn auxiliary_weights_must_be_finite_and_non_negative() {
+        for w in [-0.5, f64::NAN, f64::INFINITY] {
+            let cfg = TrainConfig {
+                normalised_weight: w,
+                ..TrainConfig::default()
+            };
+            let err = cfg.validate().expect_err("a bad weight is refused");
+            assert!(err.to_string().contains("normalised_weight"), "{err}");
+        }
+        let cfg = TrainConfig {
+            normalised_weight: 3.0,
+            ..TrainConfig::default()
+        };
+        assert!(cfg.validate().is_ok());
+        // Old configs without the field read as the paper's loss.
+        let text = serde_json::to_string(&TrainConfig::default()).expect("json");
+        let mut v: serde_json::Value = serde_json::from_str(&text).expect("json");
+        v.as_object_mut()
+            .expect("object")
+            .remove("normalised_weight");
+        let back: TrainConfig = serde_json::from_value(v).expect("reads without the field");
+        assert_eq!(back.normalised_weight, 0.0);
     }
 }

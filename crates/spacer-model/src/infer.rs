@@ -115,6 +115,17 @@ impl Spacer {
         image: &RgbImage,
         ctx: &PreferenceContext,
     ) -> Result<ContextBatch> {
+        self.encode_context_viewed(image, ctx, crate::View::Identity)
+    }
+
+    /// [`Spacer::encode_context`] with every patch, once cut from `image`, seen through `view`
+    /// (the context of `view.apply(image)`).
+    pub fn encode_context_viewed(
+        &self,
+        image: &RgbImage,
+        ctx: &PreferenceContext,
+        view: crate::View,
+    ) -> Result<ContextBatch> {
         if ctx.pairs.is_empty() {
             return Err(Error::Input(
                 "the preference context is empty; give at least one pair".into(),
@@ -124,8 +135,8 @@ impl Spacer {
         let side = self.config.model.patch_px;
         let mut patches = Vec::with_capacity(2 * ctx.pairs.len());
         for p in &ctx.pairs {
-            patches.push(patch_image(&p.preferred, image, side)?);
-            patches.push(patch_image(&p.other, image, side)?);
+            patches.push(view.apply(&patch_image(&p.preferred, image, side)?));
+            patches.push(view.apply(&patch_image(&p.other, image, side)?));
         }
         let lat = encode_images(&self.vae, &patches, 64, &self.device)?;
         let mut pairs = Vec::with_capacity(ctx.pairs.len());

@@ -20,6 +20,7 @@ mod params;
 mod plot;
 mod train;
 mod unet;
+mod views;
 mod weights;
 
 pub use autoencoder::{TaesdVariant, TinyAutoencoder, LATENT_SCALE};
@@ -50,7 +51,7 @@ pub use latent_cache::{
     attach_target_latents, costmap_as_grey, dataset_key, encode_images, image_to_tensor,
     load_or_build, patch_image, CachedPair, LatentSet, SceneRecord,
 };
-pub use loss::{huber, spacer_loss, LossConfig, LossPair, LossParts, SceneTarget};
+pub use loss::{huber, normalised_mae, spacer_loss, LossConfig, LossPair, LossParts, SceneTarget};
 pub use metrics::{mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator};
 pub use model::SpacerNet;
 pub use nearest_patch::{
@@ -65,3 +66,4 @@ pub use train::{
     CURVE_FILE, LOG_FILE,
 };
 pub use unet::{LatentUnet, LightHead, ResBlock};
+pub use views::{evaluate_views, View};

@@ -40,6 +40,9 @@ pub struct LossParts {
     pub n_pairs: usize,
     /// The auxiliary latent term, unweighted (`None` when it is off or has no targets).
     pub latent: Option<Tensor>,
+    /// The auxiliary normalised-MAE term, unweighted (`None` when it is off); see
+    /// [`normalised_mae`].
+    pub normalised: Option<Tensor>,
 }
 
 /// Huber loss `L_delta(x - y)` elementwise (PyTorch's `HuberLoss(reduction='none')`).
@@ -64,6 +67,30 @@ pub struct LossConfig {
     /// Weight of the auxiliary latent term (0: the paper's loss); see
     /// [`crate::TrainConfig::latent_weight`].
     pub latent_weight: f64,
+    /// Weight of the auxiliary normalised-MAE term (0: the paper's loss); see
+    /// [`crate::TrainConfig::normalised_weight`].
+    pub normalised_weight: f64,
+}
+
+/// The paper's evaluation metric as a loss: the mean absolute error between the target and the
+/// prediction after the paper's min/max normalisation, per scene, averaged over the batch.
+/// `pred` and `target` are `(b, h, w)`. The normalisation's range is the prediction's own lowest
+/// and highest pixel (gradients reach them through candle's min/max), so the term pulls stray
+/// extremes in, which plain L2 barely sees. A target without contrast (one cost) maps every pixel
+/// to that cost and gives 0.
+pub fn normalised_mae(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
+    let (b, h, w) = pred.dims3()?;
+    let p = pred.reshape((b, h * w))?;
+    let t = target.reshape((b, h * w))?;
+    let (pmin, pmax) = (p.min_keepdim(1)?, p.max_keepdim(1)?);
+    let (tmin, tmax) = (t.min_keepdim(1)?.detach(), t.max_keepdim(1)?.detach());
+    // The 1e-4 keeps a flat prediction's gradient finite; it moves a 0.5-wide range by 0.02 %.
+    let scale = (tmax - &tmin)?.div(&((pmax - &pmin)? + 1e-4)?)?;
+    let norm = p
+        .broadcast_sub(&pmin)?
+        .broadcast_mul(&scale)?
+        .broadcast_add(&tmin)?;
+    (norm - t)?.abs()?.mean_all()
 }
 
 /// Computes the loss of predicted costmaps `pred (b, h, w)` against `targets` (one per scene,
@@ -123,10 +150,17 @@ pub fn spacer_loss(pred: &Tensor, targets: &[SceneTarget], cfg: &LossConfig) -> 
         let tg = Tensor::from_vec(target_gaps, n_pairs, dev)?;
         (huber(&gaps, &tg, cfg.delta)?.sum_all()? / b as f64)?
     };
-    let total = match cfg.mode {
+    let mut total = match cfg.mode {
         LossMode::Both => (&l1 + (&l2 * cfg.lambda)?)?,
         LossMode::L1Only => l1.clone(),
         LossMode::L2Only => l2.clone(),
+    };
+    let normalised = if cfg.normalised_weight > 0.0 {
+        let n = normalised_mae(pred, &target)?;
+        total = (&total + (&n * cfg.normalised_weight)?)?;
+        Some(n)
+    } else {
+        None
     };
     Ok(LossParts {
         total,
@@ -134,6 +168,7 @@ pub fn spacer_loss(pred: &Tensor, targets: &[SceneTarget], cfg: &LossConfig) -> 
         l2,
         n_pairs,
         latent: None,
+        normalised,
     })
 }
 
@@ -177,6 +212,7 @@ mod tests {
             delta: 1.0,
             bradley_terry: bt,
             latent_weight: 0.0,
+            normalised_weight: 0.0,
         };
         let parts = spacer_loss(&pred, std::slice::from_ref(&t), &cfg)?;
         assert!(parts.total.to_scalar::<f32>()?.abs() < 1e-6);
@@ -187,6 +223,79 @@ mod tests {
         assert!((parts.l1.to_scalar::<f32>()? - 0.08).abs() < 1e-5);
         // L2 = mean(0.5 * 0.2^2) = 0.02.
         assert!((parts.l2.to_scalar::<f32>()? - 0.02).abs() < 1e-6);
+        Ok(())
+    }
+
+    #[test]
+    fn normalised_mae_is_the_metric_and_reaches_the_stray_pixel() -> Result<()> {
+        let dev = Device::Cpu;
+        let truth = vec![0.2f32, 0.2, 0.6, 0.6, 0.6, 0.2];
+        let target = Tensor::from_vec(truth.clone(), (1, 2, 3), &dev)?;
+        // Any increasing affine map of the truth normalises back onto it.
+        let affine: Vec<f32> = truth.iter().map(|&c| 2.5 * c - 0.3).collect();
+        let pred = Tensor::from_vec(affine, (1, 2, 3), &dev)?;
+        assert!(normalised_mae(&pred, &target)?.to_scalar::<f32>()? < 1e-4);
+        // One overshooting pixel: the term equals crate::metrics' normalised MAE.
+        let stray = vec![0.2f32, 0.2, 0.6, 1.0, 0.6, 0.2];
+        let pred = candle_core::Var::from_vec(stray.clone(), (1, 2, 3), &dev)?;
+        let n = normalised_mae(pred.as_tensor(), &target)?;
+        let want = crate::metrics::mae(&crate::metrics::normalize_min_max(&stray, &truth), &truth);
+        assert!(
+            (f64::from(n.to_scalar::<f32>()?) - want).abs() < 1e-4,
+            "{n} vs {want}"
+        );
+        // Its gradient lowers the stray pixel (the range's maximum).
+        let g = n
+            .backward()?
+            .get(&pred)
+            .expect("gradient")
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        assert!(g[3] > 0.0, "gradient {g:?}");
+        // A target without contrast scores 0 whatever the prediction.
+        let flat = Tensor::from_vec(vec![0.4f32; 6], (1, 2, 3), &dev)?;
+        assert!(
+            normalised_mae(pred.as_tensor(), &flat)?
+                .to_scalar::<f32>()?
+                .abs()
+                < 1e-6
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn normalised_term_adds_its_weight_times_itself() -> Result<()> {
+        let dev = Device::Cpu;
+        let bt = BradleyTerry::new(5.0).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let labels = vec![0u32, 0, 1, 1];
+        let costmap = vec![0.2f32, 0.2, 0.6, 0.6];
+        let pairs = [LossPair {
+            preferred_label: 0,
+            other_label: 1,
+            strength: 0.5,
+        }];
+        let t = SceneTarget {
+            costmap: &costmap,
+            labels: &labels,
+            pairs: &pairs,
+        };
+        let pred = Tensor::from_vec(vec![0.1f32, 0.3, 0.5, 0.9], (1, 2, 2), &dev)?;
+        let mut cfg = LossConfig {
+            mode: LossMode::Both,
+            lambda: 1.0,
+            delta: 1.0,
+            bradley_terry: bt,
+            latent_weight: 0.0,
+            normalised_weight: 0.0,
+        };
+        let paper = spacer_loss(&pred, std::slice::from_ref(&t), &cfg)?;
+        assert!(paper.normalised.is_none());
+        cfg.normalised_weight = 0.7;
+        let with = spacer_loss(&pred, &[t], &cfg)?;
+        let n = with.normalised.expect("term on").to_scalar::<f32>()?;
+        assert!(n > 0.0);
+        let added = with.total.to_scalar::<f32>()? - paper.total.to_scalar::<f32>()?;
+        assert!((added - 0.7 * n).abs() < 1e-6, "added {added}, term {n}");
         Ok(())
     }
 }

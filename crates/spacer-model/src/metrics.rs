@@ -104,6 +104,7 @@ pub struct MetricAccumulator {
     ordered_pairs: usize,
     strengths: Vec<f64>,
     gaps: Vec<f64>,
+    raw_gaps: Vec<f64>,
 }
 
 /// The evaluation metrics.
@@ -136,6 +137,11 @@ pub struct EvalMetrics {
     /// Reference: the MAE of a flat costmap at each scene's mean true cost.
     #[serde(default = "nan", deserialize_with = "nan_from_null")]
     pub mae_flat: f64,
+    /// Diagnostic: the Spearman correlation of strength and the gap of the raw (not normalised)
+    /// prediction. Above `spearman` when each scene's normalisation scale, set by its extreme
+    /// pixels, scatters the gaps.
+    #[serde(default = "nan", deserialize_with = "nan_from_null")]
+    pub spearman_raw: f64,
 }
 
 fn nan() -> f64 {
@@ -182,6 +188,8 @@ impl MetricAccumulator {
             else {
                 continue;
             };
+            let raw = mask_mean(pred, labels, lo).zip(mask_mean(pred, labels, lp));
+            self.raw_gaps.push(raw.map_or(f64::NAN, |(o, p)| o - p));
             let gap = mo - mp;
             if s > 1e-6 {
                 self.ordered_pairs += 1;
@@ -205,6 +213,7 @@ impl MetricAccumulator {
             mae_region_means: self.mae_region_sum / self.scenes.max(1) as f64,
             mae_region_normalised: self.mae_region_norm_sum / self.scenes.max(1) as f64,
             mae_flat: self.mae_flat_sum / self.scenes.max(1) as f64,
+            spearman_raw: spearman(&self.strengths, &self.raw_gaps),
         }
     }
 }
@@ -269,12 +278,34 @@ mod tests {
     }
 
     #[test]
+    fn a_stray_pixel_scatters_the_normalised_gaps_but_not_the_raw_ones() {
+        let truth = [0.2f32, 0.2, 0.6, 0.6, 0.4, 0.4];
+        let labels = [0u32, 0, 1, 1, 2, 2];
+        let mut acc = MetricAccumulator::default();
+        acc.add_scene(&truth, &truth, &labels, &[(0, 1, 0.9), (0, 2, 0.5)]);
+        // Right region levels for the pair, one overshooting pixel in a region outside it.
+        let stray = [0.2f32, 0.2, 0.6, 0.6, 0.4, 1.4];
+        acc.add_scene(&stray, &truth, &labels, &[(0, 1, 0.95)]);
+        let m = acc.finish();
+        assert!(
+            m.spearman < 0.0,
+            "normalised gaps 0.4, 0.2, 0.13: {}",
+            m.spearman
+        );
+        assert!(
+            m.spearman_raw > 0.8,
+            "raw gaps 0.4, 0.2, 0.4: {}",
+            m.spearman_raw
+        );
+    }
+
+    #[test]
     fn metrics_written_before_the_diagnostics_still_read() {
         let m: EvalMetrics = serde_json::from_str(
             r#"{"scenes":1,"pairs":0,"mae":0.1,"pair_accuracy":1.0,"spearman":null}"#,
         )
         .expect("an older eval.json");
         assert!(m.spearman.is_nan() && m.mae_region_means.is_nan() && m.mae_flat.is_nan());
-        assert!(m.mae_region_normalised.is_nan());
+        assert!(m.mae_region_normalised.is_nan() && m.spearman_raw.is_nan());
     }
 }

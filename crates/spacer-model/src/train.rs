@@ -54,6 +54,10 @@ pub struct LogRecord {
     /// The auxiliary latent term, unweighted (train records of runs with `latent_weight > 0`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub latent: Option<f64>,
+    /// The auxiliary normalised-MAE term, unweighted (train records of runs with
+    /// `normalised_weight > 0`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normalised: Option<f64>,
     /// Global gradient norm before clipping (train records).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grad_norm: Option<f64>,
@@ -298,6 +302,7 @@ fn loss_config(cfg: &TrainConfig, beta: f32, lambda: f64) -> Result<LossConfig> 
         delta: cfg.huber_delta,
         bradley_terry: BradleyTerry::new(beta).map_err(|e| Error::Config(e.to_string()))?,
         latent_weight: cfg.latent_weight,
+        normalised_weight: cfg.normalised_weight,
     })
 }
 
@@ -673,6 +678,7 @@ fn train_with_precision_set(
         let mut acc = GradAccumulator::new(vars.len());
         let (mut l_sum, mut l1_sum, mut l2_sum) = (0f64, 0f64, 0f64);
         let mut lz_sum: Option<f64> = None;
+        let mut ln_sum: Option<f64> = None;
         for m in 0..cfg.grad_accum {
             let (ids, offsets) = micro_batch(cfg, &mut order, train_set, step, m)?;
             let crop = cfg.decode_crop.map(|k| (k, offsets.as_slice()));
@@ -684,6 +690,9 @@ fn train_with_precision_set(
             l2_sum += f64::from(parts.l2.to_scalar::<f32>()?);
             if let Some(lz) = &parts.latent {
                 *lz_sum.get_or_insert(0.0) += f64::from(lz.to_scalar::<f32>()?);
+            }
+            if let Some(ln) = &parts.normalised {
+                *ln_sum.get_or_insert(0.0) += f64::from(ln.to_scalar::<f32>()?);
             }
         }
         let k = cfg.grad_accum as f64;
@@ -698,6 +707,7 @@ fn train_with_precision_set(
             l1: l1_sum / k,
             l2: l2_sum / k,
             latent: lz_sum.map(|v| v / k),
+            normalised: ln_sum.map(|v| v / k),
             grad_norm: Some(grad_norm),
             secs: t0.elapsed().as_secs_f64(),
             metrics: None,
@@ -736,6 +746,7 @@ fn train_with_precision_set(
                     l1,
                     l2,
                     latent: None,
+                    normalised: None,
                     grad_norm: None,
                     secs: t.elapsed().as_secs_f64(),
                     metrics: Some(metrics),

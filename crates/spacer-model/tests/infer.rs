@@ -1,7 +1,7 @@
-//! Inference: loading a checkpoint, any image size, rectangle and file patches, the multi-scale tiling without seams.
+//! Inference: loading a checkpoint, any image size, rectangle and file patches, test-time views, the multi-scale tiling without seams.
 
 use image::RgbImage;
-use spacer_model::{HeadKind, MultiscaleConfig, Spacer, TrainJob};
+use spacer_model::{HeadKind, MultiscaleConfig, Spacer, TrainJob, View};
 use spacer_prefs::{Patch, PreferenceContext, ScaledPreference};
 
 use crate::fixtures::{textures_dir, tiny_dataset, tiny_train, vae, vae_weights};
@@ -111,6 +111,36 @@ fn costmaps_for_any_size_and_both_patch_kinds() {
     )])
     .expect("context");
     assert!(spacer.costmap(&img, &bad).is_err());
+
+    // Test-time views: the identity alone is the plain costmap; a non-square image goes through
+    // the axis-swapping views and comes back at its own size; the mean of two views is the mean
+    // of each view's restored costmap.
+    let img = two_terrain_image(64, 32);
+    let ctx = context(64, 32);
+    let plain = spacer.costmap(&img, &ctx).expect("costmap");
+    let one = spacer
+        .costmap_views(&img, &ctx, &[View::Identity])
+        .expect("identity view");
+    assert_eq!(one, plain);
+    let all = spacer
+        .costmap_views(&img, &ctx, View::first(8).expect("8 views"))
+        .expect("eight views");
+    assert_eq!((all.width, all.height), (64, 32));
+    assert!(all.costs.iter().all(|v| v.is_finite()));
+    let rot = spacer
+        .costmap_views(&img, &ctx, &[View::Rot90])
+        .expect("rotated view");
+    let both = spacer
+        .costmap_views(&img, &ctx, &[View::Identity, View::Rot90])
+        .expect("two views");
+    for ((b, p), r) in both.costs.iter().zip(&plain.costs).zip(&rot.costs) {
+        assert!((b - (p + r) / 2.0).abs() < 1e-5);
+    }
+    assert_ne!(
+        rot.costs, plain.costs,
+        "a rotated view is a different input"
+    );
+    assert!(spacer.costmap_views(&img, &ctx, &[]).is_err());
 }
 
 #[test]

@@ -282,6 +282,7 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
         delta: cfg.huber_delta,
         bradley_terry: bt,
         latent_weight: w,
+        normalised_weight: 0.0,
     };
     let ids = [0usize, 1, 2, 3];
     let (_, paper) =
@@ -331,4 +332,45 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     )
     .expect_err("no target latents");
     assert!(err.to_string().contains("attach_target_latents"), "{err}");
+}
+
+#[test]
+fn the_normalised_term_is_logged_and_falls() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    tiny_dataset(&data, 8, 32, 9);
+    let vae = vae();
+    let mut cfg = tiny_train(HeadKind::Light, 30);
+    cfg.lr = 3e-3;
+    cfg.val_every = 0;
+    cfg.checkpoint_every = 0;
+    cfg.decode_crop = None;
+    cfg.normalised_weight = 1.0;
+    let job = TrainJob {
+        data,
+        val: None,
+        config: cfg,
+        out: tmp.path().join("run"),
+        cache: None,
+        resume: false,
+        stop_at: None,
+        progress: false,
+    };
+    let report = spacer_model::train_on_datasets(&job, &vae).expect("training");
+    let terms: Vec<f64> = report
+        .log
+        .iter()
+        .filter(|l| l.kind == "train")
+        .map(|l| {
+            l.normalised
+                .expect("train records carry the normalised term")
+        })
+        .collect();
+    assert_eq!(terms.len(), 30);
+    let head: f64 = terms[..5].iter().sum::<f64>() / 5.0;
+    let tail: f64 = terms[terms.len() - 5..].iter().sum::<f64>() / 5.0;
+    assert!(tail < head, "the normalised MAE did not fall: {terms:?}");
+    // The JSONL log on disk carries it too.
+    let text = std::fs::read_to_string(tmp.path().join("run/log.jsonl")).expect("log");
+    assert!(text.contains("\"normalised\""));
 }
