@@ -104,6 +104,23 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
                 f.pair_accuracy, f.spearman, f.mae
             );
         }
+        for (name, o) in [
+            (
+                "the context-only oracle (levels the context implies)",
+                &ev.context_oracle,
+            ),
+            (
+                "the same oracle through the frozen decoder",
+                &ev.context_oracle_decoded,
+            ),
+        ] {
+            if let Some(o) = o {
+                println!(
+                    "  {name}: accuracy {:.4}, Spearman {:.4}, MAE {:.4}",
+                    o.pair_accuracy, o.spearman, o.mae
+                );
+            }
+        }
         println!("{}", serde_json::to_string(&ev)?);
         if args.views > 1 {
             let views = spacer_model::View::first(args.views)?;

@@ -165,7 +165,12 @@ pub fn dataset_key(dataset: &Dataset, max_scenes: usize, patch_px: u32) -> Resul
     Ok(digest.iter().take(12).map(|b| format!("{b:02x}")).collect())
 }
 
-fn scene_record(index: usize, sample: &spacer_synth::Sample, first_patch: usize) -> SceneRecord {
+/// The supervision of one sample; its pairs' patches are numbered from `first_patch`.
+pub(crate) fn scene_record(
+    index: usize,
+    sample: &spacer_synth::Sample,
+    first_patch: usize,
+) -> SceneRecord {
     let pairs = sample
         .context
         .pairs

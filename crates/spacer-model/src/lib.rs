@@ -52,7 +52,9 @@ pub use latent_cache::{
     load_or_build, patch_image, CachedPair, LatentSet, SceneRecord,
 };
 pub use loss::{huber, normalised_mae, spacer_loss, LossConfig, LossPair, LossParts, SceneTarget};
-pub use metrics::{mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator};
+pub use metrics::{
+    context_oracle, mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator,
+};
 pub use model::SpacerNet;
 pub use nearest_patch::{
     encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents, upsample_latent_grid,
@@ -61,9 +63,9 @@ pub use optim::{AdamW, AdamWParams, GradAccumulator};
 pub use params::ParamStore;
 pub use plot::write_loss_curve;
 pub use train::{
-    batch_loss, decoder_floor, evaluate, evaluate_checkpoint, init_network, latest_checkpoint,
-    train, train_on_datasets, CheckpointEval, LogRecord, TrainJob, TrainOptions, TrainReport,
-    CURVE_FILE, LOG_FILE,
+    batch_loss, context_oracle_floor, decoder_floor, evaluate, evaluate_checkpoint, init_network,
+    latest_checkpoint, train, train_on_datasets, CheckpointEval, LogRecord, TrainJob, TrainOptions,
+    TrainReport, CURVE_FILE, LOG_FILE,
 };
 pub use unet::{LatentUnet, LightHead, ResBlock};
 pub use views::{evaluate_views, View};

@@ -218,6 +218,63 @@ impl MetricAccumulator {
     }
 }
 
+/// The context-only oracle: the cost of every label that the context's pairs alone imply
+/// under the synthetic generator's prior, painted over the label map. It is the reference
+/// for what any model can know about a scene's levels without looking at the truth.
+///
+/// The generator draws each region's cost independently and uniformly from [0, 1] (a grid of
+/// 0.1 steps) and states each pair's gap exactly as its Bradley-Terry strength. So:
+/// - the terrains joined by pairs (a connected component of the comparison graph) have known
+///   relative costs ([`spacer_prefs::infer_costs`], least squares on the gaps), and only their
+///   common offset is unknown; it is uniform over the offsets that keep all of them in [0, 1],
+///   so the posterior mean puts the component's span in the middle of [0, 1];
+/// - a label in no pair is unconstrained, and its posterior mean is 0.5.
+///
+/// `pairs` are `(preferred label, other label, strength)` as [`MetricAccumulator::add_scene`]
+/// takes them; labels `u32::MAX` (a pair without terrain ids) are ignored. Errors when a
+/// strength is invalid or `beta` is not a positive finite number.
+pub fn context_oracle(
+    labels: &[u32],
+    pairs: &[(u32, u32, f32)],
+    beta: f32,
+) -> crate::Result<Vec<f32>> {
+    let bt = spacer_prefs::BradleyTerry::new(beta)?;
+    let known: Vec<spacer_prefs::ScaledPreference> = pairs
+        .iter()
+        .filter(|&&(p, o, _)| p != u32::MAX && o != u32::MAX)
+        .map(|&(p, o, s)| {
+            // The inverse reads only the terrain ids and strengths; the patches are unused.
+            let at = spacer_prefs::Patch::rect(0, 0, 1, 1);
+            spacer_prefs::ScaledPreference::new(at.clone(), at, s).with_terrains(p, o)
+        })
+        .collect();
+    let mut level: std::collections::BTreeMap<u32, f64> = Default::default();
+    if !known.is_empty() {
+        let est = spacer_prefs::infer_costs(&known, &bt, &Default::default())?;
+        for (ci, comp) in est.components.iter().enumerate() {
+            let costs: Vec<(u32, f64)> = est
+                .terrains
+                .iter()
+                .zip(&est.costs)
+                .zip(&est.component_of)
+                .filter(|(_, &c)| c == ci)
+                .map(|((&t, &h), _)| (t, h))
+                .collect();
+            let lo = costs.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
+            let hi = costs.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
+            let shift = (1.0 - hi - lo) / 2.0;
+            debug_assert_eq!(costs.len(), comp.len());
+            for (t, h) in costs {
+                level.insert(t, h + shift);
+            }
+        }
+    }
+    Ok(labels
+        .iter()
+        .map(|l| level.get(l).copied().unwrap_or(0.5) as f32)
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -307,5 +364,32 @@ mod tests {
         .expect("an older eval.json");
         assert!(m.spearman.is_nan() && m.mae_region_means.is_nan() && m.mae_flat.is_nan());
         assert!(m.mae_region_normalised.is_nan() && m.spearman_raw.is_nan());
+    }
+
+    #[test]
+    fn the_context_oracle_centres_each_component_and_leaves_the_rest_at_half() {
+        // beta 5: labels 0 < 1 by a gap of 0.4, 2 < 3 by 0.2 (another component), 4 in no pair.
+        let bt = spacer_prefs::BradleyTerry::new(5.0).expect("beta");
+        let pairs = [
+            (0, 1, bt.strength_from_gap(0.4)),
+            (2, 3, bt.strength_from_gap(0.2)),
+            (u32::MAX, 4, 0.5),
+        ];
+        let labels = [0u32, 1, 2, 3, 4, 4];
+        let got = context_oracle(&labels, &pairs, 5.0).expect("oracle");
+        for (g, want) in got.iter().zip([0.3f32, 0.7, 0.4, 0.6, 0.5, 0.5]) {
+            assert!((g - want).abs() < 1e-4, "{got:?}");
+        }
+        // A chain keeps its gaps: 0 < 1 < 2 by 0.3 each spans 0.6, centred at 0.2..0.8.
+        let chain = [
+            (0, 1, bt.strength_from_gap(0.3)),
+            (1, 2, bt.strength_from_gap(0.3)),
+        ];
+        let got = context_oracle(&[0, 1, 2], &chain, 5.0).expect("oracle");
+        for (g, want) in got.iter().zip([0.2f32, 0.5, 0.8]) {
+            assert!((g - want).abs() < 1e-4, "{got:?}");
+        }
+        assert!(context_oracle(&[0], &[(0, 1, 0.5)], 0.0).is_err());
+        assert!(context_oracle(&[0], &[(0, 1, 1.5)], 5.0).is_err());
     }
 }

@@ -18,7 +18,7 @@ use crate::checkpoint::{
 };
 use crate::config::{HeadKind, TrainConfig};
 use crate::context_encoder::ContextBatch;
-use crate::latent_cache::{write_atomic, LatentSet};
+use crate::latent_cache::{write_atomic, LatentSet, SceneRecord};
 use crate::loss::{spacer_loss, LossConfig, LossParts, SceneTarget};
 use crate::metrics::{EvalMetrics, MetricAccumulator};
 use crate::model::SpacerNet;
@@ -893,6 +893,14 @@ pub struct CheckpointEval {
     /// The same metrics for the true costmap drawn grey, encoded and decoded by the frozen
     /// autoencoder ([`decoder_floor`]); `None` for the light head.
     pub decoder_floor: Option<EvalMetrics>,
+    /// The context-only oracle's metrics ([`context_oracle_floor`]): the levels that the
+    /// context alone implies, painted exactly. `None` in files written before it existed.
+    #[serde(default)]
+    pub context_oracle: Option<EvalMetrics>,
+    /// The same oracle drawn grey, encoded and decoded by the frozen autoencoder; `None` for
+    /// the light head and in older files.
+    #[serde(default)]
+    pub context_oracle_decoded: Option<EvalMetrics>,
 }
 
 /// The metrics of a perfect UNet for the decoder head: every scene's target costmap drawn as a
@@ -903,16 +911,22 @@ pub struct CheckpointEval {
 pub fn decoder_floor(set: &LatentSet, vae: &TinyAutoencoder, n: usize) -> Result<EvalMetrics> {
     let n = n.min(set.scenes.len());
     let z = match &set.target_latents {
-        Some(z) => z.clone(),
+        Some(z) => z.narrow(0, 0, n)?,
         None => crate::latent_cache::encode_target_costmaps(
             &set.scenes[..n],
             vae,
             set.image_latents.device(),
         )?,
     };
+    score_decoded(&set.scenes[..n], &z, vae)
+}
+
+/// Scores the decoded costmaps of latents `z` (one per scene of `scenes`, in order) against
+/// those scenes' truth.
+fn score_decoded(scenes: &[SceneRecord], z: &Tensor, vae: &TinyAutoencoder) -> Result<EvalMetrics> {
     let mut acc = MetricAccumulator::default();
-    for start in (0..n).step_by(EVAL_BATCH) {
-        let len = EVAL_BATCH.min(n - start);
+    for start in (0..scenes.len()).step_by(EVAL_BATCH) {
+        let len = EVAL_BATCH.min(scenes.len() - start);
         let decoded = vae.decode(&z.narrow(0, start, len)?)?;
         let preds = decoded
             .to_dtype(DType::F32)?
@@ -920,11 +934,48 @@ pub fn decoder_floor(set: &LatentSet, vae: &TinyAutoencoder, n: usize) -> Result
             .flatten_from(1)?
             .to_vec2::<f32>()?;
         for (b, pred) in preds.iter().enumerate() {
-            let rec = &set.scenes[start + b];
+            let rec = &scenes[start + b];
             acc.add_scene(pred, &rec.costmap, &rec.labels, &rec.metric_pairs());
         }
     }
     Ok(acc.finish())
+}
+
+/// The context-only oracle ([`crate::context_oracle`]) on the first `n` scenes of `set`: each
+/// scene's costmap as the costs its context alone implies, scored like a prediction, painted
+/// exactly and, with `vae`, also drawn grey, encoded and decoded by the frozen autoencoder
+/// (what a perfect UNet that knows only the context could output through the decoder).
+pub fn context_oracle_floor(
+    set: &LatentSet,
+    vae: Option<&TinyAutoencoder>,
+    n: usize,
+) -> Result<(EvalMetrics, Option<EvalMetrics>)> {
+    let n = n.min(set.scenes.len());
+    let mut acc = MetricAccumulator::default();
+    let mut oracle = Vec::with_capacity(n);
+    for rec in &set.scenes[..n] {
+        let pairs = rec.metric_pairs();
+        let costs = crate::metrics::context_oracle(&rec.labels, &pairs, set.beta)?;
+        acc.add_scene(&costs, &rec.costmap, &rec.labels, &pairs);
+        oracle.push(SceneRecord {
+            costmap: costs,
+            ..rec.clone()
+        });
+    }
+    let decoded = match vae {
+        Some(vae) => {
+            let z = crate::latent_cache::encode_target_costmaps(
+                &oracle,
+                vae,
+                set.image_latents.device(),
+            )?;
+            // Scored against the truth, not against the oracle's own costmap.
+            let truth: Vec<SceneRecord> = set.scenes[..n].to_vec();
+            Some(score_decoded(&truth, &z, vae)?)
+        }
+        None => None,
+    };
+    Ok((acc.finish(), decoded))
 }
 
 /// Evaluates a checkpoint on the first `n` scenes of a dataset folder (whole costmaps, the
@@ -957,8 +1008,11 @@ pub fn evaluate_checkpoint(
         }
         None => None,
     };
+    let (context_oracle, context_oracle_decoded) = context_oracle_floor(&set, decoder, n)?;
     Ok(CheckpointEval {
         metrics,
         decoder_floor,
+        context_oracle: Some(context_oracle),
+        context_oracle_decoded,
     })
 }

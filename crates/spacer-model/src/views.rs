@@ -159,20 +159,8 @@ pub fn evaluate_views(
     for i in 0..n.min(dataset.len()) {
         let s = dataset.get(i).map_err(|e| Error::Dataset(e.to_string()))?;
         let c = spacer.costmap_views(&s.image, &s.context, views)?;
-        let labels: Vec<u32> = s.labels.iter().map(|&l| u32::from(l)).collect();
-        let pairs: Vec<(u32, u32, f32)> = s
-            .context
-            .pairs
-            .iter()
-            .map(|p| {
-                (
-                    p.preferred_terrain.unwrap_or(u32::MAX),
-                    p.other_terrain.unwrap_or(u32::MAX),
-                    p.strength,
-                )
-            })
-            .collect();
-        acc.add_scene(&c.costs, &s.costmap, &labels, &pairs);
+        let rec = crate::latent_cache::scene_record(i, &s, 0);
+        acc.add_scene(&c.costs, &rec.costmap, &rec.labels, &rec.metric_pairs());
     }
     Ok(acc.finish())
 }

@@ -272,6 +272,21 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
         floor
     );
 
+    // The context-only oracle orders every pair right (its levels are the context's own
+    // gaps) and beats a flat costmap; through the decoder it is scored against the truth, and
+    // the decoder's blur costs it, as it costs the true costmap.
+    let (oracle, decoded) =
+        spacer_model::context_oracle_floor(&set, Some(&vae), 4).expect("oracle");
+    assert_eq!((oracle.scenes, oracle.pairs), (4, floor.pairs));
+    assert_eq!(oracle.pair_accuracy, 1.0, "{oracle:?}");
+    assert!(oracle.mae < oracle.mae_flat, "{oracle:?}");
+    let decoded = decoded.expect("decoder head");
+    assert!(decoded.mae > oracle.mae, "{decoded:?} vs {oracle:?}");
+    assert!(spacer_model::context_oracle_floor(&set, None, 4)
+        .expect("oracle")
+        .1
+        .is_none());
+
     // The term is an addition to the paper's loss: total(w) - total(0) = w * latent.
     let cfg = tiny_train(HeadKind::Decoder, 1);
     let (_, net) = spacer_model::init_network(&cfg, Some(&vae), &dev).expect("network");
