@@ -970,8 +970,7 @@ pub fn context_oracle_floor(
                 set.image_latents.device(),
             )?;
             // Scored against the truth, not against the oracle's own costmap.
-            let truth: Vec<SceneRecord> = set.scenes[..n].to_vec();
-            Some(score_decoded(&truth, &z, vae)?)
+            Some(score_decoded(&set.scenes[..n], &z, vae)?)
         }
         None => None,
     };
