@@ -25,6 +25,9 @@ pub(crate) struct Args {
     /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, cache, download).
     #[arg(long)]
     vae_dir: Option<PathBuf>,
+    /// Refine SPACER's costmap with the training-free context refinement.
+    #[arg(long)]
+    refine: bool,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
@@ -42,6 +45,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         checkpoint,
         vae_dir: args.vae_dir,
         planner: LatticePlanner::default(),
+        refine: args.refine,
     })?;
     for n in notices {
         eprintln!("demo: {n}");

@@ -38,6 +38,19 @@ pub(crate) struct Args {
     /// flips and rotations, `spacer_model::View`), read from the images; 1 skips it.
     #[arg(long, default_value_t = 1)]
     views: usize,
+    /// With `--eval-only`: also score the costmaps after the context refinement
+    /// (`spacer_model::refine_costmap`).
+    #[arg(long)]
+    refine: bool,
+    /// Softmax scale of the refinement's cell-to-patch assignment.
+    #[arg(long, default_value_t = spacer_model::RefineConfig::default().scale)]
+    refine_scale: f32,
+    /// Weight of the network's own terrain levels in the refinement (lambda).
+    #[arg(long, default_value_t = spacer_model::RefineConfig::default().prior_weight)]
+    refine_prior: f64,
+    /// Cosine of the refinement's "none of these" option (default: none).
+    #[arg(long)]
+    refine_gate: Option<f32>,
     /// Latent cache folder (default: `<out>/cache`, or `<checkpoint>/../cache` for `--eval-only`).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -69,9 +82,20 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
                 .unwrap_or_else(|| PathBuf::from("eval-cache"))
         });
         let started = std::time::Instant::now();
-        let ev =
-            spacer_model::evaluate_checkpoint(&checkpoint, &val, args.eval_scenes, &cache, &vae)
-                .with_context(|| format!("evaluating {}", checkpoint.display()))?;
+        let refine = args.refine.then_some(spacer_model::RefineConfig {
+            scale: args.refine_scale,
+            prior_weight: args.refine_prior,
+            gate: args.refine_gate,
+        });
+        let ev = spacer_model::evaluate_checkpoint(
+            &checkpoint,
+            &val,
+            args.eval_scenes,
+            &cache,
+            &vae,
+            refine.as_ref(),
+        )
+        .with_context(|| format!("evaluating {}", checkpoint.display()))?;
         let m = ev.metrics;
         println!(
             "eval {} on {} ({} scenes, {} pairs, {:.1} s), after min/max normalisation:",
@@ -120,6 +144,13 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
                     o.pair_accuracy, o.spearman, o.mae
                 );
             }
+        }
+        if let (Some(r), Some(cfg)) = (&ev.refined, &refine) {
+            println!(
+                "  after the context refinement ({cfg:?}): accuracy {:.4}, Spearman {:.4}, \
+                 MAE {:.4}, raw Spearman {:.4}, region means normalised {:.4}",
+                r.pair_accuracy, r.spearman, r.mae, r.spearman_raw, r.mae_region_normalised
+            );
         }
         println!("{}", serde_json::to_string(&ev)?);
         if args.views > 1 {

@@ -71,6 +71,10 @@ struct EngineArgs {
     /// Extra planning cost per metre (so the shorter of two equally cheap paths wins).
     #[arg(long, default_value_t = spacer_cli::DEFAULT_COST_PER_M)]
     cost_per_m: f64,
+    /// Refine SPACER's costmap so that the gaps between the context's terrains are the ones
+    /// its strengths ask for (training-free; docs/MODEL.md, "Context refinement").
+    #[arg(long)]
+    refine: bool,
 }
 
 impl EngineArgs {
@@ -83,6 +87,7 @@ impl EngineArgs {
             checkpoint: self.checkpoint.clone(),
             vae_dir: self.vae_dir.clone(),
             planner,
+            refine: self.refine,
         })?;
         for n in notices {
             eprintln!("spacer: {n}");

@@ -30,6 +30,9 @@ pub struct EngineOptions {
     pub vae_dir: Option<PathBuf>,
     /// The planner.
     pub planner: LatticePlanner,
+    /// Refine SPACER's costmaps with the training-free context refinement
+    /// ([`spacer_model::refine_costmap`], default settings). Only for SPACER.
+    pub refine: bool,
 }
 
 fn costmap_error(method: &'static str, e: impl std::fmt::Display) -> Error {
@@ -85,13 +88,14 @@ impl CostmapMethod for NearestPatchMethod {
 /// Images with a side above this many pixels go through SPACER's multiscale tiling.
 pub const MULTISCALE_ABOVE_PX: u32 = 512;
 
-/// The trained SPACER model of a checkpoint.
+/// The trained SPACER model of a checkpoint, optionally with the context refinement.
 pub struct SpacerMethod {
     model: spacer_model::Spacer,
+    refine: Option<spacer_model::RefineConfig>,
 }
 
 impl SpacerMethod {
-    /// Loads the checkpoint in `dir` and the frozen autoencoder.
+    /// Loads the checkpoint in `dir` and the frozen autoencoder (no refinement).
     pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
         let weights =
             spacer_model::VaeWeights::resolve(vae_dir).map_err(|e| costmap_error("spacer", e))?;
@@ -101,13 +105,27 @@ impl SpacerMethod {
                 format!("cannot load the checkpoint {}: {e}", dir.display()),
             )
         })?;
-        Ok(Self { model })
+        Ok(Self {
+            model,
+            refine: None,
+        })
+    }
+
+    /// The same model with its costmaps refined by [`spacer_model::refine_costmap`] (`cfg`), or
+    /// not (`None`).
+    pub fn with_refinement(mut self, cfg: Option<spacer_model::RefineConfig>) -> Self {
+        self.refine = cfg;
+        self
     }
 }
 
 impl CostmapMethod for SpacerMethod {
     fn name(&self) -> &'static str {
-        "spacer"
+        if self.refine.is_some() {
+            "spacer-refined"
+        } else {
+            "spacer"
+        }
     }
 
     fn costmap(
@@ -129,13 +147,26 @@ impl CostmapMethod for SpacerMethod {
             self.model.costmap(image, context)
         }
         .map_err(|e| costmap_error("spacer", e))?;
+        let costmap = match &self.refine {
+            None => costmap,
+            Some(cfg) => {
+                progress.set(0.85, "spacer: context refinement");
+                let vae = self.model.autoencoder();
+                let refined = spacer_model::encode_image(vae, image).and_then(|latents| {
+                    let bt = BradleyTerry::new(self.model.config().beta)?;
+                    spacer_model::refine_costmap(Some(vae), &latents, &costmap, context, &bt, cfg)
+                });
+                refined.map_err(|e| costmap_error("spacer", e))?
+            }
+        };
         progress.set(0.95, "spacer: done");
-        raster_from(costmap, "spacer")
+        raster_from(costmap, self.name())
     }
 }
 
-fn spacer_method(dir: &Path, vae_dir: Option<&Path>) -> Result<SpacerMethod> {
-    SpacerMethod::load(dir, vae_dir)
+fn spacer_method(dir: &Path, opts: &EngineOptions) -> Result<SpacerMethod> {
+    let refine = opts.refine.then(spacer_model::RefineConfig::default);
+    Ok(SpacerMethod::load(dir, opts.vae_dir.as_deref())?.with_refinement(refine))
 }
 
 fn raster_from(costmap: spacer_model::Costmap, method: &'static str) -> Result<CostRaster> {
@@ -157,6 +188,12 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
     }
     let checkpoint = opts.checkpoint.clone().or_else(find_default_checkpoint);
     let method: Arc<dyn CostmapMethod> = match (opts.method, &checkpoint) {
+        (Some(MethodChoice::NearestPatch), _) if opts.refine => {
+            return Err(costmap_error(
+                "nearest-patch",
+                "--refine refines SPACER's costmaps; the nearest-patch costmap already has the context's gaps, so drop --refine or use --method spacer",
+            ))
+        }
         (Some(MethodChoice::NearestPatch), _) => Arc::new(NearestPatchMethod::load(opts.vae_dir.as_deref())?),
         (Some(MethodChoice::Spacer), None) => {
             return Err(costmap_error(
@@ -164,12 +201,18 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
                 "no SPACER checkpoint found (looked at --checkpoint, SPACER_CHECKPOINT and data/checkpoints/spacer-default); pass --checkpoint DIR, or --method nearest-patch for the training-free costmap",
             ))
         }
-        (Some(MethodChoice::Spacer), Some(dir)) => Arc::new(spacer_method(dir, opts.vae_dir.as_deref())?),
+        (Some(MethodChoice::Spacer), Some(dir)) => Arc::new(spacer_method(dir, opts)?),
         (None, Some(dir)) => {
             notices.push(format!("costmaps by SPACER, checkpoint {}", dir.display()));
-            Arc::new(spacer_method(dir, opts.vae_dir.as_deref())?)
+            Arc::new(spacer_method(dir, opts)?)
         }
         (None, None) => {
+            if opts.refine {
+                notices.push(
+                    "--refine has no effect on the nearest-patch costmap (no SPACER checkpoint found)"
+                        .to_owned(),
+                );
+            }
             notices.push(
                 "no SPACER checkpoint found (data/checkpoints/spacer-default, SPACER_CHECKPOINT or --checkpoint); using the training-free nearest-patch costmap (--method nearest-patch silences this)"
                     .to_owned(),

@@ -119,6 +119,18 @@ fn bad_input_gives_a_message_not_a_panic() {
         vec![
             "costmap".into(),
             "--method".into(),
+            "nearest-patch".into(),
+            "--refine".into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "costmap".into(),
+            "--method".into(),
             "spacer".into(),
             "--checkpoint".into(),
             dir.path().join("no-such-checkpoint").into(),
@@ -149,19 +161,49 @@ fn spacer_checkpoint_is_the_default_method() {
         checkpoint.display()
     );
     let dir = tempfile::tempdir().expect("tempdir");
-    let out = spacer()
-        .current_dir(crate::support::workspace_root())
-        .args(["costmap", "--image"])
-        .arg(example_dir().join("terrain.png"))
-        .arg("--prefs")
-        .arg(example_dir().join("prefs.json"))
-        .arg("--out")
-        .arg(dir.path().join("c.npy"))
-        .output()
-        .expect("run spacer");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
+    // `spacer costmap` on the example with `extra` flags, written to `name`; its stderr.
+    let costmap = |extra: &[&str], name: &str| -> String {
+        let out = spacer()
+            .current_dir(crate::support::workspace_root())
+            .arg("costmap")
+            .args(extra)
+            .arg("--image")
+            .arg(example_dir().join("terrain.png"))
+            .arg("--prefs")
+            .arg(example_dir().join("prefs.json"))
+            .arg("--out")
+            .arg(dir.path().join(name))
+            .output()
+            .expect("run spacer");
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "{extra:?}: {stderr}");
+        stderr
+    };
+    let stderr = costmap(&[], "c.npy");
     assert!(stderr.contains("costmaps by SPACER"), "{stderr}");
     let grid = spacer_plan::CostGrid::load_npy(&dir.path().join("c.npy")).expect("npy");
     assert_eq!((grid.width(), grid.height()), (256, 256));
+
+    // With the context refinement: the same size, different costs.
+    costmap(&["--refine"], "r.npy");
+    // The refined costs may leave [0, 1] (the planner clamps them), which spacer-plan's reader
+    // rejects; read the float32 payload, which is the file's tail.
+    let bytes = std::fs::read(dir.path().join("r.npy")).expect("read r.npy");
+    assert!(
+        bytes.len() > 256 * 256 * 4,
+        "r.npy has {} bytes",
+        bytes.len()
+    );
+    let refined: Vec<f32> = bytes[bytes.len() - 256 * 256 * 4..]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    assert!(refined.iter().all(|c| c.is_finite()));
+    let changed = grid
+        .costs()
+        .iter()
+        .zip(&refined)
+        .filter(|(a, b)| (*a - *b).abs() > 1e-4)
+        .count();
+    assert!(changed > 0, "the refinement changed no cost");
 }

@@ -25,6 +25,10 @@ pub enum MethodId {
     Oracle,
     /// The SPACER model with the operator's context.
     Spacer,
+    /// SPACER's costmap after the training-free context refinement
+    /// ([`spacer_model::refine_costmap`], default settings): the gaps between the context's
+    /// terrains set to the ones its strengths ask for.
+    SpacerRefined,
     /// SPACER with every strength set to 1 (PACER-like: the ordering only).
     OrderingOnly,
     /// Training-free nearest patch in the frozen encoder's latent space.
@@ -37,9 +41,10 @@ pub enum MethodId {
 
 impl MethodId {
     /// Every method, in table order.
-    pub const ALL: [MethodId; 6] = [
+    pub const ALL: [MethodId; 7] = [
         MethodId::Oracle,
         MethodId::Spacer,
+        MethodId::SpacerRefined,
         MethodId::OrderingOnly,
         MethodId::NearestPatch,
         MethodId::SegWeighted,
@@ -51,6 +56,7 @@ impl MethodId {
         match self {
             MethodId::Oracle => "Oracle (labels at latent grid) *",
             MethodId::Spacer => "SPACER",
+            MethodId::SpacerRefined => "SPACER + context refinement",
             MethodId::OrderingOnly => "Ordering-only (PACER-like)",
             MethodId::NearestPatch => "Nearest patch (training-free)",
             MethodId::SegWeighted => "Segmentation (weighted) *",
@@ -63,6 +69,7 @@ impl MethodId {
         match self {
             MethodId::Oracle => "oracle",
             MethodId::Spacer => "spacer",
+            MethodId::SpacerRefined => "spacer-refined",
             MethodId::OrderingOnly => "ordering-only",
             MethodId::NearestPatch => "nearest-patch",
             MethodId::SegWeighted => "seg-weighted",
@@ -113,7 +120,9 @@ impl MethodSet<'_> {
         MethodId::ALL
             .into_iter()
             .filter(|m| match m {
-                MethodId::Spacer | MethodId::OrderingOnly => self.spacer.is_some(),
+                MethodId::Spacer | MethodId::SpacerRefined | MethodId::OrderingOnly => {
+                    self.spacer.is_some()
+                }
                 MethodId::SegWeighted | MethodId::SegArgmax => self.seg.is_some(),
                 MethodId::Oracle | MethodId::NearestPatch => true,
             })
@@ -132,21 +141,55 @@ impl MethodSet<'_> {
         let ctx = to_preference_context(q.context)?;
         let mut out = Vec::with_capacity(methods.len());
         let mut seg_cache: Option<(Vec<f32>, Vec<f32>, f64)> = None;
+        // SPACER's own costmap and its time, shared with the refined variant.
+        let mut spacer_cache: Option<(spacer_model::Costmap, f64)> = None;
         for &m in methods {
             let t0 = Instant::now();
             let costs = match m {
                 MethodId::Oracle => oracle_costmap(&q.image.labels, &q.costs.lut(), 8),
-                MethodId::Spacer | MethodId::OrderingOnly => {
+                MethodId::OrderingOnly => {
                     let Some(spacer) = self.spacer else { continue };
-                    let ctx = if m == MethodId::OrderingOnly {
-                        to_preference_context(&q.context.with_uniform_strength(1.0))?
-                    } else {
-                        ctx.clone()
-                    };
+                    let ctx = to_preference_context(&q.context.with_uniform_strength(1.0))?;
                     spacer
                         .costmap(&q.image.image, &ctx)
                         .map_err(|e| fail(m, e.to_string()))?
                         .costs
+                }
+                MethodId::Spacer | MethodId::SpacerRefined => {
+                    let Some(spacer) = self.spacer else { continue };
+                    if spacer_cache.is_none() {
+                        let c = spacer
+                            .costmap(&q.image.image, &ctx)
+                            .map_err(|e| fail(m, e.to_string()))?;
+                        spacer_cache = Some((c, t0.elapsed().as_secs_f64()));
+                    }
+                    let Some((costmap, spacer_s)) = &spacer_cache else {
+                        continue;
+                    };
+                    if m == MethodId::Spacer {
+                        out.push(MethodOutput {
+                            method: m,
+                            costs: costmap.costs.clone(),
+                            seconds: *spacer_s,
+                        });
+                        continue;
+                    }
+                    let t1 = Instant::now();
+                    let refined = spacer_model::refine_costmap(
+                        Some(self.vae),
+                        q.latents,
+                        costmap,
+                        &ctx,
+                        &self.bt,
+                        &spacer_model::RefineConfig::default(),
+                    )
+                    .map_err(|e| fail(m, e.to_string()))?;
+                    out.push(MethodOutput {
+                        method: m,
+                        costs: refined.costs,
+                        seconds: spacer_s + t1.elapsed().as_secs_f64(),
+                    });
+                    continue;
                 }
                 MethodId::NearestPatch => {
                     spacer_model::nearest_patch_costmap_from_latents(

@@ -456,10 +456,14 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
 
     // Q3: context length.
     let mut q3_context = Vec::new();
-    let context_methods: Vec<MethodId> = [MethodId::Spacer, MethodId::NearestPatch]
-        .into_iter()
-        .filter(|m| available.contains(m))
-        .collect();
+    let context_methods: Vec<MethodId> = [
+        MethodId::Spacer,
+        MethodId::SpacerRefined,
+        MethodId::NearestPatch,
+    ]
+    .into_iter()
+    .filter(|m| available.contains(m))
+    .collect();
     for (set, prepared) in &sets {
         let Some(orderings) = orderings_for(&set.name) else {
             continue;
@@ -687,7 +691,11 @@ fn load_spacer(
         },
     };
     tracing::warn!("SPACER rows will be reported missing: {reason}");
-    for m in [MethodId::Spacer, MethodId::OrderingOnly] {
+    for m in [
+        MethodId::Spacer,
+        MethodId::SpacerRefined,
+        MethodId::OrderingOnly,
+    ] {
         missing.push((m, reason.clone()));
     }
     None
@@ -981,6 +989,7 @@ fn method_color(m: MethodId) -> image::Rgb<u8> {
     match m {
         MethodId::Oracle => image::Rgb([160, 160, 160]),
         MethodId::Spacer => image::Rgb([230, 30, 30]),
+        MethodId::SpacerRefined => image::Rgb([120, 0, 40]),
         MethodId::OrderingOnly => image::Rgb([255, 140, 0]),
         MethodId::NearestPatch => image::Rgb([30, 144, 255]),
         MethodId::SegWeighted => image::Rgb([200, 0, 200]),

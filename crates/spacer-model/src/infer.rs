@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
 use image::RgbImage;
 use spacer_prefs::PreferenceContext;
@@ -152,8 +152,34 @@ impl Spacer {
         self.costmap_encoded(image, &batch)
     }
 
+    /// The costmap of `image` under `ctx` after the training-free context refinement
+    /// ([`crate::refine_costmap`]): the gaps between the context's terrains moved to the ones
+    /// its strengths ask for, with the network's levels and layout kept otherwise. The image is
+    /// encoded once for both.
+    pub fn costmap_refined(
+        &self,
+        image: &RgbImage,
+        ctx: &PreferenceContext,
+        cfg: &crate::RefineConfig,
+    ) -> Result<Costmap> {
+        let batch = self.encode_context(image, ctx)?;
+        let (costmap, latents) = self.costmap_and_latents(image, &batch)?;
+        let bt = spacer_prefs::BradleyTerry::new(self.config.beta)?;
+        crate::refine_costmap(Some(&self.vae), &latents, &costmap, ctx, &bt, cfg)
+    }
+
     /// The costmap of `image` under an already encoded context.
     pub fn costmap_encoded(&self, image: &RgbImage, ctx: &ContextBatch) -> Result<Costmap> {
+        Ok(self.costmap_and_latents(image, ctx)?.0)
+    }
+
+    /// The costmap and the frozen encoder's latents `(1, ceil(h/8), ceil(w/8), c)` of the
+    /// image (padded by edge replication to a multiple of the model's stride).
+    fn costmap_and_latents(
+        &self,
+        image: &RgbImage,
+        ctx: &ContextBatch,
+    ) -> Result<(Costmap, Tensor)> {
         let (w, h) = image.dimensions();
         if w == 0 || h == 0 {
             return Err(Error::Input("the image is empty".into()));
@@ -176,11 +202,19 @@ impl Spacer {
         let c = self.net.costmap_from_latents(&out, decoder)?;
         let c = c.narrow(1, 0, h as usize)?.narrow(2, 0, w as usize)?;
         let costs = c.flatten_all()?.to_vec1::<f32>()?;
-        Ok(Costmap {
-            width: w,
-            height: h,
-            costs,
-        })
+        // The padded latents cover ceil(side / 8) cells once the padding beyond a multiple of 8
+        // is cut off.
+        let lat =
+            lat.narrow(1, 0, (h as usize).div_ceil(8))?
+                .narrow(2, 0, (w as usize).div_ceil(8))?;
+        Ok((
+            Costmap {
+                width: w,
+                height: h,
+                costs,
+            },
+            lat,
+        ))
     }
 
     /// The costmap of a large map by tiling at several scales (the paper's draft section

@@ -18,6 +18,7 @@ mod nn;
 mod optim;
 mod params;
 mod plot;
+mod refine;
 mod train;
 mod unet;
 mod views;
@@ -62,6 +63,7 @@ pub use nearest_patch::{
 pub use optim::{AdamW, AdamWParams, GradAccumulator};
 pub use params::ParamStore;
 pub use plot::write_loss_curve;
+pub use refine::{refine_costmap, RefineConfig};
 pub use train::{
     batch_loss, context_oracle_floor, decoder_floor, evaluate, evaluate_checkpoint, init_network,
     latest_checkpoint, train, train_on_datasets, CheckpointEval, LogRecord, TrainJob, TrainOptions,

@@ -28,7 +28,7 @@ use crate::error::{Error, Result};
 use crate::Costmap;
 
 /// The stride of the frozen encoder: one latent cell per 8x8 pixels.
-const LATENT_STRIDE: usize = 8;
+pub(crate) const LATENT_STRIDE: usize = 8;
 
 /// The nearest-patch costmap of `image` under `context`, at the image's size.
 ///
@@ -57,67 +57,18 @@ pub fn nearest_patch_costmap_from_latents(
 ) -> Result<Costmap> {
     context.validate(Some(image_size))?;
     let (width, height) = image_size;
-    let grid = LatentGrid::from_tensor(latents)?;
-    let want = (
-        (width as usize).div_ceil(LATENT_STRIDE),
-        (height as usize).div_ceil(LATENT_STRIDE),
-    );
-    if (grid.w, grid.h) != want {
-        return Err(Error::Input(format!(
-            "latents are {}x{} cells but an image of {width}x{height} needs {}x{}",
-            grid.w, grid.h, want.0, want.1
-        )));
-    }
-
-    // Distinct patches, and the terrain node of each.
-    let mut patches: Vec<Patch> = Vec::new();
-    let mut patch_terrain: Vec<u32> = Vec::new();
-    let mut terrain_pairs: Vec<ScaledPreference> = Vec::with_capacity(context.len());
-    // Patches without a terrain id get ids above every given one.
-    let mut next_free = context
-        .iter()
-        .flat_map(|p| [p.preferred_terrain, p.other_terrain])
-        .flatten()
-        .max()
-        .map_or(0, |m| m.saturating_add(1));
-    let mut terrain_of = |patch: &Patch, given: Option<u32>, patches: &mut Vec<Patch>| -> u32 {
-        if let Some(i) = patches.iter().position(|p| p == patch) {
-            if given.is_none() || given == Some(patch_terrain[i]) {
-                return patch_terrain[i];
-            }
-        }
-        let t = given.unwrap_or_else(|| {
-            let t = next_free;
-            next_free = next_free.saturating_add(1);
-            t
-        });
-        patches.push(patch.clone());
-        patch_terrain.push(t);
-        t
-    };
-    for pair in context.iter() {
-        let a = terrain_of(&pair.preferred, pair.preferred_terrain, &mut patches);
-        let b = terrain_of(&pair.other, pair.other_terrain, &mut patches);
-        terrain_pairs.push(pair.clone().with_terrains(a, b));
-    }
-    let estimate = infer_costs(&terrain_pairs, bt, &InferenceConfig::default())?;
+    let grid = LatentGrid::covering(latents, image_size)?;
+    let nodes = ContextNodes::of(context);
+    let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
     let unit = unit_costs(&estimate.terrains, &estimate.costs);
 
     // Mean latent of each patch, L2-normalised.
-    let mut descriptors = Vec::with_capacity(patches.len());
-    for patch in &patches {
-        let mean = match patch {
-            Patch::Rect {
-                x,
-                y,
-                width,
-                height,
-            } => grid.rect_mean(*x as usize, *y as usize, *width as usize, *height as usize),
-            Patch::File { path } => file_mean(vae, path)?,
-        };
-        descriptors.push(normalised(mean));
+    let mut descriptors = Vec::with_capacity(nodes.patches.len());
+    for patch in &nodes.patches {
+        descriptors.push(normalised(grid.patch_mean(Some(vae), patch)?));
     }
-    let patch_cost: Vec<f32> = patch_terrain
+    let patch_cost: Vec<f32> = nodes
+        .patch_terrain
         .iter()
         .map(|t| unit.get(t).copied().unwrap_or(0.5))
         .collect();
@@ -143,6 +94,57 @@ pub fn nearest_patch_costmap_from_latents(
     })
 }
 
+/// The terrain nodes of a context: its distinct patches, the terrain of each, and the pairs
+/// with a terrain id on both sides. A side without a terrain id is its own terrain, numbered
+/// above every given id; identical patches without ids share one terrain.
+pub(crate) struct ContextNodes {
+    /// The distinct patches, in order of first appearance.
+    pub(crate) patches: Vec<Patch>,
+    /// The terrain id of each patch.
+    pub(crate) patch_terrain: Vec<u32>,
+    /// The context's pairs, with both terrain ids set.
+    pub(crate) terrain_pairs: Vec<ScaledPreference>,
+}
+
+impl ContextNodes {
+    pub(crate) fn of(context: &PreferenceContext) -> Self {
+        let mut patches: Vec<Patch> = Vec::new();
+        let mut patch_terrain: Vec<u32> = Vec::new();
+        let mut terrain_pairs: Vec<ScaledPreference> = Vec::with_capacity(context.len());
+        let mut next_free = context
+            .iter()
+            .flat_map(|p| [p.preferred_terrain, p.other_terrain])
+            .flatten()
+            .max()
+            .map_or(0, |m| m.saturating_add(1));
+        let mut terrain_of = |patch: &Patch, given: Option<u32>, patches: &mut Vec<Patch>| -> u32 {
+            if let Some(i) = patches.iter().position(|p| p == patch) {
+                if given.is_none() || given == Some(patch_terrain[i]) {
+                    return patch_terrain[i];
+                }
+            }
+            let t = given.unwrap_or_else(|| {
+                let t = next_free;
+                next_free = next_free.saturating_add(1);
+                t
+            });
+            patches.push(patch.clone());
+            patch_terrain.push(t);
+            t
+        };
+        for pair in context.iter() {
+            let a = terrain_of(&pair.preferred, pair.preferred_terrain, &mut patches);
+            let b = terrain_of(&pair.other, pair.other_terrain, &mut patches);
+            terrain_pairs.push(pair.clone().with_terrains(a, b));
+        }
+        Self {
+            patches,
+            patch_terrain,
+            terrain_pairs,
+        }
+    }
+}
+
 /// Min/max maps terrain costs to [0, 1] (all 0.5 when every cost is equal).
 fn unit_costs(terrains: &[u32], costs: &[f64]) -> BTreeMap<u32, f32> {
     let min = costs.iter().cloned().fold(f64::INFINITY, f64::min);
@@ -162,7 +164,7 @@ fn unit_costs(terrains: &[u32], costs: &[f64]) -> BTreeMap<u32, f32> {
         .collect()
 }
 
-fn normalised(mut v: Vec<f32>) -> Vec<f32> {
+pub(crate) fn normalised(mut v: Vec<f32>) -> Vec<f32> {
     let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
     if norm > 1e-12 {
         v.iter_mut().for_each(|x| *x /= norm);
@@ -171,15 +173,15 @@ fn normalised(mut v: Vec<f32>) -> Vec<f32> {
 }
 
 /// Latents `(1, h, w, c)` copied to a row-major `h x w x c` buffer.
-struct LatentGrid {
-    w: usize,
-    h: usize,
-    c: usize,
-    data: Vec<f32>,
+pub(crate) struct LatentGrid {
+    pub(crate) w: usize,
+    pub(crate) h: usize,
+    pub(crate) c: usize,
+    pub(crate) data: Vec<f32>,
 }
 
 impl LatentGrid {
-    fn from_tensor(latents: &Tensor) -> Result<Self> {
+    pub(crate) fn from_tensor(latents: &Tensor) -> Result<Self> {
         let (b, h, w, c) = latents.dims4()?;
         if b != 1 || h == 0 || w == 0 || c == 0 {
             return Err(Error::Input(format!(
@@ -194,8 +196,50 @@ impl LatentGrid {
         Ok(Self { w, h, c, data })
     }
 
-    fn cell(&self, idx: usize) -> &[f32] {
+    /// [`LatentGrid::from_tensor`], checked to cover an image of `(width, height)` pixels
+    /// (`ceil(side / 8)` cells per axis).
+    pub(crate) fn covering(latents: &Tensor, (width, height): (u32, u32)) -> Result<Self> {
+        let grid = Self::from_tensor(latents)?;
+        let want = (
+            (width as usize).div_ceil(LATENT_STRIDE),
+            (height as usize).div_ceil(LATENT_STRIDE),
+        );
+        if (grid.w, grid.h) != want {
+            return Err(Error::Input(format!(
+                "latents are {}x{} cells but an image of {width}x{height} needs {}x{}",
+                grid.w, grid.h, want.0, want.1
+            )));
+        }
+        Ok(grid)
+    }
+
+    pub(crate) fn cell(&self, idx: usize) -> &[f32] {
         &self.data[idx * self.c..(idx + 1) * self.c]
+    }
+
+    /// The mean latent of a patch: over the cells a rectangle overlaps, or of a file's own
+    /// latents.
+    /// A file patch needs the frozen encoder (`vae`).
+    pub(crate) fn patch_mean(
+        &self,
+        vae: Option<&TinyAutoencoder>,
+        patch: &Patch,
+    ) -> Result<Vec<f32>> {
+        match patch {
+            Patch::Rect {
+                x,
+                y,
+                width,
+                height,
+            } => Ok(self.rect_mean(*x as usize, *y as usize, *width as usize, *height as usize)),
+            Patch::File { path } => match vae {
+                Some(vae) => file_mean(vae, path),
+                None => Err(Error::Input(format!(
+                    "the file patch {} needs the frozen encoder to be described",
+                    path.display()
+                ))),
+            },
+        }
     }
 
     /// Mean over the cells that the pixel rectangle overlaps (at least one cell).

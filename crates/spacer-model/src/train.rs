@@ -9,7 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use spacer_prefs::BradleyTerry;
+use spacer_prefs::{BradleyTerry, PreferenceContext};
 
 use crate::autoencoder::TinyAutoencoder;
 use crate::checkpoint::{
@@ -24,6 +24,7 @@ use crate::metrics::{EvalMetrics, MetricAccumulator};
 use crate::model::SpacerNet;
 use crate::optim::{AdamW, AdamWParams, GradAccumulator};
 use crate::params::ParamStore;
+use crate::refine::RefineConfig;
 use crate::{Error, Result};
 
 /// The JSONL log file of a run.
@@ -270,8 +271,31 @@ pub fn evaluate(
     n: usize,
     loss_cfg: &LossConfig,
 ) -> Result<(f64, f64, f64, EvalMetrics)> {
+    let (loss, l1, l2, metrics, _) = evaluate_inner(net, vae, set, n, loss_cfg, None)?;
+    Ok((loss, l1, l2, metrics))
+}
+
+/// What [`evaluate_inner`] needs to also score the refined costmaps: the scenes' contexts (with
+/// their patch rectangles) and the settings.
+type RefineInputs<'a> = (&'a [PreferenceContext], &'a RefineConfig);
+
+/// [`evaluate`], and with `refine` also the metrics of the same costmaps after
+/// [`crate::refine_costmap`] (from the cached image latents).
+fn evaluate_inner(
+    net: &SpacerNet,
+    vae: Option<&TinyAutoencoder>,
+    set: &LatentSet,
+    n: usize,
+    loss_cfg: &LossConfig,
+    refine: Option<RefineInputs<'_>>,
+) -> Result<(f64, f64, f64, EvalMetrics, Option<EvalMetrics>)> {
     let n = n.min(set.scenes.len());
+    let bt = match refine {
+        Some(_) => Some(BradleyTerry::new(set.beta)?),
+        None => None,
+    };
     let mut acc = MetricAccumulator::default();
+    let mut refined = MetricAccumulator::default();
     let (mut loss, mut l1, mut l2) = (0f64, 0f64, 0f64);
     let mut batches = 0usize;
     let ids: Vec<usize> = (0..n).collect();
@@ -288,11 +312,31 @@ pub fn evaluate(
             .to_vec2::<f32>()?;
         for (b, &i) in chunk.iter().enumerate() {
             let rec = &set.scenes[i];
-            acc.add_scene(&preds[b], &rec.costmap, &rec.labels, &rec.metric_pairs());
+            let pairs = rec.metric_pairs();
+            acc.add_scene(&preds[b], &rec.costmap, &rec.labels, &pairs);
+            if let (Some((contexts, cfg)), Some(bt)) = (refine, &bt) {
+                let context = contexts.get(i).ok_or_else(|| {
+                    Error::Input(format!("no context for scene {i} to refine with"))
+                })?;
+                let costmap = crate::Costmap {
+                    width: rec.size.0,
+                    height: rec.size.1,
+                    costs: preds[b].clone(),
+                };
+                let latents = set.image_latents.get(i)?.unsqueeze(0)?;
+                let out = crate::refine_costmap(vae, &latents, &costmap, context, bt, cfg)?;
+                refined.add_scene(&out.costs, &rec.costmap, &rec.labels, &pairs);
+            }
         }
     }
     let d = batches.max(1) as f64;
-    Ok((loss / d, l1 / d, l2 / d, acc.finish()))
+    Ok((
+        loss / d,
+        l1 / d,
+        l2 / d,
+        acc.finish(),
+        refine.map(|_| refined.finish()),
+    ))
 }
 
 fn loss_config(cfg: &TrainConfig, beta: f32, lambda: f64) -> Result<LossConfig> {
@@ -901,6 +945,10 @@ pub struct CheckpointEval {
     /// the light head and in older files.
     #[serde(default)]
     pub context_oracle_decoded: Option<EvalMetrics>,
+    /// The checkpoint's metrics after the context refinement ([`crate::refine_costmap`]) with
+    /// the settings it was asked for; `None` when it was not asked for, and in older files.
+    #[serde(default)]
+    pub refined: Option<EvalMetrics>,
 }
 
 /// The metrics of a perfect UNet for the decoder head: every scene's target costmap drawn as a
@@ -978,13 +1026,15 @@ pub fn context_oracle_floor(
 }
 
 /// Evaluates a checkpoint on the first `n` scenes of a dataset folder (whole costmaps, the
-/// paper's min/max normalisation), and the frozen decoder's floor on the same scenes.
+/// paper's min/max normalisation), and the frozen decoder's floor on the same scenes; with
+/// `refine`, also its costmaps after the context refinement.
 pub fn evaluate_checkpoint(
     checkpoint: &Path,
     data: &Path,
     n: usize,
     cache: &Path,
     vae: &TinyAutoencoder,
+    refine: Option<&RefineConfig>,
 ) -> Result<CheckpointEval> {
     let device = Device::Cpu;
     let ck = crate::checkpoint::read_config(checkpoint)?;
@@ -999,7 +1049,24 @@ pub fn evaluate_checkpoint(
         HeadKind::Decoder => Some(vae),
         HeadKind::Light => None,
     };
-    let (_, _, _, metrics) = evaluate(&net, decoder, &set, n, &loss_cfg)?;
+    let contexts = match refine {
+        Some(_) => (0..n.min(ds.len()))
+            .map(|i| {
+                ds.get(i)
+                    .map(|s| s.context)
+                    .map_err(|e| Error::Dataset(e.to_string()))
+            })
+            .collect::<Result<Vec<_>>>()?,
+        None => Vec::new(),
+    };
+    let (_, _, _, metrics, refined) = evaluate_inner(
+        &net,
+        decoder,
+        &set,
+        n,
+        &loss_cfg,
+        refine.map(|cfg| (contexts.as_slice(), cfg)),
+    )?;
     let decoder_floor = match decoder {
         Some(vae) => {
             crate::latent_cache::attach_target_latents(&mut set, vae, Some(cache))?;
@@ -1013,5 +1080,6 @@ pub fn evaluate_checkpoint(
         decoder_floor,
         context_oracle: Some(context_oracle),
         context_oracle_decoded,
+        refined,
     })
 }

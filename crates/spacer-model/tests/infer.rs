@@ -1,7 +1,7 @@
-//! Inference: loading a checkpoint, any image size, rectangle and file patches, test-time views, the multi-scale tiling without seams.
+//! Inference: loading a checkpoint, any image size, rectangle and file patches, the context refinement, test-time views, the multi-scale tiling without seams.
 
 use image::RgbImage;
-use spacer_model::{HeadKind, MultiscaleConfig, Spacer, TrainJob, View};
+use spacer_model::{Costmap, HeadKind, MultiscaleConfig, RefineConfig, Spacer, TrainJob, View};
 use spacer_prefs::{Patch, PreferenceContext, ScaledPreference};
 
 use crate::fixtures::{textures_dir, tiny_dataset, tiny_train, vae, vae_weights};
@@ -66,6 +66,32 @@ fn costmaps_for_any_size_and_both_patch_kinds() {
         assert_eq!((c.width, c.height), (w, h));
         assert_eq!(c.costs.len(), (w * h) as usize);
         assert!(c.costs.iter().all(|v| v.is_finite()));
+        // The refined costmap: the same size, and the two halves' gap closer to the asked one.
+        let r = spacer
+            .costmap_refined(&img, &context(w, h), &RefineConfig::default())
+            .expect("refined costmap");
+        assert_eq!((r.width, r.height), (w, h));
+        assert!(r.costs.iter().all(|v| v.is_finite()));
+        let halves = |c: &Costmap| {
+            let mean = |left: bool| {
+                let v: Vec<f32> = (0..h)
+                    .flat_map(|y| (0..w).map(move |x| (x, y)))
+                    .filter(|&(x, _)| (x < w / 2) == left)
+                    .map(|(x, y)| c.get(x, y))
+                    .collect();
+                f64::from(v.iter().sum::<f32>()) / v.len() as f64
+            };
+            mean(false) - mean(true)
+        };
+        let want = spacer_prefs::BradleyTerry::new(spacer.config().beta)
+            .expect("beta")
+            .gap_from_strength_f64(0.8);
+        assert!(
+            (halves(&r) - want).abs() < (halves(&c) - want).abs(),
+            "{w}x{h}: gap {:.3} raw, {:.3} refined, {want:.3} asked",
+            halves(&c),
+            halves(&r)
+        );
     }
     // File patches: the same pair given as image files.
     let img = two_terrain_image(64, 64);
@@ -91,6 +117,10 @@ fn costmaps_for_any_size_and_both_patch_kinds() {
         0.8,
     )])
     .expect("context");
+    let refined = spacer
+        .costmap_refined(&img, &files, &RefineConfig::default())
+        .expect("refined with file patches");
+    assert!(refined.costs.iter().all(|v| v.is_finite()));
     let a = spacer.costmap(&img, &files).expect("file patches");
     let b = spacer.costmap(&img, &rects).expect("rect patches");
     let worst = a

@@ -3,6 +3,22 @@
 use candle_core::{DType, Device, Tensor};
 use spacer_model::{ContextBatch, HeadKind, ModelConfig, ParamStore, SpacerNet};
 
+/// A tensor of independent normal draws, from a seeded stream (Box-Muller), so that every test
+/// sees the same inputs on every run.
+fn randn(mean: f32, std: f32, shape: &[usize], seed: u64, dev: &Device) -> Tensor {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let values: Vec<f32> = (0..n)
+        .map(|_| {
+            let u1: f32 = rng.gen_range(f32::EPSILON..1.0);
+            let u2: f32 = rng.gen_range(0.0..1.0);
+            mean + std * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+        })
+        .collect();
+    Tensor::from_vec(values, shape, dev).expect("randn")
+}
+
 fn pair(dev: &Device, seed: f64) -> (Tensor, Tensor, f32) {
     let p = (Tensor::ones((4, 4, 32), DType::F32, dev).expect("ones") * seed).expect("scale");
     let o = (Tensor::ones((4, 4, 32), DType::F32, dev).expect("ones") * -seed).expect("scale");
@@ -18,7 +34,7 @@ fn default_network_size_and_shapes() {
     let n = store.n_params();
     println!("default SPACER network: {n} parameters");
     assert!((2_000_000..30_000_000).contains(&n), "{n} parameters");
-    let x = Tensor::randn(0f32, 1.0, (2, 16, 16, 32), &dev).expect("latents");
+    let x = randn(0f32, 1.0, &[2, 16, 16, 32], 101, &dev);
     let ctx = ContextBatch::from_pairs(
         &[
             vec![pair(&dev, 0.1)],
@@ -38,10 +54,10 @@ fn padding_a_context_does_not_change_its_output() {
     let cfg = crate::fixtures::tiny_model(HeadKind::Light);
     let store = ParamStore::new(4);
     let net = SpacerNet::new(store.var_builder(&dev), &cfg).expect("network");
-    let x = Tensor::randn(0f32, 1.0, (1, 4, 4, 32), &dev).expect("latents");
+    let x = randn(0f32, 1.0, &[1, 4, 4, 32], 102, &dev);
     let pairs = |s: f64| {
-        let p = Tensor::randn(s as f32, 1.0, (2, 2, 32), &dev).expect("p");
-        let o = Tensor::randn(-s as f32, 1.0, (2, 2, 32), &dev).expect("o");
+        let p = randn(s as f32, 1.0, &[2, 2, 32], 103, &dev);
+        let o = randn(-s as f32, 1.0, &[2, 2, 32], 104, &dev);
         (p, o, 0.7f32)
     };
     let short = vec![pairs(0.1)];
@@ -79,9 +95,9 @@ fn the_loss_reaches_the_strength_embeddings() {
     let cfg = crate::fixtures::tiny_model(HeadKind::Light);
     let store = ParamStore::new(2);
     let net = SpacerNet::new(store.var_builder(&dev), &cfg).expect("network");
-    let x = Tensor::randn(0f32, 1.0, (1, 4, 4, 32), &dev).expect("latents");
-    let p = Tensor::randn(0f32, 1.0, (2, 2, 32), &dev).expect("p");
-    let o = Tensor::randn(0f32, 1.0, (2, 2, 32), &dev).expect("o");
+    let x = randn(0f32, 1.0, &[1, 4, 4, 32], 105, &dev);
+    let p = randn(0f32, 1.0, &[2, 2, 32], 106, &dev);
+    let o = randn(0f32, 1.0, &[2, 2, 32], 107, &dev);
     let ctx = ContextBatch::from_pairs(&[vec![(p, o, 0.8)]], &dev).expect("ctx");
     let out = net.output_latents(&x, &ctx).expect("forward");
     let c = net.costmap_from_latents(&out, None).expect("light head");
@@ -112,10 +128,10 @@ fn initial_costmap_stats(out_init_scale: f64, vae: &spacer_model::TinyAutoencode
     let mut cfg = crate::fixtures::tiny_train(HeadKind::Decoder, 1);
     cfg.out_init_scale = out_init_scale;
     let (_, net) = spacer_model::init_network(&cfg, Some(vae), &dev).expect("network");
-    let x = Tensor::randn(0f32, 1.0, (1, 4, 4, 32), &dev).expect("latents");
+    let x = randn(0f32, 1.0, &[1, 4, 4, 32], 108, &dev);
     let pair = (
-        Tensor::randn(0f32, 1.0, (2, 2, 32), &dev).expect("p"),
-        Tensor::randn(0f32, 1.0, (2, 2, 32), &dev).expect("o"),
+        randn(0f32, 1.0, &[2, 2, 32], 109, &dev),
+        randn(0f32, 1.0, &[2, 2, 32], 110, &dev),
         0.6f32,
     );
     let ctx = ContextBatch::from_pairs(&[vec![pair]], &dev).expect("context");

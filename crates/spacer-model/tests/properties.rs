@@ -122,3 +122,35 @@ fn swapping_a_pair_flips_the_sign_of_its_gap() {
         })
         .expect("swap flips the gap");
 }
+
+/// The context refinement moves the shipped checkpoint's mask-mean gaps towards the gaps that
+/// the strengths ask for, on held-out scenes (a fixed list, so the figures are reproducible).
+#[test]
+fn the_context_refinement_brings_the_gaps_to_the_strengths() {
+    let spacer = shipped();
+    let bt = spacer_prefs::BradleyTerry::new(spacer.config().beta).expect("beta");
+    let cfg = spacer_model::RefineConfig::default();
+    let (mut before, mut after, mut n) = (0f64, 0f64, 0usize);
+    for index in [3u64, 17, 29, 41] {
+        let scene = held_out_scene(index);
+        let labels = labels(&scene);
+        let raw = spacer
+            .costmap(&scene.image, &scene.context)
+            .expect("costmap");
+        let refined = spacer
+            .costmap_refined(&scene.image, &scene.context, &cfg)
+            .expect("refined costmap");
+        assert_eq!((refined.width, refined.height), (raw.width, raw.height));
+        for p in &scene.context.pairs {
+            let want = bt.gap_from_strength_f64(f64::from(p.strength));
+            before += (gap(&raw, &labels, p) - want).abs();
+            after += (gap(&refined, &labels, p) - want).abs();
+            n += 1;
+        }
+    }
+    let (before, after) = (before / n as f64, after / n as f64);
+    assert!(
+        after < 0.7 * before,
+        "mean |gap - asked gap| over {n} pairs: {before:.4} raw, {after:.4} refined"
+    );
+}

@@ -1,0 +1,456 @@
+//! Context refinement: a training-free correction of a predicted costmap so that the cost gaps
+//! between the context's terrains are the ones its strengths ask for.
+//!
+//! SPACER's network reads the context through cross-attention and gets the *order* of the
+//! terrains right far more often than the *size* of their gaps (on the held-out synthetic scenes,
+//! pair accuracy 0.95 against a strength/gap Spearman of 0.78). The refinement keeps everything
+//! the network says except those gaps:
+//! 1. Each latent cell gets a softmax over the context's patches of
+//!    `scale * cos(z(x) - mu, zbar_i - mu)`: the frozen encoder's latent of the cell against the
+//!    patch's mean latent, both centred on the image's mean latent `mu` (the similarity of the
+//!    network's latent matching). A terrain node (the patches of one terrain id, grouped as in
+//!    the nearest-patch baseline) weighs the sum of its patches' weights: a soft mask. An
+//!    optional gate adds a "none of these" option of cosine `gate`, so that cells unlike every
+//!    patch keep the network's cost.
+//! 2. Every node gets the network's level `m_t`: the predicted cost averaged with its soft mask,
+//!    as the loss and the Bradley-Terry model are stated on mask means.
+//! 3. New levels `c` solve the least-squares problem
+//!    `sum_pairs (c_other - c_preferred - g)^2 + lambda * sum_t (c_t - m_t)^2`, with
+//!    `g = logit((alpha + 1) / 2) / beta` the gap that each strength asks for. With a small
+//!    `lambda` the context sets the gaps within each connected group of terrains and the network
+//!    sets the group's level (the `lambda` term keeps the group's mean level, exactly); a terrain
+//!    in no pair keeps its level.
+//! 4. Each cell takes the correction `sum_t W_t(x) (c_t - m_t)` of the soft masks `W`, upsampled
+//!    bilinearly to pixels and added to the costmap.
+//!
+//! It needs nothing the network does not get (the image, its frozen latents and the context),
+//! learns nothing, and leaves a costmap whose gaps already match the context unchanged.
+
+use candle_core::Tensor;
+use spacer_prefs::{BradleyTerry, PreferenceContext};
+
+use crate::autoencoder::TinyAutoencoder;
+use crate::error::{Error, Result};
+use crate::nearest_patch::{normalised, ContextNodes, LatentGrid, LATENT_STRIDE};
+use crate::{upsample_latent_grid, Costmap};
+
+/// Settings of [`refine_costmap`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefineConfig {
+    /// Softmax scale on the centred cosines between a cell and the patches (the network's latent
+    /// matching starts at 10; 20 was chosen on training scenes, docs/MODEL.md).
+    pub scale: f32,
+    /// `lambda`: the weight of the network's own terrain levels against the context's gaps
+    /// (each pair weighs 1). Small values let the context set the gaps.
+    pub prior_weight: f64,
+    /// The cosine of a "none of these" option in the softmax, so that cells unlike every patch
+    /// keep the network's cost; `None` spreads every cell's weight over the patches.
+    pub gate: Option<f32>,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self {
+            scale: 20.0,
+            prior_weight: 0.1,
+            gate: None,
+        }
+    }
+}
+
+impl RefineConfig {
+    fn validate(&self) -> Result<()> {
+        if !(self.scale.is_finite() && self.scale > 0.0) {
+            return Err(Error::Input(format!(
+                "the refinement scale must be a positive number, got {}",
+                self.scale
+            )));
+        }
+        if !(self.prior_weight.is_finite() && self.prior_weight > 0.0) {
+            return Err(Error::Input(format!(
+                "the refinement prior weight must be a positive number, got {}",
+                self.prior_weight
+            )));
+        }
+        if let Some(g) = self.gate {
+            if !(-1.0..=1.0).contains(&g) {
+                return Err(Error::Input(format!(
+                    "the refinement gate is a cosine and must be in [-1, 1], got {g}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The refined costmap of an image under `context` (see the module documentation), from the
+/// network's `costmap` and the image's frozen-encoder latents `(1, ceil(h/8), ceil(w/8), c)`.
+/// `vae` is needed only for file patches.
+///
+/// Errors when the context is invalid for the costmap's image size, the latents do not cover
+/// it, the settings are out of range, or a file patch cannot be read.
+pub fn refine_costmap(
+    vae: Option<&TinyAutoencoder>,
+    latents: &Tensor,
+    costmap: &Costmap,
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+    cfg: &RefineConfig,
+) -> Result<Costmap> {
+    cfg.validate()?;
+    bt.validate()?;
+    let size = (costmap.width, costmap.height);
+    if costmap.costs.len() != (size.0 as usize) * (size.1 as usize) {
+        return Err(Error::Input(format!(
+            "the costmap has {} costs for {}x{} pixels",
+            costmap.costs.len(),
+            size.0,
+            size.1
+        )));
+    }
+    if context.is_empty() {
+        return Err(Error::Input(
+            "the preference context is empty; give at least one pair".into(),
+        ));
+    }
+    context.validate(Some(size))?;
+    let grid = LatentGrid::covering(latents, size)?;
+    let nodes = ContextNodes::of(context);
+
+    // Centred, normalised latents of the cells and of the patches.
+    let n_cells = grid.w * grid.h;
+    let mut mu = vec![0f32; grid.c];
+    for cell in 0..n_cells {
+        for (m, v) in mu.iter_mut().zip(grid.cell(cell)) {
+            *m += v / n_cells as f32;
+        }
+    }
+    let centred = |v: &[f32]| normalised(v.iter().zip(&mu).map(|(a, b)| a - b).collect());
+    let cells: Vec<Vec<f32>> = (0..n_cells).map(|i| centred(grid.cell(i))).collect();
+    let mut descriptors = Vec::with_capacity(nodes.patches.len());
+    for patch in &nodes.patches {
+        descriptors.push(centred(&grid.patch_mean(vae, patch)?));
+    }
+
+    // Softmax weights, cell-major: `weights[cell * n_patches + i]`.
+    let n_patches = descriptors.len();
+    let mut weights = vec![0f32; n_cells * n_patches];
+    for (cell, v) in cells.iter().enumerate() {
+        let w = &mut weights[cell * n_patches..(cell + 1) * n_patches];
+        for (wi, d) in w.iter_mut().zip(&descriptors) {
+            *wi = cfg.scale * v.iter().zip(d).map(|(a, b)| a * b).sum::<f32>();
+        }
+        let none = cfg.gate.map(|g| cfg.scale * g);
+        let top = w
+            .iter()
+            .cloned()
+            .chain(none)
+            .fold(f32::NEG_INFINITY, f32::max);
+        let mut total = none.map_or(0.0, |n| (n - top).exp());
+        for wi in w.iter_mut() {
+            *wi = (*wi - top).exp();
+            total += *wi;
+        }
+        w.iter_mut().for_each(|wi| *wi /= total);
+    }
+
+    // Each terrain node's weight per cell (the sum over its patches), and the network's level
+    // of the node: its cost averaged with those weights, a soft version of the mask mean that
+    // the loss and the Bradley-Terry model are stated on.
+    let cell_costs = cell_means(costmap, grid.w, grid.h);
+    let terrains = distinct(&nodes.patch_terrain);
+    let k = terrains.len();
+    let node_of = |t: u32| terrains.iter().position(|&u| u == t).unwrap_or(0);
+    let patch_node: Vec<usize> = nodes.patch_terrain.iter().map(|&t| node_of(t)).collect();
+    let mut node_weights = vec![0f32; n_cells * k];
+    for cell in 0..n_cells {
+        for (i, &t) in patch_node.iter().enumerate() {
+            node_weights[cell * k + t] += weights[cell * n_patches + i];
+        }
+    }
+    let overall = cell_costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n_cells as f64;
+    let m: Vec<f64> = (0..k)
+        .map(|t| {
+            let (mut s, mut n) = (0f64, 0f64);
+            for (cell, &c) in cell_costs.iter().enumerate() {
+                let w = f64::from(node_weights[cell * k + t]);
+                s += w * f64::from(c);
+                n += w;
+            }
+            if n > 1e-9 {
+                s / n
+            } else {
+                overall
+            }
+        })
+        .collect();
+
+    // (L + lambda I) c = lambda m + b.
+    let mut a = vec![0f64; k * k];
+    let mut rhs: Vec<f64> = m.iter().map(|v| cfg.prior_weight * v).collect();
+    for t in 0..k {
+        a[t * k + t] = cfg.prior_weight;
+    }
+    for pair in &nodes.terrain_pairs {
+        let (Some(tp), Some(to)) = (pair.preferred_terrain, pair.other_terrain) else {
+            continue;
+        };
+        let (p, o) = (node_of(tp), node_of(to));
+        if p == o {
+            continue;
+        }
+        let g = bt.gap_from_strength_f64(f64::from(pair.strength));
+        a[p * k + p] += 1.0;
+        a[o * k + o] += 1.0;
+        a[p * k + o] -= 1.0;
+        a[o * k + p] -= 1.0;
+        rhs[o] += g;
+        rhs[p] -= g;
+    }
+    let c = solve_spd(a, rhs, k)?;
+    let delta: Vec<f32> = c.iter().zip(&m).map(|(c, m)| (c - m) as f32).collect();
+
+    let cell_delta: Vec<f32> = (0..n_cells)
+        .map(|cell| {
+            let w = &node_weights[cell * k..(cell + 1) * k];
+            w.iter().zip(&delta).map(|(w, d)| w * d).sum()
+        })
+        .collect();
+    let up = upsample_latent_grid(
+        &cell_delta,
+        grid.w,
+        grid.h,
+        size.0 as usize,
+        size.1 as usize,
+    );
+    Ok(Costmap {
+        width: size.0,
+        height: size.1,
+        costs: costmap.costs.iter().zip(&up).map(|(c, d)| c + d).collect(),
+    })
+}
+
+/// The distinct values, in order of first appearance.
+fn distinct(v: &[u32]) -> Vec<u32> {
+    let mut out: Vec<u32> = Vec::new();
+    for &x in v {
+        if !out.contains(&x) {
+            out.push(x);
+        }
+    }
+    out
+}
+
+/// Mean cost of each latent cell's pixels (cells at the border cover what the image has).
+fn cell_means(costmap: &Costmap, w: usize, h: usize) -> Vec<f32> {
+    let (iw, ih) = (costmap.width as usize, costmap.height as usize);
+    let mut sum = vec![0f64; w * h];
+    let mut n = vec![0u32; w * h];
+    for y in 0..ih {
+        for x in 0..iw {
+            let cell = (y / LATENT_STRIDE).min(h - 1) * w + (x / LATENT_STRIDE).min(w - 1);
+            sum[cell] += f64::from(costmap.costs[y * iw + x]);
+            n[cell] += 1;
+        }
+    }
+    sum.iter()
+        .zip(&n)
+        .map(|(s, &n)| (s / f64::from(n.max(1))) as f32)
+        .collect()
+}
+
+/// Solves the symmetric positive definite `k x k` system `a x = b` (row-major) by Cholesky.
+fn solve_spd(mut a: Vec<f64>, mut b: Vec<f64>, k: usize) -> Result<Vec<f64>> {
+    for j in 0..k {
+        let mut d = a[j * k + j];
+        for p in 0..j {
+            d -= a[j * k + p] * a[j * k + p];
+        }
+        if d.is_nan() || d <= 0.0 {
+            return Err(Error::Input(
+                "the refinement's terrain levels are not determined (non-positive pivot)".into(),
+            ));
+        }
+        let d = d.sqrt();
+        a[j * k + j] = d;
+        for i in j + 1..k {
+            let mut s = a[i * k + j];
+            for p in 0..j {
+                s -= a[i * k + p] * a[j * k + p];
+            }
+            a[i * k + j] = s / d;
+        }
+    }
+    for i in 0..k {
+        let mut s = b[i];
+        for p in 0..i {
+            s -= a[i * k + p] * b[p];
+        }
+        b[i] = s / a[i * k + i];
+    }
+    for i in (0..k).rev() {
+        let mut s = b[i];
+        for p in i + 1..k {
+            s -= a[p * k + i] * b[p];
+        }
+        b[i] = s / a[i * k + i];
+    }
+    Ok(b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use spacer_prefs::{Patch, ScaledPreference};
+
+    #[test]
+    fn cholesky_solves_a_small_system() {
+        // [[4, 2], [2, 3]] x = [2, 5] -> x = [-0.5, 2].
+        let x = solve_spd(vec![4.0, 2.0, 2.0, 3.0], vec![2.0, 5.0], 2).expect("valid");
+        assert!(
+            (x[0] + 0.5).abs() < 1e-12 && (x[1] - 2.0).abs() < 1e-12,
+            "{x:?}"
+        );
+        assert!(solve_spd(vec![0.0], vec![1.0], 1).is_err());
+    }
+
+    /// A 32x16 image of two terrains (left and right halves) plus, optionally, a third in the
+    /// bottom-right cell; latents are one-hot per terrain.
+    fn two_terrains(third: bool) -> (Tensor, Costmap) {
+        let (w8, h8, c) = (4usize, 2usize, 3usize);
+        let mut lat = vec![0f32; w8 * h8 * c];
+        for cy in 0..h8 {
+            for cx in 0..w8 {
+                let t = if third && cx == 3 && cy == 1 {
+                    2
+                } else {
+                    usize::from(cx >= 2)
+                };
+                lat[(cy * w8 + cx) * c + t] = 1.0;
+            }
+        }
+        let latents = Tensor::from_vec(lat, (1, h8, w8, c), &Device::Cpu).expect("valid");
+        // The network's costs: 0.4 on the left, 0.5 on the right (a gap of 0.1).
+        let costs = (0..16 * 32)
+            .map(|i| if i % 32 < 16 { 0.4 } else { 0.5 })
+            .collect();
+        let costmap = Costmap {
+            width: 32,
+            height: 16,
+            costs,
+        };
+        (latents, costmap)
+    }
+
+    fn context(strength: f32) -> PreferenceContext {
+        PreferenceContext::new(vec![ScaledPreference::new(
+            Patch::rect(0, 0, 8, 8),
+            Patch::rect(24, 0, 8, 8),
+            strength,
+        )])
+        .expect("valid")
+    }
+
+    #[test]
+    fn the_gap_moves_to_the_strengths_and_the_mean_level_stays() {
+        let (latents, costmap) = two_terrains(false);
+        let bt = BradleyTerry::new(5.0).expect("valid");
+        let cfg = RefineConfig {
+            scale: 50.0,
+            prior_weight: 0.1,
+            gate: None,
+        };
+        let out =
+            refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &cfg).expect("valid");
+        let g = bt.gap_from_strength_f64(0.8);
+        // Two nodes: (2 + lambda) gap = 2 g + lambda * 0.1, and the sum of levels is kept.
+        let want_gap = (2.0 * g + 0.1 * 0.1) / 2.1;
+        let (left, right) = (f64::from(out.get(2, 2)), f64::from(out.get(29, 13)));
+        assert!(
+            (right - left - want_gap).abs() < 1e-4,
+            "{left} {right} {want_gap}"
+        );
+        assert!((right + left - 0.9).abs() < 1e-4, "{left} {right}");
+        // A context that asks for the network's own gap changes nothing.
+        let same = bt.strength_from_gap(0.1);
+        let out =
+            refine_costmap(None, &latents, &costmap, &context(same), &bt, &cfg).expect("valid");
+        for (a, b) in out.costs.iter().zip(&costmap.costs) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn the_gate_keeps_cells_unlike_every_patch() {
+        let (latents, costmap) = two_terrains(true);
+        let bt = BradleyTerry::new(5.0).expect("valid");
+        let gated = RefineConfig {
+            scale: 50.0,
+            prior_weight: 0.1,
+            gate: Some(0.2),
+        };
+        let out =
+            refine_costmap(None, &latents, &costmap, &context(0.9), &bt, &gated).expect("valid");
+        // The third terrain's cell (bottom right, pixels 24..32 x 8..16) keeps its cost.
+        assert!((out.get(28, 12) - 0.5).abs() < 1e-3, "{}", out.get(28, 12));
+        assert!((out.get(20, 2) - 0.5).abs() > 0.05, "{}", out.get(20, 2));
+        let open = RefineConfig {
+            gate: None,
+            ..gated
+        };
+        let out =
+            refine_costmap(None, &latents, &costmap, &context(0.9), &bt, &open).expect("valid");
+        assert!((out.get(28, 12) - 0.5).abs() > 0.01, "{}", out.get(28, 12));
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let (latents, costmap) = two_terrains(false);
+        let bt = BradleyTerry::new(5.0).expect("valid");
+        let ok = RefineConfig::default();
+        let bad = [
+            RefineConfig { scale: 0.0, ..ok },
+            RefineConfig {
+                prior_weight: f64::NAN,
+                ..ok
+            },
+            RefineConfig {
+                gate: Some(2.0),
+                ..ok
+            },
+        ];
+        for cfg in bad {
+            assert!(refine_costmap(None, &latents, &costmap, &context(0.5), &bt, &cfg).is_err());
+        }
+        let small = Costmap {
+            width: 16,
+            height: 16,
+            costs: vec![0.0; 256],
+        };
+        let inside = PreferenceContext::new(vec![ScaledPreference::new(
+            Patch::rect(0, 0, 8, 8),
+            Patch::rect(8, 8, 8, 8),
+            0.5,
+        )])
+        .expect("valid");
+        let err = refine_costmap(None, &latents, &small, &inside, &bt, &ok).expect_err("an error");
+        assert!(err.to_string().contains("cells"), "{err}");
+        let outside = PreferenceContext::new(vec![ScaledPreference::new(
+            Patch::rect(0, 0, 8, 8),
+            Patch::rect(40, 0, 8, 8),
+            0.5,
+        )])
+        .expect("valid");
+        assert!(refine_costmap(None, &latents, &costmap, &outside, &bt, &ok).is_err());
+        // A file patch needs the frozen encoder to be described.
+        let file = PreferenceContext::new(vec![ScaledPreference::new(
+            Patch::rect(0, 0, 8, 8),
+            Patch::file("sand.png"),
+            0.5,
+        )])
+        .expect("valid");
+        let err = refine_costmap(None, &latents, &costmap, &file, &bt, &ok).expect_err("an error");
+        assert!(err.to_string().contains("frozen encoder"), "{err}");
+    }
+}
