@@ -69,7 +69,7 @@ impl MethodId {
         match self {
             MethodId::Oracle => "oracle",
             MethodId::Spacer => "spacer",
-            MethodId::SpacerRefined => "spacer-refined",
+            MethodId::SpacerRefined => "spacer-ref",
             MethodId::OrderingOnly => "ordering-only",
             MethodId::NearestPatch => "nearest-patch",
             MethodId::SegWeighted => "seg-weighted",
