@@ -137,28 +137,27 @@ impl CostmapMethod for SpacerMethod {
         let (w, h) = image.dimensions();
         let costmap = if w.max(h) > MULTISCALE_ABOVE_PX {
             progress.set(0.05, "spacer: multiscale tiles");
-            self.model.costmap_multiscale(
+            let tiled = self.model.costmap_multiscale(
                 image,
                 context,
                 &spacer_model::MultiscaleConfig::default(),
-            )
+            );
+            match (&self.refine, tiled) {
+                (Some(cfg), Ok(c)) => {
+                    progress.set(0.85, "spacer: context refinement");
+                    self.model.refine(image, &c, context, cfg)
+                }
+                (_, tiled) => tiled,
+            }
         } else {
             progress.set(0.05, "spacer: running the model");
-            self.model.costmap(image, context)
+            match &self.refine {
+                // One encoder pass for the network and the refinement.
+                Some(cfg) => self.model.costmap_refined(image, context, cfg),
+                None => self.model.costmap(image, context),
+            }
         }
         .map_err(|e| costmap_error("spacer", e))?;
-        let costmap = match &self.refine {
-            None => costmap,
-            Some(cfg) => {
-                progress.set(0.85, "spacer: context refinement");
-                let vae = self.model.autoencoder();
-                let refined = spacer_model::encode_image(vae, image).and_then(|latents| {
-                    let bt = BradleyTerry::new(self.model.config().beta)?;
-                    spacer_model::refine_costmap(Some(vae), &latents, &costmap, context, &bt, cfg)
-                });
-                refined.map_err(|e| costmap_error("spacer", e))?
-            }
-        };
         progress.set(0.95, "spacer: done");
         raster_from(costmap, self.name())
     }

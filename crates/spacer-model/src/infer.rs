@@ -164,8 +164,31 @@ impl Spacer {
     ) -> Result<Costmap> {
         let batch = self.encode_context(image, ctx)?;
         let (costmap, latents) = self.costmap_and_latents(image, &batch)?;
+        self.refine_with_latents(&latents, &costmap, ctx, cfg)
+    }
+
+    /// Refines a costmap of `image` made another way (such as [`Spacer::costmap_multiscale`])
+    /// with [`crate::refine_costmap`]; the image is encoded here for it.
+    pub fn refine(
+        &self,
+        image: &RgbImage,
+        costmap: &Costmap,
+        ctx: &PreferenceContext,
+        cfg: &crate::RefineConfig,
+    ) -> Result<Costmap> {
+        let latents = crate::encode_image(&self.vae, image)?;
+        self.refine_with_latents(&latents, costmap, ctx, cfg)
+    }
+
+    fn refine_with_latents(
+        &self,
+        latents: &Tensor,
+        costmap: &Costmap,
+        ctx: &PreferenceContext,
+        cfg: &crate::RefineConfig,
+    ) -> Result<Costmap> {
         let bt = spacer_prefs::BradleyTerry::new(self.config.beta)?;
-        crate::refine_costmap(Some(&self.vae), &latents, &costmap, ctx, &bt, cfg)
+        crate::refine_costmap(Some(&self.vae), latents, costmap, ctx, &bt, cfg)
     }
 
     /// The costmap of `image` under an already encoded context.

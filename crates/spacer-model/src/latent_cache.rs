@@ -44,6 +44,9 @@ pub struct SceneRecord {
     pub labels: Vec<u32>,
     /// The context's pairs.
     pub pairs: Vec<CachedPair>,
+    /// The context itself, with its patches (for what needs their places in the image, such as
+    /// the context refinement).
+    pub context: PreferenceContext,
 }
 
 impl SceneRecord {
@@ -192,6 +195,7 @@ pub(crate) fn scene_record(
         costmap: sample.costmap.clone(),
         labels: sample.labels.iter().map(|&l| u32::from(l)).collect(),
         pairs,
+        context: sample.context.clone(),
     }
 }
 

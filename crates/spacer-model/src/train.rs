@@ -9,7 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use spacer_prefs::{BradleyTerry, PreferenceContext};
+use spacer_prefs::BradleyTerry;
 
 use crate::autoencoder::TinyAutoencoder;
 use crate::checkpoint::{
@@ -275,19 +275,15 @@ pub fn evaluate(
     Ok((loss, l1, l2, metrics))
 }
 
-/// What [`evaluate_inner`] needs to also score the refined costmaps: the scenes' contexts (with
-/// their patch rectangles) and the settings.
-type RefineInputs<'a> = (&'a [PreferenceContext], &'a RefineConfig);
-
 /// [`evaluate`], and with `refine` also the metrics of the same costmaps after
-/// [`crate::refine_costmap`] (from the cached image latents).
+/// [`crate::refine_costmap`] (from the cached image latents and each scene's context).
 fn evaluate_inner(
     net: &SpacerNet,
     vae: Option<&TinyAutoencoder>,
     set: &LatentSet,
     n: usize,
     loss_cfg: &LossConfig,
-    refine: Option<RefineInputs<'_>>,
+    refine: Option<&RefineConfig>,
 ) -> Result<(f64, f64, f64, EvalMetrics, Option<EvalMetrics>)> {
     let n = n.min(set.scenes.len());
     let bt = match refine {
@@ -310,21 +306,18 @@ fn evaluate_inner(
             .to_dtype(DType::F32)?
             .flatten_from(1)?
             .to_vec2::<f32>()?;
-        for (b, &i) in chunk.iter().enumerate() {
+        for (&i, pred) in chunk.iter().zip(preds) {
             let rec = &set.scenes[i];
             let pairs = rec.metric_pairs();
-            acc.add_scene(&preds[b], &rec.costmap, &rec.labels, &pairs);
-            if let (Some((contexts, cfg)), Some(bt)) = (refine, &bt) {
-                let context = contexts.get(i).ok_or_else(|| {
-                    Error::Input(format!("no context for scene {i} to refine with"))
-                })?;
+            acc.add_scene(&pred, &rec.costmap, &rec.labels, &pairs);
+            if let (Some(cfg), Some(bt)) = (refine, &bt) {
                 let costmap = crate::Costmap {
                     width: rec.size.0,
                     height: rec.size.1,
-                    costs: preds[b].clone(),
+                    costs: pred,
                 };
                 let latents = set.image_latents.get(i)?.unsqueeze(0)?;
-                let out = crate::refine_costmap(vae, &latents, &costmap, context, bt, cfg)?;
+                let out = crate::refine_costmap(vae, &latents, &costmap, &rec.context, bt, cfg)?;
                 refined.add_scene(&out.costs, &rec.costmap, &rec.labels, &pairs);
             }
         }
@@ -1049,24 +1042,7 @@ pub fn evaluate_checkpoint(
         HeadKind::Decoder => Some(vae),
         HeadKind::Light => None,
     };
-    let contexts = match refine {
-        Some(_) => (0..n.min(ds.len()))
-            .map(|i| {
-                ds.get(i)
-                    .map(|s| s.context)
-                    .map_err(|e| Error::Dataset(e.to_string()))
-            })
-            .collect::<Result<Vec<_>>>()?,
-        None => Vec::new(),
-    };
-    let (_, _, _, metrics, refined) = evaluate_inner(
-        &net,
-        decoder,
-        &set,
-        n,
-        &loss_cfg,
-        refine.map(|cfg| (contexts.as_slice(), cfg)),
-    )?;
+    let (_, _, _, metrics, refined) = evaluate_inner(&net, decoder, &set, n, &loss_cfg, refine)?;
     let decoder_floor = match decoder {
         Some(vae) => {
             crate::latent_cache::attach_target_latents(&mut set, vae, Some(cache))?;
