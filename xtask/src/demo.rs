@@ -45,7 +45,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         checkpoint,
         vae_dir: args.vae_dir,
         planner: LatticePlanner::default(),
-        refine: args.refine,
+        refine: args.refine.then(spacer_model::RefineConfig::default),
     })?;
     for n in notices {
         eprintln!("demo: {n}");

@@ -36,6 +36,9 @@ pub(crate) struct Args {
     /// Working resolution: longest image side in pixels (default 192, quick 128).
     #[arg(long)]
     max_side: Option<u32>,
+    /// Settings of the "SPACER + context refinement" method.
+    #[command(flatten)]
+    refine: crate::refine_args::RefineArgs,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
@@ -64,6 +67,8 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     if let Some(s) = args.max_side {
         flag("--max-side", s.to_string());
     }
+    cfg.extra_flags.extend(args.refine.flags());
+    cfg.refine = args.refine.config();
     if let Some(c) = args.checkpoint {
         cfg.checkpoint = Some(abs(c));
     }

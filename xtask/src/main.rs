@@ -6,6 +6,7 @@ mod demo;
 mod eval;
 mod fetch_weights;
 mod plan;
+mod refine_args;
 mod synth;
 mod train;
 

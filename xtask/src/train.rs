@@ -42,15 +42,8 @@ pub(crate) struct Args {
     /// (`spacer_model::refine_costmap`).
     #[arg(long)]
     refine: bool,
-    /// Softmax scale of the refinement's cell-to-patch assignment.
-    #[arg(long, default_value_t = spacer_model::RefineConfig::default().scale)]
-    refine_scale: f32,
-    /// Weight of the network's own terrain levels in the refinement (lambda).
-    #[arg(long, default_value_t = spacer_model::RefineConfig::default().prior_weight)]
-    refine_prior: f64,
-    /// Cosine of the refinement's "none of these" option (default: none).
-    #[arg(long)]
-    refine_gate: Option<f32>,
+    #[command(flatten)]
+    refine_settings: crate::refine_args::RefineArgs,
     /// Latent cache folder (default: `<out>/cache`, or `<checkpoint>/../cache` for `--eval-only`).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -82,11 +75,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
                 .unwrap_or_else(|| PathBuf::from("eval-cache"))
         });
         let started = std::time::Instant::now();
-        let refine = args.refine.then_some(spacer_model::RefineConfig {
-            scale: args.refine_scale,
-            prior_weight: args.refine_prior,
-            gate: args.refine_gate,
-        });
+        let refine = args.refine.then(|| args.refine_settings.config());
         let ev = spacer_model::evaluate_checkpoint(
             &checkpoint,
             &val,
@@ -137,6 +126,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
                 "the same oracle through the frozen decoder",
                 &ev.context_oracle_decoded,
             ),
+            ("the nearest-patch baseline (no network)", &ev.nearest_patch),
         ] {
             if let Some(o) = o {
                 println!(

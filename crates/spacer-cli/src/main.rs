@@ -75,6 +75,12 @@ struct EngineArgs {
     /// its strengths ask for (training-free; docs/MODEL.md, "Context refinement").
     #[arg(long)]
     refine: bool,
+    /// With --refine: the share of the network's variation inside each terrain that is kept,
+    /// in [0, 1]. 1 (default) only moves the terrains' levels; 0 paints each terrain with its
+    /// level, which removes the decoder's stray pixels (lower costmap error on the synthetic
+    /// and real test sets, worse planning regrets; docs/MODEL.md).
+    #[arg(long, requires = "refine", default_value_t = spacer_model::RefineConfig::default().detail)]
+    refine_detail: f32,
 }
 
 impl EngineArgs {
@@ -87,7 +93,10 @@ impl EngineArgs {
             checkpoint: self.checkpoint.clone(),
             vae_dir: self.vae_dir.clone(),
             planner,
-            refine: self.refine,
+            refine: self.refine.then(|| spacer_model::RefineConfig {
+                detail: self.refine_detail,
+                ..spacer_model::RefineConfig::default()
+            }),
         })?;
         for n in notices {
             eprintln!("spacer: {n}");

@@ -31,8 +31,8 @@ pub struct EngineOptions {
     /// The planner.
     pub planner: LatticePlanner,
     /// Refine SPACER's costmaps with the training-free context refinement
-    /// ([`spacer_model::refine_costmap`], default settings). Only for SPACER.
-    pub refine: bool,
+    /// ([`spacer_model::refine_costmap`]) and these settings. Only for SPACER.
+    pub refine: Option<spacer_model::RefineConfig>,
 }
 
 fn costmap_error(method: &'static str, e: impl std::fmt::Display) -> Error {
@@ -164,8 +164,10 @@ impl CostmapMethod for SpacerMethod {
 }
 
 fn spacer_method(dir: &Path, opts: &EngineOptions) -> Result<SpacerMethod> {
-    let refine = opts.refine.then(spacer_model::RefineConfig::default);
-    Ok(SpacerMethod::load(dir, opts.vae_dir.as_deref())?.with_refinement(refine))
+    if let Some(cfg) = &opts.refine {
+        cfg.validate().map_err(|e| costmap_error("spacer", e))?;
+    }
+    Ok(SpacerMethod::load(dir, opts.vae_dir.as_deref())?.with_refinement(opts.refine))
 }
 
 fn raster_from(costmap: spacer_model::Costmap, method: &'static str) -> Result<CostRaster> {
@@ -187,7 +189,7 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
     }
     let checkpoint = opts.checkpoint.clone().or_else(find_default_checkpoint);
     let method: Arc<dyn CostmapMethod> = match (opts.method, &checkpoint) {
-        (Some(MethodChoice::NearestPatch), _) if opts.refine => {
+        (Some(MethodChoice::NearestPatch), _) if opts.refine.is_some() => {
             return Err(costmap_error(
                 "nearest-patch",
                 "--refine refines SPACER's costmaps; the nearest-patch costmap already has the context's gaps, so drop --refine or use --method spacer",
@@ -206,7 +208,7 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
             Arc::new(spacer_method(dir, opts)?)
         }
         (None, None) => {
-            if opts.refine {
+            if opts.refine.is_some() {
                 notices.push(
                     "--refine has no effect on the nearest-patch costmap (no SPACER checkpoint found)"
                         .to_owned(),

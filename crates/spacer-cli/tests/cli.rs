@@ -130,6 +130,18 @@ fn bad_input_gives_a_message_not_a_panic() {
         ],
         vec![
             "costmap".into(),
+            "--refine".into(),
+            "--refine-detail".into(),
+            "2".into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "costmap".into(),
             "--method".into(),
             "spacer".into(),
             "--checkpoint".into(),
@@ -188,16 +200,19 @@ fn spacer_checkpoint_is_the_default_method() {
     costmap(&["--refine"], "r.npy");
     // The refined costs may leave [0, 1] (the planner clamps them), which spacer-plan's reader
     // rejects; read the float32 payload, which is the file's tail.
-    let bytes = std::fs::read(dir.path().join("r.npy")).expect("read r.npy");
-    assert!(
-        bytes.len() > 256 * 256 * 4,
-        "r.npy has {} bytes",
-        bytes.len()
-    );
-    let refined: Vec<f32> = bytes[bytes.len() - 256 * 256 * 4..]
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect();
+    let payload = |name: &str| -> Vec<f32> {
+        let bytes = std::fs::read(dir.path().join(name)).expect("read the .npy");
+        assert!(
+            bytes.len() > 256 * 256 * 4,
+            "{name} has {} bytes",
+            bytes.len()
+        );
+        bytes[bytes.len() - 256 * 256 * 4..]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
+    };
+    let refined = payload("r.npy");
     assert!(refined.iter().all(|c| c.is_finite()));
     let changed = grid
         .costs()
@@ -206,4 +221,21 @@ fn spacer_checkpoint_is_the_default_method() {
         .filter(|(a, b)| (*a - *b).abs() > 1e-4)
         .count();
     assert!(changed > 0, "the refinement changed no cost");
+
+    // Detail 0 paints each terrain with its level: the decoder's stray pixels go, so the
+    // costmap's range shrinks.
+    costmap(&["--refine", "--refine-detail", "0"], "f.npy");
+    let flat = payload("f.npy");
+    let range = |v: &[f32]| {
+        let (lo, hi) = v
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(l, h), &c| (l.min(c), h.max(c)));
+        hi - lo
+    };
+    assert!(
+        range(&flat) < range(&refined),
+        "detail 0 range {} vs detail 1 range {}",
+        range(&flat),
+        range(&refined)
+    );
 }

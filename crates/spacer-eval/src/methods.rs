@@ -88,6 +88,8 @@ pub struct MethodSet<'a> {
     pub seg: Option<&'a SegmentationBaseline>,
     /// The Bradley-Terry model of the checkpoint (or of the synthetic data).
     pub bt: BradleyTerry,
+    /// Settings of [`MethodId::SpacerRefined`].
+    pub refine: spacer_model::RefineConfig,
 }
 
 /// The inputs of one costmap query.
@@ -181,7 +183,7 @@ impl MethodSet<'_> {
                         costmap,
                         &ctx,
                         &self.bt,
-                        &spacer_model::RefineConfig::default(),
+                        &self.refine,
                     )
                     .map_err(|e| fail(m, e.to_string()))?;
                     out.push(MethodOutput {

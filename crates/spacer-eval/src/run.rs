@@ -78,6 +78,8 @@ pub struct EvalConfig {
     pub q2_strengths: Vec<f32>,
     /// The segmentation baseline's training.
     pub seg: SegConfig,
+    /// Settings of the "SPACER + context refinement" method.
+    pub refine: spacer_model::RefineConfig,
     /// Command-line flags beyond `--seed`/`--quick` that reproduce this run (as the user typed
     /// them, e.g. `["--checkpoints-root", "data/runs/ablations"]`); printed in the report.
     pub extra_flags: Vec<String>,
@@ -106,6 +108,7 @@ impl EvalConfig {
                 seed,
                 ..SegConfig::default()
             },
+            refine: spacer_model::RefineConfig::default(),
             extra_flags: Vec::new(),
         }
     }
@@ -232,6 +235,7 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         spacer: spacer.as_ref(),
         seg: seg.as_ref(),
         bt,
+        refine: cfg.refine,
     };
     let available = methods.available();
     let mut timer = Timer::default();
@@ -820,6 +824,7 @@ fn checkpoint_ablations(
             spacer: Some(&spacer),
             seg: None,
             bt: *bt,
+            refine: cfg.refine,
         };
         let mut timer = Timer::default();
         for (set, prepared) in sets {

@@ -66,8 +66,8 @@ pub use plot::write_loss_curve;
 pub use refine::{refine_costmap, RefineConfig};
 pub use train::{
     batch_loss, context_oracle_floor, decoder_floor, evaluate, evaluate_checkpoint, init_network,
-    latest_checkpoint, train, train_on_datasets, CheckpointEval, LogRecord, TrainJob, TrainOptions,
-    TrainReport, CURVE_FILE, LOG_FILE,
+    latest_checkpoint, nearest_patch_reference, train, train_on_datasets, CheckpointEval,
+    LogRecord, TrainJob, TrainOptions, TrainReport, CURVE_FILE, LOG_FILE,
 };
 pub use unet::{LatentUnet, LightHead, ResBlock};
 pub use views::{evaluate_views, View};

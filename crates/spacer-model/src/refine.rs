@@ -46,6 +46,10 @@ pub struct RefineConfig {
     /// The cosine of a "none of these" option in the softmax, so that cells unlike every patch
     /// keep the network's cost; `None` spreads every cell's weight over the patches.
     pub gate: Option<f32>,
+    /// `gamma`: the share of the network's variation inside each terrain that is kept. 1 only
+    /// moves the levels; 0 paints each cell with its soft mask's levels, which removes the
+    /// decoder's dots and overshoot along with the network's own detail.
+    pub detail: f32,
 }
 
 impl Default for RefineConfig {
@@ -54,12 +58,14 @@ impl Default for RefineConfig {
             scale: 20.0,
             prior_weight: 0.1,
             gate: None,
+            detail: 1.0,
         }
     }
 }
 
 impl RefineConfig {
-    fn validate(&self) -> Result<()> {
+    /// Checks that every setting is in range, with an error that names the one that is not.
+    pub fn validate(&self) -> Result<()> {
         if !(self.scale.is_finite() && self.scale > 0.0) {
             return Err(Error::Input(format!(
                 "the refinement scale must be a positive number, got {}",
@@ -70,6 +76,12 @@ impl RefineConfig {
             return Err(Error::Input(format!(
                 "the refinement prior weight must be a positive number, got {}",
                 self.prior_weight
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.detail) {
+            return Err(Error::Input(format!(
+                "the refinement's detail share must be in [0, 1], got {}",
+                self.detail
             )));
         }
         if let Some(g) = self.gate {
@@ -210,23 +222,47 @@ pub fn refine_costmap(
     let c = solve_spd(a, rhs, k)?;
     let delta: Vec<f32> = c.iter().zip(&m).map(|(c, m)| (c - m) as f32).collect();
 
-    let cell_delta: Vec<f32> = (0..n_cells)
-        .map(|cell| {
-            let w = &node_weights[cell * k..(cell + 1) * k];
-            w.iter().zip(&delta).map(|(w, d)| w * d).sum()
-        })
-        .collect();
-    let up = upsample_latent_grid(
-        &cell_delta,
-        grid.w,
-        grid.h,
-        size.0 as usize,
-        size.1 as usize,
-    );
+    // Per cell: the correction `sum_t W_t (c_t - m_t)`, the soft masks' total weight `sum_t W_t`
+    // and their network level `sum_t W_t m_t`; upsampled to pixels, the cost becomes
+    // `C + sum_t W_t (c_t - m_t) - (1 - gamma) sum_t W_t (C - m_t)`.
+    let mut fields = [
+        vec![0f32; n_cells],
+        vec![0f32; n_cells],
+        vec![0f32; n_cells],
+    ];
+    for cell in 0..n_cells {
+        let w = &node_weights[cell * k..(cell + 1) * k];
+        for ((w, d), m) in w.iter().zip(&delta).zip(&m) {
+            fields[0][cell] += w * d;
+            fields[1][cell] += w;
+            fields[2][cell] += w * *m as f32;
+        }
+    }
+    let (iw, ih) = (size.0 as usize, size.1 as usize);
+    let up = |f: &[f32]| upsample_latent_grid(f, grid.w, grid.h, iw, ih);
+    let correction = up(&fields[0]);
+    let costs: Vec<f32> = if cfg.detail < 1.0 {
+        let (weight, level) = (up(&fields[1]), up(&fields[2]));
+        let flatten = 1.0 - cfg.detail;
+        costmap
+            .costs
+            .iter()
+            .zip(&correction)
+            .zip(weight.iter().zip(&level))
+            .map(|((c, d), (w, l))| c + d - flatten * (w * c - l))
+            .collect()
+    } else {
+        costmap
+            .costs
+            .iter()
+            .zip(&correction)
+            .map(|(c, d)| c + d)
+            .collect()
+    };
     Ok(Costmap {
         width: size.0,
         height: size.1,
-        costs: costmap.costs.iter().zip(&up).map(|(c, d)| c + d).collect(),
+        costs,
     })
 }
 
@@ -360,6 +396,7 @@ mod tests {
             scale: 50.0,
             prior_weight: 0.1,
             gate: None,
+            detail: 1.0,
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &cfg).expect("valid");
@@ -382,6 +419,48 @@ mod tests {
     }
 
     #[test]
+    fn detail_zero_paints_the_levels_and_detail_one_keeps_the_variation() {
+        let (latents, mut costmap) = two_terrains(false);
+        // Stray pixels inside each half: +-0.2 on a checkerboard of 4x4 blocks.
+        for (i, c) in costmap.costs.iter_mut().enumerate() {
+            let (x, y) = (i % 32, i / 32);
+            *c += if (x / 4 + y / 4) % 2 == 0 { 0.2 } else { -0.2 };
+        }
+        let bt = BradleyTerry::new(5.0).expect("valid");
+        let open = RefineConfig {
+            scale: 50.0,
+            prior_weight: 0.1,
+            gate: None,
+            detail: 1.0,
+        };
+        let flat = RefineConfig {
+            detail: 0.0,
+            ..open
+        };
+        let kept =
+            refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &open).expect("valid");
+        let painted =
+            refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &flat).expect("valid");
+        let g = bt.gap_from_strength_f64(0.8);
+        let want_gap = (2.0 * g + 0.1 * 0.1) / 2.1;
+        let (lo, hi) = ((0.9 - want_gap) / 2.0, (0.9 + want_gap) / 2.0);
+        // Away from the border both halves are flat at the refined levels...
+        for y in 0..16 {
+            for x in (0..10).chain(22..32) {
+                let want = if x < 16 { lo } else { hi };
+                let got = f64::from(painted.get(x, y));
+                assert!((got - want).abs() < 1e-3, "({x}, {y}): {got} vs {want}");
+            }
+        }
+        // ... while detail 1 keeps the checkerboard on top of the same levels.
+        let (a, b) = (f64::from(kept.get(2, 2)), f64::from(kept.get(6, 2)));
+        assert!(
+            (a - lo - 0.2).abs() < 1e-3 && (b - lo + 0.2).abs() < 1e-3,
+            "{a} {b}"
+        );
+    }
+
+    #[test]
     fn the_gate_keeps_cells_unlike_every_patch() {
         let (latents, costmap) = two_terrains(true);
         let bt = BradleyTerry::new(5.0).expect("valid");
@@ -389,6 +468,7 @@ mod tests {
             scale: 50.0,
             prior_weight: 0.1,
             gate: Some(0.2),
+            detail: 1.0,
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.9), &bt, &gated).expect("valid");
@@ -419,6 +499,7 @@ mod tests {
                 gate: Some(2.0),
                 ..ok
             },
+            RefineConfig { detail: 1.5, ..ok },
         ];
         for cfg in bad {
             assert!(refine_costmap(None, &latents, &costmap, &context(0.5), &bt, &cfg).is_err());

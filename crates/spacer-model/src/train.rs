@@ -942,6 +942,11 @@ pub struct CheckpointEval {
     /// the settings it was asked for; `None` when it was not asked for, and in older files.
     #[serde(default)]
     pub refined: Option<EvalMetrics>,
+    /// The nearest-patch baseline's metrics on the same scenes ([`nearest_patch_reference`]):
+    /// the context's levels painted by latent similarity, without the network. `None` in older
+    /// files.
+    #[serde(default)]
+    pub nearest_patch: Option<EvalMetrics>,
 }
 
 /// The metrics of a perfect UNet for the decoder head: every scene's target costmap drawn as a
@@ -1018,6 +1023,31 @@ pub fn context_oracle_floor(
     Ok((acc.finish(), decoded))
 }
 
+/// The nearest-patch baseline ([`crate::nearest_patch_costmap_from_latents`]) scored like a
+/// prediction on the first `n` scenes: the reference for what the context and the frozen
+/// latents give without the network.
+pub fn nearest_patch_reference(
+    set: &LatentSet,
+    vae: &TinyAutoencoder,
+    n: usize,
+) -> Result<EvalMetrics> {
+    let n = n.min(set.scenes.len());
+    let bt = BradleyTerry::new(set.beta)?;
+    let mut acc = MetricAccumulator::default();
+    for (i, rec) in set.scenes[..n].iter().enumerate() {
+        let latents = set.image_latents.get(i)?.unsqueeze(0)?;
+        let costmap =
+            crate::nearest_patch_costmap_from_latents(vae, &latents, rec.size, &rec.context, &bt)?;
+        acc.add_scene(
+            &costmap.costs,
+            &rec.costmap,
+            &rec.labels,
+            &rec.metric_pairs(),
+        );
+    }
+    Ok(acc.finish())
+}
+
 /// Evaluates a checkpoint on the first `n` scenes of a dataset folder (whole costmaps, the
 /// paper's min/max normalisation), and the frozen decoder's floor on the same scenes; with
 /// `refine`, also its costmaps after the context refinement.
@@ -1051,11 +1081,13 @@ pub fn evaluate_checkpoint(
         None => None,
     };
     let (context_oracle, context_oracle_decoded) = context_oracle_floor(&set, decoder, n)?;
+    let nearest_patch = Some(nearest_patch_reference(&set, vae, n)?);
     Ok(CheckpointEval {
         metrics,
         decoder_floor,
         context_oracle: Some(context_oracle),
         context_oracle_decoded,
         refined,
+        nearest_patch,
     })
 }

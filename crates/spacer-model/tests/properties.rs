@@ -125,32 +125,63 @@ fn swapping_a_pair_flips_the_sign_of_its_gap() {
 
 /// The context refinement moves the shipped checkpoint's mask-mean gaps towards the gaps that
 /// the strengths ask for, on held-out scenes (a fixed list, so the figures are reproducible).
+/// With `detail` 0 it removes the decoder's stray pixels, so that the costmap's error after the
+/// paper's min/max normalisation falls; its painted soft masks mix neighbouring terrains' levels,
+/// so its own mask gaps come out smaller than asked (0.085 against the network's 0.046 here,
+/// docs/MODEL.md), which this test does not hide: it checks only the normalised error there.
 #[test]
 fn the_context_refinement_brings_the_gaps_to_the_strengths() {
     let spacer = shipped();
     let bt = spacer_prefs::BradleyTerry::new(spacer.config().beta).expect("beta");
-    let cfg = spacer_model::RefineConfig::default();
-    let (mut before, mut after, mut n) = (0f64, 0f64, 0usize);
-    for index in [3u64, 17, 29, 41] {
+    let levels = spacer_model::RefineConfig::default();
+    let flat = spacer_model::RefineConfig {
+        detail: 0.0,
+        ..levels
+    };
+    // Mean |gap - asked gap| (raw, levels, flat), and the normalised MAE (raw, flat).
+    let (mut gaps, mut maes, mut n) = ([0f64; 3], [0f64; 2], 0usize);
+    let scenes = [3u64, 17, 29, 41];
+    for index in scenes {
         let scene = held_out_scene(index);
         let labels = labels(&scene);
         let raw = spacer
             .costmap(&scene.image, &scene.context)
             .expect("costmap");
-        let refined = spacer
-            .costmap_refined(&scene.image, &scene.context, &cfg)
-            .expect("refined costmap");
-        assert_eq!((refined.width, refined.height), (raw.width, raw.height));
+        let outs = [levels, flat].map(|cfg| {
+            spacer
+                .costmap_refined(&scene.image, &scene.context, &cfg)
+                .expect("refined costmap")
+        });
+        for c in &outs {
+            assert_eq!((c.width, c.height), (raw.width, raw.height));
+        }
         for p in &scene.context.pairs {
             let want = bt.gap_from_strength_f64(f64::from(p.strength));
-            before += (gap(&raw, &labels, p) - want).abs();
-            after += (gap(&refined, &labels, p) - want).abs();
+            for (g, c) in gaps.iter_mut().zip([&raw, &outs[0], &outs[1]]) {
+                *g += (gap(c, &labels, p) - want).abs();
+            }
             n += 1;
         }
+        for (m, c) in maes.iter_mut().zip([&raw, &outs[1]]) {
+            let normalised = spacer_model::normalize_min_max(&c.costs, &scene.costmap);
+            *m += spacer_model::mae(&normalised, &scene.costmap) / scenes.len() as f64;
+        }
     }
-    let (before, after) = (before / n as f64, after / n as f64);
+    let [raw, refined, painted] = gaps.map(|g| g / n as f64);
+    eprintln!(
+        "mean |gap - asked gap| over {n} pairs: {raw:.4} raw, {refined:.4} detail 1, \
+         {painted:.4} detail 0; normalised MAE {:.4} raw, {:.4} detail 0",
+        maes[0], maes[1]
+    );
     assert!(
-        after < 0.7 * before,
-        "mean |gap - asked gap| over {n} pairs: {before:.4} raw, {after:.4} refined"
+        refined < 0.7 * raw,
+        "mean |gap - asked gap| over {n} pairs: {raw:.4} raw, {refined:.4} refined"
+    );
+    assert!(
+        maes[1] < 0.9 * maes[0],
+        "normalised MAE over {} scenes: {:.4} raw, {:.4} with detail 0",
+        scenes.len(),
+        maes[0],
+        maes[1]
     );
 }

@@ -1,0 +1,50 @@
+//! The context refinement's settings as flags, shared by `train --eval-only --refine` and `eval`.
+
+/// Settings of `spacer_model::refine_costmap` (defaults: `spacer_model::RefineConfig`).
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct RefineArgs {
+    /// Softmax scale of the refinement's cell-to-patch assignment.
+    #[arg(long, default_value_t = spacer_model::RefineConfig::default().scale)]
+    refine_scale: f32,
+    /// Weight of the network's own terrain levels in the refinement (lambda).
+    #[arg(long, default_value_t = spacer_model::RefineConfig::default().prior_weight)]
+    refine_prior: f64,
+    /// Cosine of the refinement's "none of these" option (default: none).
+    #[arg(long)]
+    refine_gate: Option<f32>,
+    /// Share of the network's variation inside each terrain that the refinement keeps (gamma).
+    #[arg(long, default_value_t = spacer_model::RefineConfig::default().detail)]
+    refine_detail: f32,
+}
+
+impl RefineArgs {
+    /// The refinement's settings.
+    pub(crate) fn config(&self) -> spacer_model::RefineConfig {
+        spacer_model::RefineConfig {
+            scale: self.refine_scale,
+            prior_weight: self.refine_prior,
+            gate: self.refine_gate,
+            detail: self.refine_detail,
+        }
+    }
+
+    /// The flags that differ from the defaults, as typed (for reports).
+    pub(crate) fn flags(&self) -> Vec<String> {
+        let d = spacer_model::RefineConfig::default();
+        let c = self.config();
+        let mut out = Vec::new();
+        if c.scale != d.scale {
+            out.extend(["--refine-scale".into(), c.scale.to_string()]);
+        }
+        if c.prior_weight != d.prior_weight {
+            out.extend(["--refine-prior".into(), c.prior_weight.to_string()]);
+        }
+        if let Some(g) = c.gate {
+            out.extend(["--refine-gate".into(), g.to_string()]);
+        }
+        if c.detail != d.detail {
+            out.extend(["--refine-detail".into(), c.detail.to_string()]);
+        }
+        out
+    }
+}
