@@ -28,6 +28,10 @@ pub(crate) struct Args {
     /// Refine SPACER's costmap with the training-free context refinement.
     #[arg(long)]
     refine: bool,
+    /// With --refine: the share of the network's detail inside each terrain that is kept, in
+    /// [0, 1] (0 paints each terrain flat; docs/MODEL.md, "The detail share").
+    #[arg(long, requires = "refine", default_value_t = spacer_model::RefineConfig::default().detail)]
+    refine_detail: f32,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
@@ -45,7 +49,10 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         checkpoint,
         vae_dir: args.vae_dir,
         planner: LatticePlanner::default(),
-        refine: args.refine.then(spacer_model::RefineConfig::default),
+        refine: args.refine.then(|| spacer_model::RefineConfig {
+            detail: args.refine_detail,
+            ..spacer_model::RefineConfig::default()
+        }),
     })?;
     for n in notices {
         eprintln!("demo: {n}");

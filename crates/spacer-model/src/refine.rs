@@ -21,7 +21,9 @@
 //!    sets the group's level (the `lambda` term keeps the group's mean level, exactly); a terrain
 //!    in no pair keeps its level.
 //! 4. Each cell takes the correction `sum_t W_t(x) (c_t - m_t)` of the soft masks `W`, upsampled
-//!    bilinearly to pixels and added to the costmap.
+//!    bilinearly to pixels and added to the costmap. With a detail share `gamma` below 1, the
+//!    network's variation around its levels, `sum_t W_t(x) (C(x) - m_t)`, is also scaled by
+//!    `gamma`: at 0 each cell is painted with its soft masks' levels `sum_t W_t(x) c_t`.
 //!
 //! It needs nothing the network does not get (the image, its frozen latents and the context),
 //! learns nothing, and leaves a costmap whose gaps already match the context unchanged.
@@ -80,7 +82,8 @@ impl RefineConfig {
         }
         if !(0.0..=1.0).contains(&self.detail) {
             return Err(Error::Input(format!(
-                "the refinement's detail share must be in [0, 1], got {}",
+                "the refinement's detail share must be in [0, 1] (1 keeps the network's detail \
+                 inside each terrain, 0 paints each terrain flat), got {}",
                 self.detail
             )));
         }
@@ -225,24 +228,22 @@ pub fn refine_costmap(
     // Per cell: the correction `sum_t W_t (c_t - m_t)`, the soft masks' total weight `sum_t W_t`
     // and their network level `sum_t W_t m_t`; upsampled to pixels, the cost becomes
     // `C + sum_t W_t (c_t - m_t) - (1 - gamma) sum_t W_t (C - m_t)`.
-    let mut fields = [
-        vec![0f32; n_cells],
-        vec![0f32; n_cells],
-        vec![0f32; n_cells],
-    ];
+    let mut cell_correction = vec![0f32; n_cells];
+    let mut cell_weight = vec![0f32; n_cells];
+    let mut cell_level = vec![0f32; n_cells];
     for cell in 0..n_cells {
         let w = &node_weights[cell * k..(cell + 1) * k];
         for ((w, d), m) in w.iter().zip(&delta).zip(&m) {
-            fields[0][cell] += w * d;
-            fields[1][cell] += w;
-            fields[2][cell] += w * *m as f32;
+            cell_correction[cell] += w * d;
+            cell_weight[cell] += w;
+            cell_level[cell] += w * *m as f32;
         }
     }
     let (iw, ih) = (size.0 as usize, size.1 as usize);
     let up = |f: &[f32]| upsample_latent_grid(f, grid.w, grid.h, iw, ih);
-    let correction = up(&fields[0]);
+    let correction = up(&cell_correction);
     let costs: Vec<f32> = if cfg.detail < 1.0 {
-        let (weight, level) = (up(&fields[1]), up(&fields[2]));
+        let (weight, level) = (up(&cell_weight), up(&cell_level));
         let flatten = 1.0 - cfg.detail;
         costmap
             .costs
