@@ -32,6 +32,12 @@ pub(crate) struct Args {
     /// [0, 1] (0 paints each terrain flat; docs/MODEL.md, "The detail share").
     #[arg(long, requires = "refine", default_value_t = spacer_model::RefineConfig::default().detail)]
     refine_detail: f32,
+    /// With --refine: assign the terrains per pixel, by how close the network's cost is to each
+    /// terrain's level, with this width as a share of the costmap's standard deviation (0.5
+    /// was chosen on training scenes; default: off, the 8-pixel latent grid; docs/MODEL.md,
+    /// "Pixel-level assignment").
+    #[arg(long, requires = "refine")]
+    refine_sharpen: Option<f32>,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
@@ -51,6 +57,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         planner: LatticePlanner::default(),
         refine: args.refine.then(|| spacer_model::RefineConfig {
             detail: args.refine_detail,
+            sharpen: args.refine_sharpen,
             ..spacer_model::RefineConfig::default()
         }),
     })?;

@@ -15,6 +15,10 @@ pub(crate) struct RefineArgs {
     /// Share of the network's variation inside each terrain that the refinement keeps (gamma).
     #[arg(long, default_value_t = spacer_model::RefineConfig::default().detail)]
     refine_detail: f32,
+    /// Pixel-level assignment of the refinement: the width of the cost likelihood as a share
+    /// of the costmap's standard deviation (default: off, the latent grid's weights).
+    #[arg(long)]
+    refine_sharpen: Option<f32>,
 }
 
 impl RefineArgs {
@@ -25,6 +29,7 @@ impl RefineArgs {
             prior_weight: self.refine_prior,
             gate: self.refine_gate,
             detail: self.refine_detail,
+            sharpen: self.refine_sharpen,
         }
     }
 
@@ -44,6 +49,9 @@ impl RefineArgs {
         }
         if c.detail != d.detail {
             out.extend(["--refine-detail".into(), c.detail.to_string()]);
+        }
+        if let Some(s) = c.sharpen {
+            out.extend(["--refine-sharpen".into(), s.to_string()]);
         }
         out
     }

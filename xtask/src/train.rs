@@ -142,6 +142,17 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
                 r.pair_accuracy, r.spearman, r.mae, r.spearman_raw, r.mae_region_normalised
             );
         }
+        println!(
+            "  the targets (accuracy >= {TARGET_ACCURACY}, Spearman >= {TARGET_SPEARMAN}, MAE <= \
+             {TARGET_MAE}): the network: {}",
+            verdict(m.pair_accuracy, m.spearman, m.mae)
+        );
+        if let Some(r) = &ev.refined {
+            println!(
+                "  the targets after the context refinement: {}",
+                verdict(r.pair_accuracy, r.spearman, r.mae)
+            );
+        }
         println!("{}", serde_json::to_string(&ev)?);
         if args.views > 1 {
             let views = spacer_model::View::first(args.views)?;
@@ -196,4 +207,41 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         println!("final checkpoint: {}", dir.display());
     }
     Ok(())
+}
+
+/// The shipped checkpoint's targets on the 500 held-out scenes (issue 5).
+const TARGET_ACCURACY: f64 = 0.90;
+const TARGET_SPEARMAN: f64 = 0.80;
+const TARGET_MAE: f64 = 0.12;
+
+/// Which of the three targets a set of figures meets, in words.
+fn verdict(accuracy: f64, spearman: f64, mae: f64) -> String {
+    let word = |met: bool| if met { "met" } else { "missed" };
+    format!(
+        "accuracy {}, Spearman {}, MAE {}",
+        word(accuracy >= TARGET_ACCURACY),
+        word(spearman >= TARGET_SPEARMAN),
+        word(mae <= TARGET_MAE)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::verdict;
+
+    #[test]
+    fn the_verdict_names_each_target() {
+        assert_eq!(
+            verdict(0.952, 0.775, 0.157),
+            "accuracy met, Spearman missed, MAE missed"
+        );
+        assert_eq!(
+            verdict(0.90, 0.80, 0.12),
+            "accuracy met, Spearman met, MAE met"
+        );
+        assert_eq!(
+            verdict(0.89, 0.81, 0.1201),
+            "accuracy missed, Spearman met, MAE missed"
+        );
+    }
 }

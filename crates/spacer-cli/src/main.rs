@@ -81,6 +81,12 @@ struct EngineArgs {
     /// and real test sets, worse planning regrets; docs/MODEL.md).
     #[arg(long, requires = "refine", default_value_t = spacer_model::RefineConfig::default().detail)]
     refine_detail: f32,
+    /// With --refine: assign the terrains per pixel, by how close the network's cost is to each
+    /// terrain's level, with this width as a share of the costmap's standard deviation (0.5
+    /// was chosen on training scenes; default: off, the 8-pixel latent grid; docs/MODEL.md,
+    /// "Pixel-level assignment").
+    #[arg(long, requires = "refine")]
+    refine_sharpen: Option<f32>,
 }
 
 impl EngineArgs {
@@ -95,6 +101,7 @@ impl EngineArgs {
             planner,
             refine: self.refine.then(|| spacer_model::RefineConfig {
                 detail: self.refine_detail,
+                sharpen: self.refine_sharpen,
                 ..spacer_model::RefineConfig::default()
             }),
         })?;

@@ -142,6 +142,18 @@ fn bad_input_gives_a_message_not_a_panic() {
         ],
         vec![
             "costmap".into(),
+            "--refine".into(),
+            "--refine-sharpen".into(),
+            "0".into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "costmap".into(),
             "--method".into(),
             "spacer".into(),
             "--checkpoint".into(),
@@ -238,4 +250,25 @@ fn spacer_checkpoint_is_the_default_method() {
         range(&flat),
         range(&refined)
     );
+
+    // The pixel-level assignment moves the painted borders off the 8-pixel latent grid: some
+    // costs change, all stay finite.
+    costmap(
+        &[
+            "--refine",
+            "--refine-detail",
+            "0",
+            "--refine-sharpen",
+            "0.5",
+        ],
+        "s.npy",
+    );
+    let sharp = payload("s.npy");
+    assert!(sharp.iter().all(|c| c.is_finite()));
+    let moved = flat
+        .iter()
+        .zip(&sharp)
+        .filter(|(a, b)| (*a - *b).abs() > 1e-4)
+        .count();
+    assert!(moved > 0, "the pixel-level assignment changed no cost");
 }

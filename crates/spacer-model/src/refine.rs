@@ -24,6 +24,9 @@
 //!    bilinearly to pixels and added to the costmap. With a detail share `gamma` below 1, the
 //!    network's variation around its levels, `sum_t W_t(x) (C(x) - m_t)`, is also scaled by
 //!    `gamma`: at 0 each cell is painted with its soft masks' levels `sum_t W_t(x) c_t`.
+//! 5. Optionally (`sharpen`), the bilinear weights of each pixel are reweighted by how close the
+//!    network's cost there is to each node's level, so that the borders follow the network's
+//!    pixel edges rather than the 8-pixel latent grid.
 //!
 //! It needs nothing the network does not get (the image, its frozen latents and the context),
 //! learns nothing, and leaves a costmap whose gaps already match the context unchanged.
@@ -52,6 +55,12 @@ pub struct RefineConfig {
     /// moves the levels; 0 paints each cell with its soft mask's levels, which removes the
     /// decoder's dots and overshoot along with the network's own detail.
     pub detail: f32,
+    /// Pixel-level assignment: with `Some(s)`, each pixel's soft-mask weights (bilinear from the
+    /// latent grid) are reweighted by how close the network's own cost at that pixel is to each
+    /// terrain's level, `exp(-(C(x) - m_t)^2 / (2 sigma^2))` with `sigma = s * std(C)`, so that
+    /// the borders follow the network's pixel edges instead of the 8-pixel latent grid. `None`
+    /// keeps the latent grid's weights.
+    pub sharpen: Option<f32>,
 }
 
 impl Default for RefineConfig {
@@ -61,6 +70,7 @@ impl Default for RefineConfig {
             prior_weight: 0.1,
             gate: None,
             detail: 1.0,
+            sharpen: None,
         }
     }
 }
@@ -86,6 +96,14 @@ impl RefineConfig {
                  inside each terrain, 0 paints each terrain flat), got {}",
                 self.detail
             )));
+        }
+        if let Some(s) = self.sharpen {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(Error::Input(format!(
+                    "the refinement's sharpening width is a share of the costmap's standard \
+                     deviation and must be a positive number, got {s}"
+                )));
+            }
         }
         if let Some(g) = self.gate {
             if !(-1.0..=1.0).contains(&g) {
@@ -225,46 +243,121 @@ pub fn refine_costmap(
     let c = solve_spd(a, rhs, k)?;
     let delta: Vec<f32> = c.iter().zip(&m).map(|(c, m)| (c - m) as f32).collect();
 
-    // Per cell: the correction `sum_t W_t (c_t - m_t)`, the soft masks' total weight `sum_t W_t`
-    // and their network level `sum_t W_t m_t`; upsampled to pixels, the cost becomes
-    // `C + sum_t W_t (c_t - m_t) - (1 - gamma) sum_t W_t (C - m_t)`.
-    let mut cell_correction = vec![0f32; n_cells];
-    let mut cell_weight = vec![0f32; n_cells];
-    let mut cell_level = vec![0f32; n_cells];
-    for cell in 0..n_cells {
-        let w = &node_weights[cell * k..(cell + 1) * k];
-        for ((w, d), m) in w.iter().zip(&delta).zip(&m) {
-            cell_correction[cell] += w * d;
-            cell_weight[cell] += w;
-            cell_level[cell] += w * *m as f32;
-        }
-    }
     let (iw, ih) = (size.0 as usize, size.1 as usize);
     let up = |f: &[f32]| upsample_latent_grid(f, grid.w, grid.h, iw, ih);
-    let correction = up(&cell_correction);
-    let costs: Vec<f32> = if cfg.detail < 1.0 {
-        let (weight, level) = (up(&cell_weight), up(&cell_level));
-        let flatten = 1.0 - cfg.detail;
-        costmap
-            .costs
-            .iter()
-            .zip(&correction)
-            .zip(weight.iter().zip(&level))
-            .map(|((c, d), (w, l))| c + d - flatten * (w * c - l))
-            .collect()
+    let flatten = 1.0 - cfg.detail;
+    let costs: Vec<f32> = if let Some(share) = cfg.sharpen {
+        let pixel_weights: Vec<Vec<f32>> = (0..k)
+            .map(|t| {
+                let grid_t: Vec<f32> = (0..n_cells)
+                    .map(|cell| node_weights[cell * k + t])
+                    .collect();
+                up(&grid_t)
+            })
+            .collect();
+        let levels: Vec<f32> = m.iter().map(|&v| v as f32).collect();
+        sharpened_costs(
+            &costmap.costs,
+            &pixel_weights,
+            &levels,
+            &delta,
+            flatten,
+            share,
+        )
     } else {
-        costmap
-            .costs
-            .iter()
-            .zip(&correction)
-            .map(|(c, d)| c + d)
-            .collect()
+        // Per cell: the correction `sum_t W_t (c_t - m_t)`, the soft masks' total weight
+        // `sum_t W_t` and their network level `sum_t W_t m_t`; upsampled to pixels, the cost
+        // becomes `C + sum_t W_t (c_t - m_t) - (1 - gamma) sum_t W_t (C - m_t)`.
+        let mut cell_correction = vec![0f32; n_cells];
+        let mut cell_weight = vec![0f32; n_cells];
+        let mut cell_level = vec![0f32; n_cells];
+        for cell in 0..n_cells {
+            let w = &node_weights[cell * k..(cell + 1) * k];
+            for ((w, d), m) in w.iter().zip(&delta).zip(&m) {
+                cell_correction[cell] += w * d;
+                cell_weight[cell] += w;
+                cell_level[cell] += w * *m as f32;
+            }
+        }
+        let correction = up(&cell_correction);
+        if cfg.detail < 1.0 {
+            let (weight, level) = (up(&cell_weight), up(&cell_level));
+            costmap
+                .costs
+                .iter()
+                .zip(&correction)
+                .zip(weight.iter().zip(&level))
+                .map(|((c, d), (w, l))| c + d - flatten * (w * c - l))
+                .collect()
+        } else {
+            costmap
+                .costs
+                .iter()
+                .zip(&correction)
+                .map(|(c, d)| c + d)
+                .collect()
+        }
     };
     Ok(Costmap {
         width: size.0,
         height: size.1,
         costs,
     })
+}
+
+/// The refined pixel costs with the pixel-level assignment: each node's soft-mask weight at each
+/// pixel (`pixel_weights[t][x]`, bilinear from the latent grid) is reweighted by how close the
+/// network's cost `C(x)` is to the node's level `m_t`, `exp(-(C(x) - m_t)^2 / (2 sigma^2))` with
+/// `sigma = share * std(C)`, keeping its total (so a gated pixel keeps its "none of these"
+/// share); then `C + sum_t w_t (c_t - m_t) - flatten * sum_t w_t (C - m_t)`.
+fn sharpened_costs(
+    costs: &[f32],
+    pixel_weights: &[Vec<f32>],
+    levels: &[f32],
+    delta: &[f32],
+    flatten: f32,
+    share: f32,
+) -> Vec<f32> {
+    let n_px = costs.len().max(1);
+    let mean = costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n_px as f64;
+    let var = costs
+        .iter()
+        .map(|&c| (f64::from(c) - mean).powi(2))
+        .sum::<f64>()
+        / n_px as f64;
+    let sigma = (f64::from(share) * var.sqrt()).max(1e-6);
+    let inv = (1.0 / (2.0 * sigma * sigma)) as f32;
+    let k = levels.len();
+    let mut like = vec![0f32; k];
+    costs
+        .iter()
+        .enumerate()
+        .map(|(px, &cost)| {
+            let (mut total, mut sharp) = (0f32, 0f32);
+            for t in 0..k {
+                let w = pixel_weights[t][px];
+                let d = cost - levels[t];
+                like[t] = w * (-d * d * inv).exp();
+                total += w;
+                sharp += like[t];
+            }
+            if sharp <= 1e-12 {
+                // Far from every level: keep the latent grid's weights.
+                for (l, w) in like.iter_mut().zip(pixel_weights) {
+                    *l = w[px];
+                }
+                sharp = total;
+            }
+            let norm = if sharp > 0.0 { total / sharp } else { 0.0 };
+            let (mut correction, mut variation) = (0f32, 0f32);
+            for t in 0..k {
+                let w = like[t] * norm;
+                correction += w * delta[t];
+                variation += w * (cost - levels[t]);
+            }
+            cost + correction - flatten * variation
+        })
+        .collect()
 }
 
 /// The distinct values, in order of first appearance.
@@ -398,6 +491,7 @@ mod tests {
             prior_weight: 0.1,
             gate: None,
             detail: 1.0,
+            sharpen: None,
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &cfg).expect("valid");
@@ -433,6 +527,7 @@ mod tests {
             prior_weight: 0.1,
             gate: None,
             detail: 1.0,
+            sharpen: None,
         };
         let flat = RefineConfig {
             detail: 0.0,
@@ -462,6 +557,55 @@ mod tests {
     }
 
     #[test]
+    fn sharpening_moves_the_painted_border_from_the_latent_grid_to_the_pixels() {
+        let (latents, costmap) = two_terrains(false);
+        let bt = BradleyTerry::new(5.0).expect("valid");
+        let grid = RefineConfig {
+            scale: 50.0,
+            prior_weight: 0.1,
+            gate: None,
+            detail: 0.0,
+            sharpen: None,
+        };
+        let sharp = RefineConfig {
+            sharpen: Some(0.5),
+            ..grid
+        };
+        let blurred =
+            refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &grid).expect("valid");
+        let painted =
+            refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &sharp).expect("valid");
+        let g = bt.gap_from_strength_f64(0.8);
+        let want_gap = (2.0 * g + 0.1 * 0.1) / 2.1;
+        let (lo, hi) = ((0.9 - want_gap) / 2.0, (0.9 + want_gap) / 2.0);
+        // The network's border is at x = 16; the bilinear latent grid blurs the levels across
+        // it, the pixel-level assignment follows it exactly.
+        for y in 0..16 {
+            for x in 0..32 {
+                let want = if x < 16 { lo } else { hi };
+                let got = f64::from(painted.get(x, y));
+                assert!((got - want).abs() < 1e-3, "({x}, {y}): {got} vs {want}");
+            }
+        }
+        let near = f64::from(blurred.get(15, 4));
+        assert!(
+            (near - lo).abs() > 0.02,
+            "the grid's border pixel: {near} vs {lo}"
+        );
+        // A costmap that already has the asked gap at its pixels is left as it is.
+        let same = bt.strength_from_gap(0.1);
+        let kept = RefineConfig {
+            detail: 1.0,
+            ..sharp
+        };
+        let out =
+            refine_costmap(None, &latents, &costmap, &context(same), &bt, &kept).expect("valid");
+        for (a, b) in out.costs.iter().zip(&costmap.costs) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+    }
+
+    #[test]
     fn the_gate_keeps_cells_unlike_every_patch() {
         let (latents, costmap) = two_terrains(true);
         let bt = BradleyTerry::new(5.0).expect("valid");
@@ -470,6 +614,7 @@ mod tests {
             prior_weight: 0.1,
             gate: Some(0.2),
             detail: 1.0,
+            sharpen: None,
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.9), &bt, &gated).expect("valid");
@@ -501,6 +646,10 @@ mod tests {
                 ..ok
             },
             RefineConfig { detail: 1.5, ..ok },
+            RefineConfig {
+                sharpen: Some(0.0),
+                ..ok
+            },
         ];
         for cfg in bad {
             assert!(refine_costmap(None, &latents, &costmap, &context(0.5), &bt, &cfg).is_err());
