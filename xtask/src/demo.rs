@@ -38,6 +38,12 @@ pub(crate) struct Args {
     /// "Pixel-level assignment").
     #[arg(long, requires = "refine")]
     refine_sharpen: Option<f32>,
+    /// With --refine: follow the image's own edges, with this width of the colour kernel on
+    /// RGB in [0, 1] (0.05 was chosen; default: off; docs/MODEL.md, "Colour-guided
+    /// assignment"). With --refine-detail 0 it gives the lowest costmap error on the synthetic
+    /// and the real test sets.
+    #[arg(long, requires = "refine")]
+    refine_colour: Option<f32>,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
@@ -58,6 +64,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         refine: args.refine.then(|| spacer_model::RefineConfig {
             detail: args.refine_detail,
             sharpen: args.refine_sharpen,
+            colour: args.refine_colour,
             ..spacer_model::RefineConfig::default()
         }),
     })?;

@@ -19,6 +19,10 @@ pub(crate) struct RefineArgs {
     /// of the costmap's standard deviation (default: off, the latent grid's weights).
     #[arg(long)]
     refine_sharpen: Option<f32>,
+    /// Colour-guided assignment of the refinement: the width of the colour kernel on RGB in
+    /// [0, 1] (default: off).
+    #[arg(long)]
+    refine_colour: Option<f32>,
 }
 
 impl RefineArgs {
@@ -30,6 +34,7 @@ impl RefineArgs {
             gate: self.refine_gate,
             detail: self.refine_detail,
             sharpen: self.refine_sharpen,
+            colour: self.refine_colour,
         }
     }
 
@@ -52,6 +57,9 @@ impl RefineArgs {
         }
         if let Some(s) = c.sharpen {
             out.extend(["--refine-sharpen".into(), s.to_string()]);
+        }
+        if let Some(s) = c.colour {
+            out.extend(["--refine-colour".into(), s.to_string()]);
         }
         out
     }

@@ -87,6 +87,12 @@ struct EngineArgs {
     /// "Pixel-level assignment").
     #[arg(long, requires = "refine")]
     refine_sharpen: Option<f32>,
+    /// With --refine: follow the image's own edges, with this width of the colour kernel on
+    /// RGB in [0, 1] (0.05 was chosen; default: off; docs/MODEL.md, "Colour-guided
+    /// assignment"). With --refine-detail 0 it gives the lowest costmap error on the synthetic
+    /// and the real test sets.
+    #[arg(long, requires = "refine")]
+    refine_colour: Option<f32>,
 }
 
 impl EngineArgs {
@@ -102,6 +108,7 @@ impl EngineArgs {
             refine: self.refine.then(|| spacer_model::RefineConfig {
                 detail: self.refine_detail,
                 sharpen: self.refine_sharpen,
+                colour: self.refine_colour,
                 ..spacer_model::RefineConfig::default()
             }),
         })?;

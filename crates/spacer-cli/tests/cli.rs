@@ -154,6 +154,18 @@ fn bad_input_gives_a_message_not_a_panic() {
         ],
         vec![
             "costmap".into(),
+            "--refine".into(),
+            "--refine-colour".into(),
+            "0".into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "costmap".into(),
             "--method".into(),
             "spacer".into(),
             "--checkpoint".into(),
@@ -271,4 +283,24 @@ fn spacer_checkpoint_is_the_default_method() {
         .filter(|(a, b)| (*a - *b).abs() > 1e-4)
         .count();
     assert!(moved > 0, "the pixel-level assignment changed no cost");
+
+    // So does the colour guide, from the image's own edges.
+    costmap(
+        &[
+            "--refine",
+            "--refine-detail",
+            "0",
+            "--refine-colour",
+            "0.05",
+        ],
+        "g.npy",
+    );
+    let guided = payload("g.npy");
+    assert!(guided.iter().all(|c| c.is_finite()));
+    let moved = flat
+        .iter()
+        .zip(&guided)
+        .filter(|(a, b)| (*a - *b).abs() > 1e-4)
+        .count();
+    assert!(moved > 0, "the colour-guided assignment changed no cost");
 }

@@ -177,8 +177,9 @@ impl MethodSet<'_> {
                         continue;
                     }
                     let t1 = Instant::now();
-                    let refined = spacer_model::refine_costmap(
+                    let refined = spacer_model::refine_costmap_guided(
                         Some(self.vae),
+                        &q.image.image,
                         q.latents,
                         costmap,
                         &ctx,

@@ -164,7 +164,7 @@ impl Spacer {
     ) -> Result<Costmap> {
         let batch = self.encode_context(image, ctx)?;
         let (costmap, latents) = self.costmap_and_latents(image, &batch)?;
-        self.refine_with_latents(&latents, &costmap, ctx, cfg)
+        self.refine_with_latents(image, &latents, &costmap, ctx, cfg)
     }
 
     /// Refines a costmap of `image` made another way (such as [`Spacer::costmap_multiscale`])
@@ -177,18 +177,19 @@ impl Spacer {
         cfg: &crate::RefineConfig,
     ) -> Result<Costmap> {
         let latents = crate::encode_image(&self.vae, image)?;
-        self.refine_with_latents(&latents, costmap, ctx, cfg)
+        self.refine_with_latents(image, &latents, costmap, ctx, cfg)
     }
 
     fn refine_with_latents(
         &self,
+        image: &RgbImage,
         latents: &Tensor,
         costmap: &Costmap,
         ctx: &PreferenceContext,
         cfg: &crate::RefineConfig,
     ) -> Result<Costmap> {
         let bt = spacer_prefs::BradleyTerry::new(self.config.beta)?;
-        crate::refine_costmap(Some(&self.vae), latents, costmap, ctx, &bt, cfg)
+        crate::refine_costmap_guided(Some(&self.vae), image, latents, costmap, ctx, &bt, cfg)
     }
 
     /// The costmap of `image` under an already encoded context.

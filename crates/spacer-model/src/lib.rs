@@ -63,7 +63,7 @@ pub use nearest_patch::{
 pub use optim::{AdamW, AdamWParams, GradAccumulator};
 pub use params::ParamStore;
 pub use plot::write_loss_curve;
-pub use refine::{refine_costmap, RefineConfig};
+pub use refine::{refine_costmap, refine_costmap_guided, RefineConfig};
 pub use train::{
     batch_loss, context_oracle_floor, decoder_floor, evaluate, evaluate_checkpoint, init_network,
     latest_checkpoint, nearest_patch_reference, train, train_on_datasets, CheckpointEval,

@@ -32,6 +32,7 @@
 //! learns nothing, and leaves a costmap whose gaps already match the context unchanged.
 
 use candle_core::Tensor;
+use image::RgbImage;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
 use crate::autoencoder::TinyAutoencoder;
@@ -61,6 +62,12 @@ pub struct RefineConfig {
     /// the borders follow the network's pixel edges instead of the 8-pixel latent grid. `None`
     /// keeps the latent grid's weights.
     pub sharpen: Option<f32>,
+    /// Colour-guided assignment: with `Some(sigma)`, each pixel's soft-mask weights come from
+    /// the nearby latent cells (a Gaussian of one cell) weighted by how close the cell's mean
+    /// colour is to the pixel's (a 3x3 mean), `exp(-|I(x) - I(cell)|^2 / (2 sigma^2))` on RGB in
+    /// [0, 1] (joint bilateral upsampling), so that the borders follow the image's edges. Needs
+    /// the image ([`refine_costmap_guided`]). `None` upsamples the weights bilinearly.
+    pub colour: Option<f32>,
 }
 
 impl Default for RefineConfig {
@@ -71,6 +78,7 @@ impl Default for RefineConfig {
             gate: None,
             detail: 1.0,
             sharpen: None,
+            colour: None,
         }
     }
 }
@@ -105,6 +113,14 @@ impl RefineConfig {
                 )));
             }
         }
+        if let Some(c) = self.colour {
+            if !(c.is_finite() && c > 0.0) {
+                return Err(Error::Input(format!(
+                    "the refinement's colour width is a distance between RGB colours in [0, 1] \
+                     and must be a positive number, got {c}"
+                )));
+            }
+        }
         if let Some(g) = self.gate {
             if !(-1.0..=1.0).contains(&g) {
                 return Err(Error::Input(format!(
@@ -130,7 +146,55 @@ pub fn refine_costmap(
     bt: &BradleyTerry,
     cfg: &RefineConfig,
 ) -> Result<Costmap> {
+    refine(vae, None, latents, costmap, context, bt, cfg)
+}
+
+/// [`refine_costmap`] with the image itself, which the colour-guided assignment
+/// ([`RefineConfig::colour`]) reads; the image must have the costmap's size.
+pub fn refine_costmap_guided(
+    vae: Option<&TinyAutoencoder>,
+    image: &RgbImage,
+    latents: &Tensor,
+    costmap: &Costmap,
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+    cfg: &RefineConfig,
+) -> Result<Costmap> {
+    refine(vae, Some(image), latents, costmap, context, bt, cfg)
+}
+
+fn refine(
+    vae: Option<&TinyAutoencoder>,
+    image: Option<&RgbImage>,
+    latents: &Tensor,
+    costmap: &Costmap,
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+    cfg: &RefineConfig,
+) -> Result<Costmap> {
     cfg.validate()?;
+    let guide = match (cfg.colour, image) {
+        (None, _) => None,
+        (Some(_), None) => {
+            return Err(Error::Input(
+                "the colour-guided refinement needs the image: call refine_costmap_guided, or \
+                 leave RefineConfig::colour unset"
+                    .into(),
+            ))
+        }
+        (Some(sigma), Some(image)) => {
+            if image.dimensions() != (costmap.width, costmap.height) {
+                return Err(Error::Input(format!(
+                    "the image is {}x{} but the costmap is {}x{}; refine a costmap of this image",
+                    image.width(),
+                    image.height(),
+                    costmap.width,
+                    costmap.height
+                )));
+            }
+            Some((image, sigma))
+        }
+    };
     bt.validate()?;
     let size = (costmap.width, costmap.height);
     if costmap.costs.len() != (size.0 as usize) * (size.1 as usize) {
@@ -246,23 +310,28 @@ pub fn refine_costmap(
     let (iw, ih) = (size.0 as usize, size.1 as usize);
     let up = |f: &[f32]| upsample_latent_grid(f, grid.w, grid.h, iw, ih);
     let flatten = 1.0 - cfg.detail;
-    let costs: Vec<f32> = if let Some(share) = cfg.sharpen {
-        let pixel_weights: Vec<Vec<f32>> = (0..k)
-            .map(|t| {
-                let grid_t: Vec<f32> = (0..n_cells)
-                    .map(|cell| node_weights[cell * k + t])
-                    .collect();
-                up(&grid_t)
-            })
-            .collect();
+    let costs: Vec<f32> = if cfg.sharpen.is_some() || guide.is_some() {
+        let pixel_weights: Vec<Vec<f32>> = match guide {
+            Some((image, sigma)) => {
+                colour_guided_weights(image, &node_weights, k, (grid.w, grid.h), sigma)
+            }
+            None => (0..k)
+                .map(|t| {
+                    let grid_t: Vec<f32> = (0..n_cells)
+                        .map(|cell| node_weights[cell * k + t])
+                        .collect();
+                    up(&grid_t)
+                })
+                .collect(),
+        };
         let levels: Vec<f32> = m.iter().map(|&v| v as f32).collect();
-        sharpened_costs(
+        pixel_costs(
             &costmap.costs,
             &pixel_weights,
             &levels,
             &delta,
             flatten,
-            share,
+            cfg.sharpen,
         )
     } else {
         // Per cell: the correction `sum_t W_t (c_t - m_t)`, the soft masks' total weight
@@ -305,18 +374,18 @@ pub fn refine_costmap(
     })
 }
 
-/// The refined pixel costs with the pixel-level assignment: each node's soft-mask weight at each
-/// pixel (`pixel_weights[t][x]`, bilinear from the latent grid) is reweighted by how close the
-/// network's cost `C(x)` is to the node's level `m_t`, `exp(-(C(x) - m_t)^2 / (2 sigma^2))` with
+/// The refined pixel costs from per-pixel node weights (`pixel_weights[t][x]`): with `share`
+/// (the pixel-level assignment) each weight is first reweighted by how close the network's cost
+/// `C(x)` is to the node's level `m_t`, `exp(-(C(x) - m_t)^2 / (2 sigma^2))` with
 /// `sigma = share * std(C)`, keeping its total (so a gated pixel keeps its "none of these"
 /// share); then `C + sum_t w_t (c_t - m_t) - flatten * sum_t w_t (C - m_t)`.
-fn sharpened_costs(
+fn pixel_costs(
     costs: &[f32],
     pixel_weights: &[Vec<f32>],
     levels: &[f32],
     delta: &[f32],
     flatten: f32,
-    share: f32,
+    share: Option<f32>,
 ) -> Vec<f32> {
     let n_px = costs.len().max(1);
     let mean = costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n_px as f64;
@@ -325,8 +394,11 @@ fn sharpened_costs(
         .map(|&c| (f64::from(c) - mean).powi(2))
         .sum::<f64>()
         / n_px as f64;
-    let sigma = (f64::from(share) * var.sqrt()).max(1e-6);
-    let inv = (1.0 / (2.0 * sigma * sigma)) as f32;
+    // Without sharpening the likelihood is flat (`inv` 0).
+    let inv = share.map_or(0.0, |share| {
+        let sigma = (f64::from(share) * var.sqrt()).max(1e-6);
+        (1.0 / (2.0 * sigma * sigma)) as f32
+    });
     let k = levels.len();
     let mut like = vec![0f32; k];
     costs
@@ -358,6 +430,98 @@ fn sharpened_costs(
             cost + correction - flatten * variation
         })
         .collect()
+}
+
+/// Per-pixel node weights by joint bilateral upsampling of the latent grid's `node_weights`
+/// (cell-major, `k` per cell): each pixel averages the 4x4 nearest cells' weights, each cell
+/// weighted by a Gaussian of one cell in distance and by
+/// `exp(-|I(x) - I(cell)|^2 / (2 sigma^2))`, with `I(x)` the 3x3 mean colour around the pixel and
+/// `I(cell)` the cell's mean colour (RGB in [0, 1]). Where every colour is far, the distance
+/// weights alone are used.
+fn colour_guided_weights(
+    image: &RgbImage,
+    node_weights: &[f32],
+    k: usize,
+    (gw, gh): (usize, usize),
+    sigma: f32,
+) -> Vec<Vec<f32>> {
+    let (iw, ih) = (image.width() as usize, image.height() as usize);
+    let rgb = |x: usize, y: usize| -> [f32; 3] {
+        let p = image.get_pixel(x as u32, y as u32).0;
+        [p[0], p[1], p[2]].map(|v| f32::from(v) / 255.0)
+    };
+    let mut cell_colour = vec![[0f32; 3]; gw * gh];
+    let mut cell_count = vec![0f32; gw * gh];
+    for y in 0..ih {
+        for x in 0..iw {
+            let cell = (y / LATENT_STRIDE).min(gh - 1) * gw + (x / LATENT_STRIDE).min(gw - 1);
+            for (a, b) in cell_colour[cell].iter_mut().zip(rgb(x, y)) {
+                *a += b;
+            }
+            cell_count[cell] += 1.0;
+        }
+    }
+    for (c, n) in cell_colour.iter_mut().zip(&cell_count) {
+        c.iter_mut().for_each(|v| *v /= n.max(1.0));
+    }
+    let inv_range = 1.0 / (2.0 * sigma * sigma);
+    let stride = LATENT_STRIDE as f32;
+    let mut out = vec![vec![0f32; iw * ih]; k];
+    let mut acc = vec![0f32; k];
+    let mut spatial_acc = vec![0f32; k];
+    for y in 0..ih {
+        for x in 0..iw {
+            // The 3x3 mean colour around the pixel.
+            let (mut c, mut n) = ([0f32; 3], 0f32);
+            for yy in y.saturating_sub(1)..(y + 2).min(ih) {
+                for xx in x.saturating_sub(1)..(x + 2).min(iw) {
+                    for (a, b) in c.iter_mut().zip(rgb(xx, yy)) {
+                        *a += b;
+                    }
+                    n += 1.0;
+                }
+            }
+            c.iter_mut().for_each(|v| *v /= n);
+            let u = (x as f32 + 0.5) / stride - 0.5;
+            let v = (y as f32 + 0.5) / stride - 0.5;
+            let (cx0, cy0) = (u.floor() as i64 - 1, v.floor() as i64 - 1);
+            acc.iter_mut().for_each(|a| *a = 0.0);
+            spatial_acc.iter_mut().for_each(|a| *a = 0.0);
+            let (mut total, mut spatial_total) = (0f32, 0f32);
+            for cy in cy0..cy0 + 4 {
+                for cx in cx0..cx0 + 4 {
+                    if cx < 0 || cy < 0 || cx >= gw as i64 || cy >= gh as i64 {
+                        continue;
+                    }
+                    let cell = cy as usize * gw + cx as usize;
+                    let (du, dv) = (u - cx as f32, v - cy as f32);
+                    let spatial = (-(du * du + dv * dv) / 2.0).exp();
+                    let d2: f32 = c
+                        .iter()
+                        .zip(&cell_colour[cell])
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum();
+                    let w = spatial * (-d2 * inv_range).exp();
+                    let nw = &node_weights[cell * k..(cell + 1) * k];
+                    for t in 0..k {
+                        acc[t] += w * nw[t];
+                        spatial_acc[t] += spatial * nw[t];
+                    }
+                    total += w;
+                    spatial_total += spatial;
+                }
+            }
+            let (sum, norm) = if total > 1e-12 {
+                (&acc, total)
+            } else {
+                (&spatial_acc, spatial_total.max(1e-12))
+            };
+            for t in 0..k {
+                out[t][y * iw + x] = sum[t] / norm;
+            }
+        }
+    }
+    out
 }
 
 /// The distinct values, in order of first appearance.
@@ -492,6 +656,7 @@ mod tests {
             gate: None,
             detail: 1.0,
             sharpen: None,
+            colour: None,
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &cfg).expect("valid");
@@ -528,6 +693,7 @@ mod tests {
             gate: None,
             detail: 1.0,
             sharpen: None,
+            colour: None,
         };
         let flat = RefineConfig {
             detail: 0.0,
@@ -566,6 +732,7 @@ mod tests {
             gate: None,
             detail: 0.0,
             sharpen: None,
+            colour: None,
         };
         let sharp = RefineConfig {
             sharpen: Some(0.5),
@@ -605,6 +772,86 @@ mod tests {
         }
     }
 
+    /// The image of [`two_terrains`]: dark on the left half, light on the right.
+    fn two_colours() -> RgbImage {
+        RgbImage::from_fn(32, 16, |x, _| {
+            if x < 16 {
+                image::Rgb([40, 60, 40])
+            } else {
+                image::Rgb([200, 180, 150])
+            }
+        })
+    }
+
+    #[test]
+    fn the_colour_guide_moves_the_painted_border_to_the_image_edge() {
+        let (latents, mut costmap) = two_terrains(false);
+        // The network's own border is blurred over 8 pixels, so the cost cannot place it.
+        for (i, c) in costmap.costs.iter_mut().enumerate() {
+            let x = (i % 32) as f32;
+            *c = 0.4 + 0.1 * ((x - 12.0) / 8.0).clamp(0.0, 1.0);
+        }
+        let bt = BradleyTerry::new(5.0).expect("valid");
+        let guided = RefineConfig {
+            scale: 50.0,
+            prior_weight: 0.1,
+            gate: None,
+            detail: 0.0,
+            sharpen: None,
+            colour: Some(0.1),
+        };
+        let image = two_colours();
+        let out = refine_costmap_guided(
+            None,
+            &image,
+            &latents,
+            &costmap,
+            &context(0.8),
+            &bt,
+            &guided,
+        )
+        .expect("valid");
+        let g = bt.gap_from_strength_f64(0.8);
+        // The gap is the asked one, pulled a little towards the network's own by lambda.
+        let (lo, hi) = (f64::from(out.get(0, 0)), f64::from(out.get(31, 15)));
+        assert!((hi - lo - g).abs() < 0.03, "{lo} {hi} {g}");
+        for y in 0..16 {
+            for x in 0..32 {
+                let want = if x < 16 { lo } else { hi };
+                let got = f64::from(out.get(x, y));
+                assert!((got - want).abs() < 1e-3, "({x}, {y}): {got} vs {want}");
+            }
+        }
+        // The bilinear latent grid blurs the same border.
+        let plain = RefineConfig {
+            colour: None,
+            ..guided
+        };
+        let blurred =
+            refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &plain).expect("valid");
+        let near = f64::from(blurred.get(15, 4));
+        assert!(
+            (near - lo).abs() > 0.02,
+            "the grid's border pixel: {near} vs {lo}"
+        );
+        // Without the image it is an error that says what to call; with another size too.
+        let err = refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &guided)
+            .expect_err("needs the image")
+            .to_string();
+        assert!(err.contains("refine_costmap_guided"), "{err}");
+        let small = RgbImage::new(16, 16);
+        assert!(refine_costmap_guided(
+            None,
+            &small,
+            &latents,
+            &costmap,
+            &context(0.8),
+            &bt,
+            &guided
+        )
+        .is_err());
+    }
+
     #[test]
     fn the_gate_keeps_cells_unlike_every_patch() {
         let (latents, costmap) = two_terrains(true);
@@ -615,6 +862,7 @@ mod tests {
             gate: Some(0.2),
             detail: 1.0,
             sharpen: None,
+            colour: None,
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.9), &bt, &gated).expect("valid");
@@ -648,6 +896,10 @@ mod tests {
             RefineConfig { detail: 1.5, ..ok },
             RefineConfig {
                 sharpen: Some(0.0),
+                ..ok
+            },
+            RefineConfig {
+                colour: Some(-0.1),
                 ..ok
             },
         ];

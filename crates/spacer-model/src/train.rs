@@ -271,7 +271,7 @@ pub fn evaluate(
     n: usize,
     loss_cfg: &LossConfig,
 ) -> Result<(f64, f64, f64, EvalMetrics)> {
-    let (loss, l1, l2, metrics, _) = evaluate_inner(net, vae, set, n, loss_cfg, None)?;
+    let (loss, l1, l2, metrics, _) = evaluate_inner(net, vae, set, n, loss_cfg, None, None)?;
     Ok((loss, l1, l2, metrics))
 }
 
@@ -284,6 +284,7 @@ fn evaluate_inner(
     n: usize,
     loss_cfg: &LossConfig,
     refine: Option<&RefineConfig>,
+    images: Option<&spacer_synth::Dataset>,
 ) -> Result<(f64, f64, f64, EvalMetrics, Option<EvalMetrics>)> {
     let n = n.min(set.scenes.len());
     let bt = match refine {
@@ -317,7 +318,24 @@ fn evaluate_inner(
                     costs: pred,
                 };
                 let latents = set.image_latents.get(i)?.unsqueeze(0)?;
-                let out = crate::refine_costmap(vae, &latents, &costmap, &rec.context, bt, cfg)?;
+                let out = match (cfg.colour, images) {
+                    (Some(_), Some(ds)) => {
+                        let image = ds
+                            .get(rec.index)
+                            .map_err(|e| Error::Dataset(e.to_string()))?
+                            .image;
+                        crate::refine_costmap_guided(
+                            vae,
+                            &image,
+                            &latents,
+                            &costmap,
+                            &rec.context,
+                            bt,
+                            cfg,
+                        )?
+                    }
+                    _ => crate::refine_costmap(vae, &latents, &costmap, &rec.context, bt, cfg)?,
+                };
                 refined.add_scene(&out.costs, &rec.costmap, &rec.labels, &pairs);
             }
         }
@@ -1072,7 +1090,8 @@ pub fn evaluate_checkpoint(
         HeadKind::Decoder => Some(vae),
         HeadKind::Light => None,
     };
-    let (_, _, _, metrics, refined) = evaluate_inner(&net, decoder, &set, n, &loss_cfg, refine)?;
+    let (_, _, _, metrics, refined) =
+        evaluate_inner(&net, decoder, &set, n, &loss_cfg, refine, Some(&ds))?;
     let decoder_floor = match decoder {
         Some(vae) => {
             crate::latent_cache::attach_target_latents(&mut set, vae, Some(cache))?;

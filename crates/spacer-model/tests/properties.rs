@@ -129,8 +129,9 @@ fn swapping_a_pair_flips_the_sign_of_its_gap() {
 /// paper's min/max normalisation falls; its painted soft masks mix neighbouring terrains' levels,
 /// so its own mask gaps come out smaller than asked (0.085 against the network's 0.046 here,
 /// docs/MODEL.md), which this test does not hide: it checks only the normalised error there.
-/// The pixel-level assignment (`sharpen`) moves those borders to the network's pixel edges,
-/// which brings both that gap error (0.059) and the normalised error down.
+/// The pixel-level assignment (`sharpen`) moves those borders to the network's pixel edges, and
+/// the colour guide (`colour`) to the image's; each brings both that gap error (0.059 and 0.059)
+/// and the normalised error (0.058 and 0.056, from 0.070) down.
 #[test]
 fn the_context_refinement_brings_the_gaps_to_the_strengths() {
     let spacer = shipped();
@@ -144,9 +145,13 @@ fn the_context_refinement_brings_the_gaps_to_the_strengths() {
         sharpen: Some(0.5),
         ..flat
     };
-    // Mean |gap - asked gap| (raw, levels, flat, sharp), and the normalised MAE (raw, flat,
-    // sharp).
-    let (mut gaps, mut maes, mut n) = ([0f64; 4], [0f64; 3], 0usize);
+    let guided = spacer_model::RefineConfig {
+        colour: Some(0.05),
+        ..flat
+    };
+    // Mean |gap - asked gap| (raw, levels, flat, sharp, guided), and the normalised MAE (raw,
+    // flat, sharp, guided).
+    let (mut gaps, mut maes, mut n) = ([0f64; 5], [0f64; 4], 0usize);
     let scenes = [3u64, 17, 29, 41];
     for index in scenes {
         let scene = held_out_scene(index);
@@ -154,7 +159,7 @@ fn the_context_refinement_brings_the_gaps_to_the_strengths() {
         let raw = spacer
             .costmap(&scene.image, &scene.context)
             .expect("costmap");
-        let outs = [levels, flat, sharp].map(|cfg| {
+        let outs = [levels, flat, sharp, guided].map(|cfg| {
             spacer
                 .costmap_refined(&scene.image, &scene.context, &cfg)
                 .expect("refined costmap")
@@ -164,22 +169,26 @@ fn the_context_refinement_brings_the_gaps_to_the_strengths() {
         }
         for p in &scene.context.pairs {
             let want = bt.gap_from_strength_f64(f64::from(p.strength));
-            for (g, c) in gaps.iter_mut().zip([&raw, &outs[0], &outs[1], &outs[2]]) {
+            for (g, c) in gaps
+                .iter_mut()
+                .zip([&raw, &outs[0], &outs[1], &outs[2], &outs[3]])
+            {
                 *g += (gap(c, &labels, p) - want).abs();
             }
             n += 1;
         }
-        for (m, c) in maes.iter_mut().zip([&raw, &outs[1], &outs[2]]) {
+        for (m, c) in maes.iter_mut().zip([&raw, &outs[1], &outs[2], &outs[3]]) {
             let normalised = spacer_model::normalize_min_max(&c.costs, &scene.costmap);
             *m += spacer_model::mae(&normalised, &scene.costmap) / scenes.len() as f64;
         }
     }
-    let [raw, refined, painted, sharpened] = gaps.map(|g| g / n as f64);
+    let [raw, refined, painted, sharpened, coloured] = gaps.map(|g| g / n as f64);
     eprintln!(
         "mean |gap - asked gap| over {n} pairs: {raw:.4} raw, {refined:.4} detail 1, \
-         {painted:.4} detail 0, {sharpened:.4} detail 0 sharpened; normalised MAE {:.4} raw, \
-         {:.4} detail 0, {:.4} detail 0 sharpened",
-        maes[0], maes[1], maes[2]
+         {painted:.4} detail 0, {sharpened:.4} detail 0 sharpened, {coloured:.4} detail 0 \
+         colour-guided; normalised MAE {:.4} raw, {:.4} detail 0, {:.4} detail 0 sharpened, \
+         {:.4} detail 0 colour-guided",
+        maes[0], maes[1], maes[2], maes[3]
     );
     assert!(
         refined < 0.7 * raw,
@@ -197,6 +206,13 @@ fn the_context_refinement_brings_the_gaps_to_the_strengths() {
         "detail 0 with and without the pixel-level assignment: mean |gap - asked gap| \
          {sharpened:.4} vs {painted:.4}, normalised MAE {:.4} vs {:.4}",
         maes[2],
+        maes[1]
+    );
+    assert!(
+        coloured < 0.85 * painted && maes[3] < maes[1],
+        "detail 0 with and without the colour guide: mean |gap - asked gap| {coloured:.4} vs \
+         {painted:.4}, normalised MAE {:.4} vs {:.4}",
+        maes[3],
         maes[1]
     );
 }
