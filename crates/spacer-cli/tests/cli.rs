@@ -263,44 +263,21 @@ fn spacer_checkpoint_is_the_default_method() {
         range(&refined)
     );
 
-    // The pixel-level assignment moves the painted borders off the 8-pixel latent grid: some
-    // costs change, all stay finite.
-    costmap(
-        &[
-            "--refine",
-            "--refine-detail",
-            "0",
-            "--refine-sharpen",
-            "0.5",
-        ],
-        "s.npy",
-    );
-    let sharp = payload("s.npy");
-    assert!(sharp.iter().all(|c| c.is_finite()));
-    let moved = flat
-        .iter()
-        .zip(&sharp)
-        .filter(|(a, b)| (*a - *b).abs() > 1e-4)
-        .count();
-    assert!(moved > 0, "the pixel-level assignment changed no cost");
-
-    // So does the colour guide, from the image's own edges.
-    costmap(
-        &[
-            "--refine",
-            "--refine-detail",
-            "0",
-            "--refine-colour",
-            "0.05",
-        ],
-        "g.npy",
-    );
-    let guided = payload("g.npy");
-    assert!(guided.iter().all(|c| c.is_finite()));
-    let moved = flat
-        .iter()
-        .zip(&guided)
-        .filter(|(a, b)| (*a - *b).abs() > 1e-4)
-        .count();
-    assert!(moved > 0, "the colour-guided assignment changed no cost");
+    // The pixel-level assignment (from the network's pixel edges) and the colour guide (from
+    // the image's) move the painted borders off the 8-pixel latent grid: some costs change,
+    // all stay finite.
+    for (flag, value, name) in [
+        ("--refine-sharpen", "0.5", "s.npy"),
+        ("--refine-colour", "0.05", "g.npy"),
+    ] {
+        costmap(&["--refine", "--refine-detail", "0", flag, value], name);
+        let moved_off_the_grid = payload(name);
+        assert!(moved_off_the_grid.iter().all(|c| c.is_finite()), "{flag}");
+        let moved = flat
+            .iter()
+            .zip(&moved_off_the_grid)
+            .filter(|(a, b)| (*a - *b).abs() > 1e-4)
+            .count();
+        assert!(moved > 0, "{flag} {value} changed no cost");
+    }
 }

@@ -24,9 +24,12 @@
 //!    bilinearly to pixels and added to the costmap. With a detail share `gamma` below 1, the
 //!    network's variation around its levels, `sum_t W_t(x) (C(x) - m_t)`, is also scaled by
 //!    `gamma`: at 0 each cell is painted with its soft masks' levels `sum_t W_t(x) c_t`.
-//! 5. Optionally (`sharpen`), the bilinear weights of each pixel are reweighted by how close the
-//!    network's cost there is to each node's level, so that the borders follow the network's
-//!    pixel edges rather than the 8-pixel latent grid.
+//! 5. Optionally, the weights reach the pixels by the image's colours instead of bilinearly
+//!    (`colour`, joint bilateral upsampling; [`refine_costmap_guided`] takes the image), and/or
+//!    each pixel's weights are reweighted by how close the network's cost there is to each
+//!    node's level (`sharpen`), so that the borders follow the image's or the network's edges
+//!    rather than the 8-pixel latent grid. With gamma 0 the colour guide is the recommended
+//!    setting (docs/MODEL.md, "Colour-guided assignment").
 //!
 //! It needs nothing the network does not get (the image, its frozen latents and the context),
 //! learns nothing, and leaves a costmap whose gaps already match the context unchanged.
