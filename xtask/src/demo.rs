@@ -25,25 +25,8 @@ pub(crate) struct Args {
     /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, cache, download).
     #[arg(long)]
     vae_dir: Option<PathBuf>,
-    /// Refine SPACER's costmap with the training-free context refinement.
-    #[arg(long)]
-    refine: bool,
-    /// With --refine: the share of the network's detail inside each terrain that is kept, in
-    /// [0, 1] (0 paints each terrain flat; docs/MODEL.md, "The detail share").
-    #[arg(long, requires = "refine", default_value_t = spacer_model::RefineConfig::default().detail)]
-    refine_detail: f32,
-    /// With --refine: assign the terrains per pixel, by how close the network's cost is to each
-    /// terrain's level, with this width as a share of the costmap's standard deviation (0.5
-    /// was chosen on training scenes; default: off, the 8-pixel latent grid; docs/MODEL.md,
-    /// "Pixel-level assignment").
-    #[arg(long, requires = "refine")]
-    refine_sharpen: Option<f32>,
-    /// With --refine: follow the image's own edges, with this width of the colour kernel on
-    /// RGB in [0, 1] (0.05 was chosen; default: off; docs/MODEL.md, "Colour-guided
-    /// assignment"). With --refine-detail 0 it gives the lowest costmap error on the synthetic
-    /// and the real test sets.
-    #[arg(long, requires = "refine")]
-    refine_colour: Option<f32>,
+    #[command(flatten)]
+    refine: spacer_cli::RefineFlags,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
@@ -61,12 +44,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         checkpoint,
         vae_dir: args.vae_dir,
         planner: LatticePlanner::default(),
-        refine: args.refine.then(|| spacer_model::RefineConfig {
-            detail: args.refine_detail,
-            sharpen: args.refine_sharpen,
-            colour: args.refine_colour,
-            ..spacer_model::RefineConfig::default()
-        }),
+        refine: args.refine.config(),
     })?;
     for n in notices {
         eprintln!("demo: {n}");

@@ -33,7 +33,7 @@ pub use export::{
     NAV2_FREE, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_MAX_GRADED, NAV2_UNKNOWN,
 };
 pub use methods::{
-    build_engine, EngineOptions, MethodChoice, NearestPatchMethod, SpacerMethod,
+    build_engine, EngineOptions, MethodChoice, NearestPatchMethod, RefineFlags, SpacerMethod,
     MULTISCALE_ABOVE_PX,
 };
 pub use planner::{cost_grid, LatticePlanner, DEFAULT_COST_PER_M};

@@ -19,6 +19,45 @@ pub enum MethodChoice {
     NearestPatch,
 }
 
+/// The context refinement's command-line flags, shared by `spacer` and `cargo xtask demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RefineFlags {
+    /// Refine SPACER's costmap so that the gaps between the context's terrains are the ones
+    /// its strengths ask for (training-free; docs/MODEL.md, "Context refinement").
+    #[arg(long)]
+    pub refine: bool,
+    /// With --refine: the share of the network's variation inside each terrain that is kept,
+    /// in [0, 1]. 1 (default) only moves the terrains' levels; 0 paints each terrain with its
+    /// level, which removes the decoder's stray pixels (lower costmap error on the synthetic
+    /// and real test sets, worse planning regrets; docs/MODEL.md).
+    #[arg(long, requires = "refine", default_value_t = spacer_model::RefineConfig::default().detail)]
+    pub refine_detail: f32,
+    /// With --refine: assign the terrains per pixel, by how close the network's cost is to each
+    /// terrain's level, with this width as a share of the costmap's standard deviation (0.5
+    /// was chosen on training scenes; default: off, the 8-pixel latent grid; docs/MODEL.md,
+    /// "Pixel-level assignment").
+    #[arg(long, requires = "refine")]
+    pub refine_sharpen: Option<f32>,
+    /// With --refine: follow the image's own edges, with this width of the colour kernel on
+    /// RGB in [0, 1] (0.05 was chosen; default: off; docs/MODEL.md, "Colour-guided
+    /// assignment"). With --refine-detail 0 it gives the lowest costmap error on the synthetic
+    /// and the real test sets.
+    #[arg(long, requires = "refine")]
+    pub refine_colour: Option<f32>,
+}
+
+impl RefineFlags {
+    /// The refinement's settings, or `None` without `--refine`.
+    pub fn config(&self) -> Option<spacer_model::RefineConfig> {
+        self.refine.then(|| spacer_model::RefineConfig {
+            detail: self.refine_detail,
+            sharpen: self.refine_sharpen,
+            colour: self.refine_colour,
+            ..spacer_model::RefineConfig::default()
+        })
+    }
+}
+
 /// Where the model files come from.
 #[derive(Debug, Clone, Default)]
 pub struct EngineOptions {

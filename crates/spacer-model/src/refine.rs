@@ -390,15 +390,15 @@ fn pixel_costs(
     flatten: f32,
     share: Option<f32>,
 ) -> Vec<f32> {
-    let n_px = costs.len().max(1);
-    let mean = costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n_px as f64;
-    let var = costs
-        .iter()
-        .map(|&c| (f64::from(c) - mean).powi(2))
-        .sum::<f64>()
-        / n_px as f64;
-    // Without sharpening the likelihood is flat (`inv` 0).
+    // Without sharpening the likelihood is flat (`inv` 0) and the costs' spread is not needed.
     let inv = share.map_or(0.0, |share| {
+        let n_px = costs.len().max(1) as f64;
+        let mean = costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n_px;
+        let var = costs
+            .iter()
+            .map(|&c| (f64::from(c) - mean).powi(2))
+            .sum::<f64>()
+            / n_px;
         let sigma = (f64::from(share) * var.sqrt()).max(1e-6);
         (1.0 / (2.0 * sigma * sigma)) as f32
     });
