@@ -2,6 +2,7 @@
 //! loss, training and inference.
 #![deny(missing_docs)]
 
+mod anchor;
 mod attention;
 mod autoencoder;
 mod checkpoint;
@@ -24,6 +25,12 @@ mod unet;
 mod views;
 mod weights;
 
+pub use anchor::{
+    build_anchor_samples, train_anchor, AnchorConfig, AnchorLogRecord, AnchorNet, AnchorSample,
+    AnchorTrainConfig, AnchorTrainReport, Degrade, FeatureConfig, FeatureLayout, PixelFeatures,
+    ANCHOR_BEST_DIR, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_LAST_DIR,
+    ANCHOR_TRAIN_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+};
 pub use autoencoder::{TaesdVariant, TinyAutoencoder, LATENT_SCALE};
 pub use error::{Error, Result};
 pub use nn::{

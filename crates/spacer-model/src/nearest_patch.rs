@@ -146,7 +146,7 @@ impl ContextNodes {
 }
 
 /// Min/max maps terrain costs to [0, 1] (all 0.5 when every cost is equal).
-fn unit_costs(terrains: &[u32], costs: &[f64]) -> BTreeMap<u32, f32> {
+pub(crate) fn unit_costs(terrains: &[u32], costs: &[f64]) -> BTreeMap<u32, f32> {
     let min = costs.iter().cloned().fold(f64::INFINITY, f64::min);
     let max = costs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     let range = max - min;

@@ -1,0 +1,481 @@
+//! The context-anchored network: a learned linear metric over pixel features, a soft
+//! assignment of every pixel to the context's clicked patches, and the costmap as the
+//! assignment-weighted sum of the terrains' Bradley-Terry costs.
+//!
+//! The costs of the context's terrains are known from the context alone (spacer-prefs'
+//! context-level inverse), so the network only has to answer "which clicked terrain does this
+//! pixel look like?". Strength-following holds by construction: a changed strength changes the
+//! terrains' costs and nothing else.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor, Var};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
+
+use super::features::{box_mean, describe, FeatureConfig, FeatureLayout, PixelFeatures};
+use crate::autoencoder::TinyAutoencoder;
+use crate::checkpoint::read_json;
+use crate::latent_cache::{save_safetensors_atomic, write_atomic};
+use crate::nearest_patch::{encode_image, unit_costs, ContextNodes, LatentGrid};
+use crate::{Costmap, Error, Result};
+
+/// Version of [`AnchorConfig`].
+pub const ANCHOR_CONFIG_VERSION: u32 = 1;
+/// The metric's weights in an anchored checkpoint.
+pub const ANCHOR_WEIGHTS_FILE: &str = "anchor.safetensors";
+/// The config of an anchored checkpoint.
+pub const ANCHOR_CONFIG_FILE: &str = "anchor.json";
+/// Name of the metric matrix in [`ANCHOR_WEIGHTS_FILE`].
+const METRIC_NAME: &str = "metric";
+
+/// Everything that shapes the context-anchored costmap (`anchor.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnchorConfig {
+    /// Format version, [`ANCHOR_CONFIG_VERSION`].
+    pub version: u32,
+    /// The pixel features.
+    pub features: FeatureConfig,
+    /// Channels of the frozen latent the features are built from.
+    pub latent_dim: usize,
+    /// The metric's initial scales per block: latent, colour, spread. The logits are minus
+    /// the squared distance, so a scale `s` weighs that block's squared distance by `s^2`.
+    /// With several latent blocks each gets `latent / sqrt(blocks)`, so that together they
+    /// weigh as one.
+    pub init_scales: [f32; 3],
+    /// Half-width of the box that smooths the final costmap (0: none).
+    pub smooth_radius_px: u32,
+    /// Pixels each clicked patch contributes to its terrain's likelihood, sampled on a grid
+    /// over the patch (a kernel density over the click's pixels, so that a patch holding two
+    /// looks, such as a road with its markings, matches both); 0: the patch's mean feature.
+    #[serde(default)]
+    pub kernel_samples: usize,
+}
+
+impl Default for AnchorConfig {
+    fn default() -> Self {
+        Self {
+            version: ANCHOR_CONFIG_VERSION,
+            features: FeatureConfig::default(),
+            latent_dim: 32,
+            init_scales: [7.0, 10.0, 5.0],
+            smooth_radius_px: 0,
+            kernel_samples: 0,
+        }
+    }
+}
+
+impl AnchorConfig {
+    /// Checks every field; the error names the field.
+    pub fn validate(&self) -> Result<()> {
+        if self.version != ANCHOR_CONFIG_VERSION {
+            return Err(Error::Config(format!(
+                "anchor config version {} is not supported (expected {ANCHOR_CONFIG_VERSION})",
+                self.version
+            )));
+        }
+        if self.latent_dim == 0 {
+            return Err(Error::Config("anchor latent_dim must be at least 1".into()));
+        }
+        if self.init_scales.iter().any(|s| !s.is_finite() || *s < 0.0) {
+            return Err(Error::Config(format!(
+                "anchor init_scales {:?} must be finite and >= 0",
+                self.init_scales
+            )));
+        }
+        let r = [
+            self.features.colour_radius_px,
+            self.features.spread_radius_px,
+            self.smooth_radius_px,
+        ];
+        if self.kernel_samples > 4096 {
+            return Err(Error::Config(format!(
+                "anchor kernel_samples {} must be at most 4096",
+                self.kernel_samples
+            )));
+        }
+        if r.iter().any(|&r| r > 64) {
+            return Err(Error::Config(format!(
+                "anchor radii {r:?} must be at most 64 pixels"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Where each block sits in a feature vector.
+    pub fn layout(&self) -> FeatureLayout {
+        FeatureLayout {
+            latent_dim: self.latent_dim,
+            latent_blocks: 1 + self.features.extra_latent_scales.len(),
+        }
+    }
+}
+
+/// The learned metric: `W` of shape `(dim, dim)`; the distance of features `a`, `b` is
+/// `|W (a - b)|^2`.
+#[derive(Debug, Clone)]
+pub struct AnchorNet {
+    config: AnchorConfig,
+    metric: Tensor,
+}
+
+impl AnchorNet {
+    /// The untrained metric: diagonal, each block at its [`AnchorConfig::init_scales`].
+    pub fn init(config: AnchorConfig) -> Result<Self> {
+        config.validate()?;
+        let layout = config.layout();
+        let dim = layout.dim();
+        let mut w = vec![0f32; dim * dim];
+        let [latent, colour, spread] = config.init_scales;
+        let per_block = latent / (layout.latent_blocks as f32).sqrt();
+        let mut blocks: Vec<_> = (0..layout.latent_blocks)
+            .map(|b| (layout.latent(b), per_block))
+            .collect();
+        blocks.push((layout.colour(), colour));
+        blocks.push((layout.spread(), spread));
+        for (range, s) in blocks {
+            for i in range {
+                w[i * dim + i] = s;
+            }
+        }
+        let metric = Tensor::from_vec(w, (dim, dim), &Device::Cpu)?;
+        Ok(Self { config, metric })
+    }
+
+    /// A network with this config and metric; errors when the metric's shape does not fit.
+    pub fn from_parts(config: AnchorConfig, metric: Tensor) -> Result<Self> {
+        config.validate()?;
+        let dim = config.layout().dim();
+        if metric.dims() != [dim, dim] {
+            return Err(Error::Config(format!(
+                "an anchor metric of shape {:?} for features of {dim} values",
+                metric.dims()
+            )));
+        }
+        Ok(Self {
+            config,
+            metric: metric.to_dtype(DType::F32)?,
+        })
+    }
+
+    /// Loads `anchor.json` and `anchor.safetensors` from a checkpoint directory.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let cfg_path = dir.join(ANCHOR_CONFIG_FILE);
+        let weights_path = dir.join(ANCHOR_WEIGHTS_FILE);
+        for p in [&cfg_path, &weights_path] {
+            if !p.is_file() {
+                return Err(Error::Checkpoint {
+                    path: dir.to_path_buf(),
+                    reason: format!(
+                        "no {}; point at a directory written by `cargo xtask train-anchor`",
+                        p.file_name()
+                            .map(|n| n.to_string_lossy())
+                            .unwrap_or_default()
+                    ),
+                });
+            }
+        }
+        let config: AnchorConfig = read_json(&cfg_path)?;
+        let mut tensors = candle_core::safetensors::load(&weights_path, &Device::Cpu)?;
+        let Some(metric) = tensors.remove(METRIC_NAME) else {
+            return Err(Error::Checkpoint {
+                path: dir.to_path_buf(),
+                reason: format!("{ANCHOR_WEIGHTS_FILE} has no tensor named {METRIC_NAME}"),
+            });
+        };
+        Self::from_parts(config, metric).map_err(|e| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            reason: e.to_string(),
+        })
+    }
+
+    /// Writes `anchor.json` and `anchor.safetensors` into `dir` (created), each atomically.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io("create", dir, e))?;
+        let mut map = HashMap::new();
+        map.insert(METRIC_NAME.to_string(), self.metric.clone());
+        save_safetensors_atomic(&map, &dir.join(ANCHOR_WEIGHTS_FILE))?;
+        let path = dir.join(ANCHOR_CONFIG_FILE);
+        let mut bytes = serde_json::to_vec_pretty(&self.config).map_err(|source| Error::Json {
+            path: path.clone(),
+            source,
+        })?;
+        bytes.push(b'\n');
+        write_atomic(&path, &bytes)
+    }
+
+    /// The config.
+    pub fn config(&self) -> &AnchorConfig {
+        &self.config
+    }
+
+    /// The metric matrix `(dim, dim)`.
+    pub fn metric(&self) -> &Tensor {
+        &self.metric
+    }
+
+    /// The metric as a trainable variable (a copy; see [`AnchorNet::from_parts`] to rebuild).
+    pub fn metric_var(&self) -> Result<Var> {
+        Ok(Var::from_tensor(&self.metric)?)
+    }
+
+    /// The costmap of `image` under `context`, encoding the image with `vae`.
+    pub fn costmap(
+        &self,
+        vae: &TinyAutoencoder,
+        image: &RgbImage,
+        context: &PreferenceContext,
+        bt: &BradleyTerry,
+    ) -> Result<Costmap> {
+        let latents = encode_image(vae, image)?;
+        self.costmap_from_latents(vae, image, &latents, context, bt)
+    }
+
+    /// [`AnchorNet::costmap`] for an image whose frozen latents `(1, h8, w8, c)` are known
+    /// (`vae` encodes the extra scales and file patches).
+    pub fn costmap_from_latents(
+        &self,
+        vae: &TinyAutoencoder,
+        image: &RgbImage,
+        latents: &Tensor,
+        context: &PreferenceContext,
+        bt: &BradleyTerry,
+    ) -> Result<Costmap> {
+        let (width, height) = image.dimensions();
+        context.validate(Some((width, height)))?;
+        let grid = LatentGrid::covering(latents, (width, height))?;
+        if grid.c != self.config.latent_dim {
+            return Err(Error::Input(format!(
+                "latents of {} channels for an anchor metric built for {}",
+                grid.c, self.config.latent_dim
+            )));
+        }
+        let (feats, centres) = describe(vae, image, latents, &self.config.features, None)?;
+        let nodes = ContextNodes::of(context);
+        let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
+        let unit = unit_costs(&estimate.terrains, &estimate.costs);
+        let mut atoms: Vec<f32> = Vec::new();
+        let mut atom_terrain = Vec::new();
+        for (patch, &terrain) in nodes.patches.iter().zip(&nodes.patch_terrain) {
+            for a in self.patch_atoms(vae, &feats, &centres, patch)? {
+                atoms.extend(a);
+                atom_terrain.push(terrain);
+            }
+        }
+        let groups = TerrainGroups::of(&atom_terrain);
+        let terrain_cost: Vec<f32> = groups
+            .terrains
+            .iter()
+            .map(|t| unit.get(t).copied().unwrap_or(0.5))
+            .collect();
+        let dim = feats.layout().dim();
+        let n = feats.width() * feats.height();
+        let x = Tensor::from_slice(feats.as_slice(), (n, dim), &Device::Cpu)?;
+        let protos = Tensor::from_vec(atoms, (atom_terrain.len(), dim), &Device::Cpu)?;
+        let e = x.matmul(&self.metric.t()?)?;
+        let p = protos.matmul(&self.metric.t()?)?;
+        let c = Tensor::from_slice(&terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
+        let mut costs = Vec::with_capacity(n);
+        // Pixels a block at a time, so the (pixels x patches) logits stay small.
+        let block = 1 << 16;
+        for start in (0..n).step_by(block) {
+            let len = block.min(n - start);
+            let logits = groups.terrain_logits(&embedded_logits(&e.narrow(0, start, len)?, &p)?)?;
+            let prob = candle_nn::ops::softmax_last_dim(&logits)?;
+            costs.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
+        }
+        let costs = smooth(
+            costs,
+            width as usize,
+            height as usize,
+            self.config.smooth_radius_px,
+        );
+        Ok(Costmap {
+            width,
+            height,
+            costs,
+        })
+    }
+
+    /// What a patch contributes to its terrain's likelihood: its mean feature, or
+    /// [`AnchorConfig::kernel_samples`] of its pixels on a grid. A patch file (encoded with
+    /// `vae`, centred on this image's latent mean) gives its mean feature.
+    fn patch_atoms(
+        &self,
+        vae: &TinyAutoencoder,
+        feats: &PixelFeatures,
+        centres: &[Vec<f32>],
+        patch: &Patch,
+    ) -> Result<Vec<Vec<f32>>> {
+        match patch {
+            Patch::Rect {
+                x,
+                y,
+                width,
+                height,
+            } => {
+                let (x, y, w, h) = (*x as usize, *y as usize, *width as usize, *height as usize);
+                if self.config.kernel_samples == 0 {
+                    return Ok(vec![feats.rect_mean(x, y, w, h)]);
+                }
+                Ok(feats.rect_samples(x, y, w, h, self.config.kernel_samples))
+            }
+            Patch::File { path } => {
+                let img = image::open(path)
+                    .map_err(|source| Error::Image {
+                        path: path.to_path_buf(),
+                        source,
+                    })?
+                    .to_rgb8();
+                let latents = encode_image(vae, &img)?;
+                let (f, _) = describe(vae, &img, &latents, &self.config.features, Some(centres))?;
+                Ok(vec![f.rect_mean(0, 0, f.width(), f.height())])
+            }
+        }
+    }
+}
+
+/// Minus the squared metric distance of every row of `x` `(n, dim)` to every prototype
+/// `(k, dim)`: `(n, k)`. Differentiable in all three inputs.
+pub(crate) fn patch_logits(x: &Tensor, protos: &Tensor, metric: &Tensor) -> Result<Tensor> {
+    let e = x.matmul(&metric.t()?)?;
+    let p = protos.matmul(&metric.t()?)?;
+    embedded_logits(&e, &p)
+}
+
+/// Minus the squared distance of every embedded pixel `e` `(n, d)` to every embedded prototype
+/// `p` `(k, d)`: `(n, k)`.
+pub(crate) fn embedded_logits(e: &Tensor, p: &Tensor) -> Result<Tensor> {
+    let e2 = e.sqr()?.sum_keepdim(1)?;
+    let p2 = p.sqr()?.sum_keepdim(1)?.t()?;
+    let cross = e.matmul(&p.t()?)?;
+    Ok(cross
+        .affine(2.0, 0.0)?
+        .broadcast_sub(&e2)?
+        .broadcast_sub(&p2)?)
+}
+
+/// The patches of a context grouped by terrain: a terrain's logit is the log of the mean of
+/// its patches' likelihoods (a mixture over its clicks).
+#[derive(Debug, Clone)]
+pub(crate) struct TerrainGroups {
+    /// Distinct terrain ids, in order of first appearance.
+    pub(crate) terrains: Vec<u32>,
+    /// For each terrain, the indices of its patches.
+    members: Vec<Vec<usize>>,
+}
+
+impl TerrainGroups {
+    pub(crate) fn of(patch_terrain: &[u32]) -> Self {
+        let mut terrains: Vec<u32> = Vec::new();
+        let mut members: Vec<Vec<usize>> = Vec::new();
+        for (i, t) in patch_terrain.iter().enumerate() {
+            match terrains.iter().position(|u| u == t) {
+                Some(j) => members[j].push(i),
+                None => {
+                    terrains.push(*t);
+                    members.push(vec![i]);
+                }
+            }
+        }
+        Self { terrains, members }
+    }
+
+    /// The index of a terrain id in [`TerrainGroups::terrains`].
+    pub(crate) fn index_of(&self, terrain: u32) -> Option<usize> {
+        self.terrains.iter().position(|&t| t == terrain)
+    }
+
+    /// Per-terrain logits `(n, terrains)` from per-patch logits `(n, patches)`.
+    pub(crate) fn terrain_logits(&self, patch_logits: &Tensor) -> Result<Tensor> {
+        if self.members.iter().all(|m| m.len() == 1) {
+            let order: Vec<u32> = self.members.iter().map(|m| m[0] as u32).collect();
+            let idx = Tensor::from_vec(order, self.members.len(), patch_logits.device())?;
+            return Ok(patch_logits.index_select(&idx, 1)?);
+        }
+        let mut cols = Vec::with_capacity(self.members.len());
+        for m in &self.members {
+            let idx: Vec<u32> = m.iter().map(|&i| i as u32).collect();
+            let sel = patch_logits
+                .index_select(&Tensor::from_vec(idx, m.len(), patch_logits.device())?, 1)?;
+            let max = sel.max_keepdim(1)?.detach();
+            let lse = sel
+                .broadcast_sub(&max)?
+                .exp()?
+                .mean_keepdim(1)?
+                .log()?
+                .broadcast_add(&max)?;
+            cols.push(lse);
+        }
+        Ok(Tensor::cat(&cols, 1)?)
+    }
+}
+
+/// The costmap smoothed by a `(2 r + 1)^2` box (clipped at the borders).
+fn smooth(costs: Vec<f32>, width: usize, height: usize, radius: u32) -> Vec<f32> {
+    if radius == 0 {
+        return costs;
+    }
+    let rgb: Vec<f32> = costs.iter().flat_map(|&c| [c, c, c]).collect();
+    box_mean(&rgb, width, height, radius as usize)
+        .chunks_exact(3)
+        .map(|c| c[0])
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn logits_are_minus_squared_metric_distances() {
+        let x = Tensor::new(&[[0f32, 0.0], [1.0, 2.0]], &Device::Cpu).expect("x");
+        let p = Tensor::new(&[[1f32, 0.0]], &Device::Cpu).expect("p");
+        let w = Tensor::new(&[[2f32, 0.0], [0.0, 1.0]], &Device::Cpu).expect("w");
+        let l = patch_logits(&x, &p, &w)
+            .and_then(|t| Ok(t.to_vec2::<f32>()?))
+            .expect("logits");
+        // (0,0) to (1,0): W d = (-2, 0) -> 4; (1,2) to (1,0): W d = (0, 2) -> 4.
+        assert!((l[0][0] + 4.0).abs() < 1e-5 && (l[1][0] + 4.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn terrain_logits_mix_a_terrains_patches() {
+        let groups = TerrainGroups::of(&[5, 7, 5]);
+        assert_eq!(groups.terrains, vec![5, 7]);
+        assert_eq!(groups.index_of(7), Some(1));
+        let l = Tensor::new(&[[0f32, -1.0, -2.0]], &Device::Cpu).expect("l");
+        let t = groups
+            .terrain_logits(&l)
+            .and_then(|t| Ok(t.to_vec2::<f32>()?))
+            .expect("terrain logits");
+        let want = ((1.0f32 + (-2.0f32).exp()) / 2.0).ln();
+        assert!((t[0][0] - want).abs() < 1e-5 && (t[0][1] + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn init_is_diagonal_with_block_scales_and_config_round_trips() {
+        let cfg = AnchorConfig {
+            latent_dim: 2,
+            init_scales: [3.0, 2.0, 1.0],
+            ..AnchorConfig::default()
+        };
+        let net = AnchorNet::init(cfg.clone()).expect("init");
+        let w = net.metric().to_vec2::<f32>().expect("metric");
+        assert_eq!(w.len(), 8);
+        assert_eq!((w[0][0], w[2][2], w[5][5], w[0][1]), (3.0, 2.0, 1.0, 0.0));
+        let dir = tempfile::tempdir().expect("tmp");
+        net.save(dir.path()).expect("save");
+        let back = AnchorNet::load(dir.path()).expect("load");
+        assert_eq!(back.config(), &cfg);
+        assert_eq!(back.metric().to_vec2::<f32>().expect("metric"), w);
+        assert!(AnchorNet::from_parts(
+            cfg,
+            Tensor::zeros((3, 3), DType::F32, &Device::Cpu).expect("z")
+        )
+        .is_err());
+    }
+}

@@ -1,0 +1,554 @@
+//! Training the context-anchored metric on synthetic scenes: the scenes are drawn with
+//! spacer-synth, degraded the way real surveys differ (blur, noise, JPEG), encoded once by the
+//! frozen encoder, and reduced to sampled pixels with their true terrain; the metric is then
+//! fitted by AdamW on a per-pixel cross-entropy plus the expected-cost error, with a
+//! caller-supplied validation (real labelled images) choosing the checkpoint kept.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch};
+use spacer_synth::{generate_scene, SynthConfig, TextureBank};
+
+use super::features::describe;
+use super::net::{patch_logits, AnchorConfig, AnchorNet, TerrainGroups};
+use crate::autoencoder::TinyAutoencoder;
+use crate::checkpoint::read_json;
+use crate::latent_cache::write_atomic;
+use crate::nearest_patch::{encode_image, unit_costs, ContextNodes, LatentGrid};
+use crate::optim::{AdamW, AdamWParams};
+use crate::{Error, Result};
+
+/// Version of [`AnchorTrainConfig`].
+pub const ANCHOR_TRAIN_CONFIG_VERSION: u32 = 1;
+
+/// Degradations applied to a synthetic scene before it is encoded, each drawn per scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Degrade {
+    /// Largest Gaussian blur sigma in pixels (drawn uniformly from 0).
+    pub blur_sigma_max: f32,
+    /// Largest standard deviation of additive Gaussian noise, on [0, 1] intensities.
+    pub noise_max: f32,
+    /// Share of scenes that go through a JPEG round trip.
+    pub jpeg_share: f32,
+    /// Lowest JPEG quality drawn (up to 95).
+    pub jpeg_quality_min: u8,
+}
+
+impl Default for Degrade {
+    fn default() -> Self {
+        Self {
+            blur_sigma_max: 1.2,
+            noise_max: 0.03,
+            jpeg_share: 0.5,
+            jpeg_quality_min: 40,
+        }
+    }
+}
+
+/// A training run of the anchored metric (`train_config.json` beside its checkpoints).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnchorTrainConfig {
+    /// Format version, [`ANCHOR_TRAIN_CONFIG_VERSION`].
+    pub version: u32,
+    /// The network and its initial metric.
+    pub anchor: AnchorConfig,
+    /// The synthetic scenes.
+    pub synth: SynthConfig,
+    /// The degradations of each scene.
+    pub degrade: Degrade,
+    /// Scenes drawn (each once).
+    pub scenes: usize,
+    /// Pixels sampled per scene.
+    pub pixels_per_scene: usize,
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Scenes per step.
+    pub batch_scenes: usize,
+    /// AdamW learning rate.
+    pub lr: f64,
+    /// Weight of the per-pixel cross-entropy of the terrain assignment.
+    pub ce_weight: f64,
+    /// Weight of the per-pixel absolute error of the expected cost.
+    pub cost_weight: f64,
+    /// Validate (and checkpoint) every this many steps.
+    pub val_every: u64,
+    /// Seed of the scenes, their degradations and the batches.
+    pub seed: u64,
+}
+
+impl Default for AnchorTrainConfig {
+    fn default() -> Self {
+        let mut synth = SynthConfig {
+            size_px: 192,
+            ..SynthConfig::default()
+        };
+        synth.augment.scale_min = 0.5;
+        synth.augment.scale_max = 3.0;
+        synth.augment.brightness_jitter = 0.2;
+        synth.augment.contrast_jitter = 0.2;
+        synth.augment.channel_jitter = 0.08;
+        Self {
+            version: ANCHOR_TRAIN_CONFIG_VERSION,
+            anchor: AnchorConfig::default(),
+            synth,
+            degrade: Degrade::default(),
+            scenes: 1200,
+            pixels_per_scene: 1024,
+            steps: 3000,
+            batch_scenes: 8,
+            lr: 0.02,
+            ce_weight: 1.0,
+            cost_weight: 4.0,
+            val_every: 250,
+            seed: 0,
+        }
+    }
+}
+
+impl AnchorTrainConfig {
+    /// Checks every field.
+    pub fn validate(&self) -> Result<()> {
+        if self.version != ANCHOR_TRAIN_CONFIG_VERSION {
+            return Err(Error::Config(format!(
+                "anchor train config version {} is not supported (expected {ANCHOR_TRAIN_CONFIG_VERSION})",
+                self.version
+            )));
+        }
+        self.anchor.validate()?;
+        self.synth
+            .validate()
+            .map_err(|e| Error::Config(e.to_string()))?;
+        let positive = [
+            ("scenes", self.scenes),
+            ("pixels_per_scene", self.pixels_per_scene),
+            ("batch_scenes", self.batch_scenes),
+        ];
+        for (name, v) in positive {
+            if v == 0 {
+                return Err(Error::Config(format!("{name} must be at least 1")));
+            }
+        }
+        if self.val_every == 0 {
+            return Err(Error::Config("val_every must be at least 1".into()));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(Error::Config(format!(
+                "lr {} must be finite and > 0",
+                self.lr
+            )));
+        }
+        if !(self.ce_weight >= 0.0 && self.cost_weight >= 0.0)
+            || self.ce_weight + self.cost_weight <= 0.0
+        {
+            return Err(Error::Config(
+                "ce_weight and cost_weight must be >= 0 and not both 0".into(),
+            ));
+        }
+        let d = &self.degrade;
+        if !(0.0..=1.0).contains(&d.jpeg_share)
+            || d.jpeg_quality_min > 95
+            || d.jpeg_quality_min == 0
+        {
+            return Err(Error::Config(format!(
+                "degrade: jpeg_share {} must be in [0, 1] and jpeg_quality_min {} in 1..=95",
+                d.jpeg_share, d.jpeg_quality_min
+            )));
+        }
+        if !(d.blur_sigma_max >= 0.0 && d.noise_max >= 0.0) {
+            return Err(Error::Config("degrade: blur and noise must be >= 0".into()));
+        }
+        Ok(())
+    }
+}
+
+/// One training scene reduced to what the metric sees.
+#[derive(Debug, Clone)]
+pub struct AnchorSample {
+    /// Sampled pixels' features, `pixels x dim`, row-major.
+    feats: Vec<f32>,
+    /// Each sampled pixel's terrain, as an index into the groups' terrains.
+    labels: Vec<u32>,
+    /// The context patches' mean features, `patches x dim`.
+    protos: Vec<f32>,
+    /// The patches grouped by terrain.
+    groups: TerrainGroups,
+    /// The [0, 1] cost of each terrain of the groups.
+    costs: Vec<f32>,
+}
+
+/// The training scenes of a config, reduced to [`AnchorSample`]s (scenes whose context leaves
+/// too few pixels are skipped). Deterministic in the config.
+pub fn build_anchor_samples(
+    vae: &TinyAutoencoder,
+    bank: &TextureBank,
+    cfg: &AnchorTrainConfig,
+    mut on_scene: impl FnMut(usize),
+) -> Result<Vec<AnchorSample>> {
+    cfg.validate()?;
+    let bt = BradleyTerry::new(cfg.synth.beta)?;
+    let mut out = Vec::with_capacity(cfg.scenes);
+    for i in 0..cfg.scenes {
+        let scene = generate_scene(bank, &cfg.synth, cfg.seed, i as u64)
+            .map_err(|e| Error::Dataset(e.to_string()))?;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_a1c4);
+        rng.set_stream(i as u64);
+        let image = degrade(&scene.image, &cfg.degrade, &mut rng)?;
+        let latents = encode_image(vae, &image)?;
+        LatentGrid::covering(&latents, image.dimensions())?;
+        let (feats, _) = describe(vae, &image, &latents, &cfg.anchor.features, None)?;
+        let nodes = ContextNodes::of(&scene.context);
+        let estimate = infer_costs(&nodes.terrain_pairs, &bt, &InferenceConfig::default())?;
+        let unit = unit_costs(&estimate.terrains, &estimate.costs);
+        let groups = TerrainGroups::of(&nodes.patch_terrain);
+        let mut protos = Vec::new();
+        for patch in &nodes.patches {
+            let Patch::Rect {
+                x,
+                y,
+                width,
+                height,
+            } = patch
+            else {
+                return Err(Error::Dataset(
+                    "anchored training needs scene patches (patch_source \"scene\")".into(),
+                ));
+            };
+            protos.extend(feats.rect_mean(
+                *x as usize,
+                *y as usize,
+                *width as usize,
+                *height as usize,
+            ));
+        }
+        let costs: Vec<f32> = groups
+            .terrains
+            .iter()
+            .map(|t| unit.get(t).copied().unwrap_or(0.5))
+            .collect();
+        let labels = scene.labels.labels();
+        let eligible: Vec<(usize, u32)> = labels
+            .iter()
+            .enumerate()
+            .filter_map(|(p, &l)| groups.index_of(u32::from(l)).map(|k| (p, k as u32)))
+            .collect();
+        on_scene(i);
+        if groups.terrains.len() < 2 || eligible.len() < cfg.pixels_per_scene / 4 {
+            continue;
+        }
+        let dim = feats.layout().dim();
+        let mut sample_feats = Vec::with_capacity(cfg.pixels_per_scene * dim);
+        let mut sample_labels = Vec::with_capacity(cfg.pixels_per_scene);
+        for _ in 0..cfg.pixels_per_scene {
+            let (p, k) = eligible[rng.gen_range(0..eligible.len())];
+            sample_feats.extend_from_slice(feats.pixel(p));
+            sample_labels.push(k);
+        }
+        out.push(AnchorSample {
+            feats: sample_feats,
+            labels: sample_labels,
+            protos,
+            groups,
+            costs,
+        });
+    }
+    Ok(out)
+}
+
+/// Blur, noise and a JPEG round trip, as drawn for this scene.
+fn degrade(image: &RgbImage, d: &Degrade, rng: &mut ChaCha8Rng) -> Result<RgbImage> {
+    let sigma = rng.gen_range(0.0..=d.blur_sigma_max.max(0.0));
+    let noise = rng.gen_range(0.0..=d.noise_max.max(0.0));
+    let jpeg = rng.gen::<f32>() < d.jpeg_share;
+    let quality = rng.gen_range(d.jpeg_quality_min..=95u8.max(d.jpeg_quality_min));
+    let mut img = if sigma > 0.05 {
+        image::imageops::blur(image, sigma)
+    } else {
+        image.clone()
+    };
+    if noise > 0.0 {
+        let normal = |rng: &mut ChaCha8Rng| -> f32 {
+            // Box-Muller.
+            let u1: f32 = rng.gen_range(f32::EPSILON..1.0);
+            let u2: f32 = rng.gen();
+            (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+        };
+        for v in img.iter_mut() {
+            let x = f32::from(*v) / 255.0 + noise * normal(rng);
+            *v = (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+        }
+    }
+    if jpeg {
+        let mut bytes = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality)
+            .encode_image(&img)
+            .map_err(|e| Error::Input(format!("jpeg round trip: {e}")))?;
+        img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg)
+            .map_err(|e| Error::Input(format!("jpeg round trip: {e}")))?
+            .to_rgb8();
+    }
+    Ok(img)
+}
+
+/// The loss of one scene: `(ce_weight * CE + cost_weight * |E[cost] - cost|, CE, cost error)`.
+fn scene_loss(
+    s: &AnchorSample,
+    metric: &Tensor,
+    dim: usize,
+    cfg: &AnchorTrainConfig,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let dev = Device::Cpu;
+    let n = s.labels.len();
+    let x = Tensor::from_slice(&s.feats, (n, dim), &dev)?;
+    let protos = Tensor::from_slice(&s.protos, (s.protos.len() / dim, dim), &dev)?;
+    let logits = s
+        .groups
+        .terrain_logits(&patch_logits(&x, &protos, metric)?)?;
+    let logp = candle_nn::ops::log_softmax(&logits, 1)?;
+    let labels = Tensor::from_slice(&s.labels, n, &dev)?;
+    let ce = logp.gather(&labels.unsqueeze(1)?, 1)?.mean_all()?.neg()?;
+    let k = s.costs.len();
+    let costs = Tensor::from_slice(&s.costs, (k, 1), &dev)?;
+    let expected = logp.exp()?.matmul(&costs)?.squeeze(1)?;
+    let truth: Vec<f32> = s.labels.iter().map(|&l| s.costs[l as usize]).collect();
+    let truth = Tensor::from_vec(truth, n, &dev)?;
+    let cost_err = (expected - truth)?.abs()?.mean_all()?;
+    let total = ((&ce * cfg.ce_weight)? + (&cost_err * cfg.cost_weight)?)?;
+    Ok((total, ce, cost_err))
+}
+
+/// One line of `log.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AnchorLogRecord {
+    /// Steps done.
+    pub step: u64,
+    /// Mean training loss since the previous record.
+    pub loss: f64,
+    /// Mean cross-entropy since the previous record.
+    pub ce: f64,
+    /// Mean expected-cost error since the previous record.
+    pub cost_err: f64,
+    /// The validation score at this step (lower is better), where one was taken.
+    pub val: Option<f64>,
+}
+
+/// `state.json` of a training run: the step, the best validation so far and its step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct AnchorTrainState {
+    step: u64,
+    best_val: Option<f64>,
+    best_step: Option<u64>,
+}
+
+/// What a training run produced.
+#[derive(Debug, Clone)]
+pub struct AnchorTrainReport {
+    /// The kept network (best validation; the last step without a validation).
+    pub best: AnchorNet,
+    /// Its validation score.
+    pub best_val: Option<f64>,
+    /// Its step.
+    pub best_step: u64,
+    /// Every log record of this run, in order.
+    pub log: Vec<AnchorLogRecord>,
+}
+
+/// Subfolder of the run directory with the last state (resumable).
+pub const ANCHOR_LAST_DIR: &str = "last";
+/// Subfolder of the run directory with the best-validated network.
+pub const ANCHOR_BEST_DIR: &str = "best";
+
+/// Trains the metric on `samples`. `validate` scores a network (lower is better; it is called
+/// at step 0, every `val_every` steps and at the end) and the best-scoring one is kept in
+/// `out/best`; `out/last` holds the latest state, from which a rerun resumes exactly.
+pub fn train_anchor(
+    samples: &[AnchorSample],
+    cfg: &AnchorTrainConfig,
+    out: &Path,
+    validate: &mut dyn FnMut(&AnchorNet) -> Result<f64>,
+) -> Result<AnchorTrainReport> {
+    cfg.validate()?;
+    if samples.is_empty() {
+        return Err(Error::Dataset("no usable training scenes".into()));
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
+    let cfg_path = out.join("train_config.json");
+    let mut cfg_bytes = serde_json::to_vec_pretty(cfg).map_err(|source| Error::Json {
+        path: cfg_path.clone(),
+        source,
+    })?;
+    cfg_bytes.push(b'\n');
+    write_atomic(&cfg_path, &cfg_bytes)?;
+
+    let last = out.join(ANCHOR_LAST_DIR);
+    let best_dir = out.join(ANCHOR_BEST_DIR);
+    let dim = cfg.anchor.layout().dim();
+    let (net, mut state, opt_state) = match read_json::<AnchorTrainState>(&last.join("state.json"))
+    {
+        Ok(state) => {
+            let net = AnchorNet::load(&last)?;
+            let opt =
+                candle_core::safetensors::load(last.join("optimizer.safetensors"), &Device::Cpu)?;
+            tracing::info!(step = state.step, "resuming the anchored metric");
+            (net, state, Some(opt))
+        }
+        Err(_) => (
+            AnchorNet::init(cfg.anchor.clone())?,
+            AnchorTrainState {
+                step: 0,
+                best_val: None,
+                best_step: None,
+            },
+            None,
+        ),
+    };
+    let var = net.metric_var()?;
+    let mut opt = AdamW::new(
+        vec![("metric".to_string(), var.clone())],
+        AdamWParams {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        },
+    )?;
+    if let Some(s) = &opt_state {
+        opt.restore(s, state.step)?;
+    }
+    let mut best = if state.best_step.is_some() {
+        AnchorNet::load(&best_dir)?
+    } else {
+        net.clone()
+    };
+    let mut log = Vec::new();
+    let log_path = out.join("log.jsonl");
+    let mut sums = (0f64, 0f64, 0f64, 0u64);
+    let snapshot =
+        |var: &candle_core::Var| AnchorNet::from_parts(cfg.anchor.clone(), var.as_tensor().copy()?);
+    if state.step == 0 {
+        let v = validate(&net)?;
+        state.best_val = Some(v);
+        state.best_step = Some(0);
+        best = net.clone();
+        best.save(&best_dir)?;
+        let rec = AnchorLogRecord {
+            step: 0,
+            loss: f64::NAN,
+            ce: f64::NAN,
+            cost_err: f64::NAN,
+            val: Some(v),
+        };
+        append_log(&log_path, &rec)?;
+        log.push(rec);
+    }
+    while state.step < cfg.steps {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xba7c_4e5);
+        rng.set_stream(state.step);
+        let mut total: Option<Tensor> = None;
+        let (mut ce_sum, mut cost_sum) = (0f64, 0f64);
+        for _ in 0..cfg.batch_scenes {
+            let s = &samples[rng.gen_range(0..samples.len())];
+            let (l, ce, c) = scene_loss(s, var.as_tensor(), dim, cfg)?;
+            ce_sum += f64::from(ce.to_scalar::<f32>()?);
+            cost_sum += f64::from(c.to_scalar::<f32>()?);
+            total = Some(match total {
+                Some(t) => (t + l)?,
+                None => l,
+            });
+        }
+        let Some(total) = total else {
+            return Err(Error::Config("batch_scenes must be at least 1".into()));
+        };
+        let loss = (total / cfg.batch_scenes as f64)?;
+        let loss_value = f64::from(loss.to_scalar::<f32>()?);
+        if !loss_value.is_finite() {
+            return Err(Error::Config(format!(
+                "the anchored metric's loss diverged at step {} ({loss_value}); lower lr",
+                state.step
+            )));
+        }
+        let grads = loss.backward()?;
+        opt.step(&[grads.get(var.as_tensor()).cloned()], cfg.lr)?;
+        state.step += 1;
+        sums.0 += loss_value;
+        sums.1 += ce_sum / cfg.batch_scenes as f64;
+        sums.2 += cost_sum / cfg.batch_scenes as f64;
+        sums.3 += 1;
+        if state.step % cfg.val_every == 0 || state.step == cfg.steps {
+            let current = snapshot(&var)?;
+            let v = validate(&current)?;
+            if state.best_val.is_none_or(|b| v < b) {
+                state.best_val = Some(v);
+                state.best_step = Some(state.step);
+                best = current.clone();
+                best.save(&best_dir)?;
+            }
+            let n = sums.3.max(1) as f64;
+            let rec = AnchorLogRecord {
+                step: state.step,
+                loss: sums.0 / n,
+                ce: sums.1 / n,
+                cost_err: sums.2 / n,
+                val: Some(v),
+            };
+            tracing::info!(
+                step = rec.step,
+                loss = rec.loss,
+                ce = rec.ce,
+                cost_err = rec.cost_err,
+                val = v,
+                "anchored metric"
+            );
+            append_log(&log_path, &rec)?;
+            log.push(rec);
+            sums = (0.0, 0.0, 0.0, 0);
+            save_last(&last, &current, &opt, &state)?;
+        }
+    }
+    Ok(AnchorTrainReport {
+        best,
+        best_val: state.best_val,
+        best_step: state.best_step.unwrap_or(0),
+        log,
+    })
+}
+
+/// The latest network, optimiser and state, written to `<dir>.tmp` and renamed to `dir`.
+fn save_last(dir: &Path, net: &AnchorNet, opt: &AdamW, state: &AnchorTrainState) -> Result<()> {
+    let tmp = PathBuf::from(format!("{}.tmp", dir.display()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("remove", &tmp, e))?;
+    }
+    net.save(&tmp)?;
+    candle_core::safetensors::save(&opt.state_tensors(), tmp.join("optimizer.safetensors"))?;
+    let path = tmp.join("state.json");
+    let bytes = serde_json::to_vec_pretty(state).map_err(|source| Error::Json {
+        path: path.clone(),
+        source,
+    })?;
+    write_atomic(&path, &bytes)?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| Error::io("remove", dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| Error::io("rename", &tmp, e))
+}
+
+fn append_log(path: &Path, rec: &AnchorLogRecord) -> Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| Error::io("open", path, e))?;
+    let line = serde_json::to_string(rec).map_err(|source| Error::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    writeln!(f, "{line}").map_err(|e| Error::io("write", path, e))
+}
