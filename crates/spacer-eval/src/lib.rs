@@ -23,6 +23,7 @@ mod records;
 mod report;
 mod run;
 mod segmentation;
+mod selection;
 mod settings;
 
 pub use clicks::{
@@ -54,6 +55,10 @@ pub use records::{
 pub use report::{render_markdown, spacer_losses, RunSettings};
 pub use run::{run_eval, EvalConfig, EvalOutcome, EVAL_SETS};
 pub use segmentation::{SegConfig, SegmentationBaseline};
+pub use selection::{
+    SelectionConfig, SelectionData, SelectionMethod, SelectionScore, SetScore, RANDOM_MIN_SHARE,
+    RANDOM_STRENGTHS,
+};
 pub use settings::{
     crop_class_for, environments, ignored_classes_for, orderings_for, ClassCosts, Environment,
     Ordering, PreferenceSetting, FIGURE_SWEEP_STRENGTHS, Q1_STRENGTHS, Q2_SWEEP_STRENGTHS,
