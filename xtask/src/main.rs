@@ -9,6 +9,7 @@ mod plan;
 mod refine_args;
 mod synth;
 mod train;
+mod train_anchor;
 
 use std::path::PathBuf;
 
@@ -27,6 +28,8 @@ enum Task {
     Synth(synth::Args),
     /// Train the SPACER model on a synthetic set, or evaluate a checkpoint (`--eval-only`).
     Train(train::Args),
+    /// Train SPACER's context-anchored metric, choosing the checkpoint on real validation sets.
+    TrainAnchor(train_anchor::Args),
     /// Run the paper's experiments on real labelled maps and write docs/results.
     Eval(eval::Args),
     /// Plan a path over a costmap with the angular-lattice A*.
@@ -58,6 +61,7 @@ fn main() -> anyhow::Result<()> {
     match cli.task {
         Task::Synth(args) => synth::run(args),
         Task::Train(args) => train::run(args),
+        Task::TrainAnchor(args) => train_anchor::run(args),
         Task::Eval(args) => eval::run(args),
         Task::Plan(args) => plan::run(args),
         Task::Bench(args) => bench::run(args),

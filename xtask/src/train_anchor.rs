@@ -1,0 +1,257 @@
+//! `cargo xtask train-anchor`: train SPACER's context-anchored metric on synthetic scenes,
+//! choosing the checkpoint on real labelled validation images (`../shared/val`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use spacer_eval::{SelectionConfig, SelectionData, SelectionScore};
+use spacer_model::{AnchorNet, AnchorTrainConfig, TinyAutoencoder};
+use spacer_prefs::BradleyTerry;
+
+/// Arguments of this task.
+#[derive(clap::Args)]
+pub(crate) struct Args {
+    /// Output folder: train_config.json, log.jsonl, best/ and last/ (resumes from last/).
+    #[arg(long, default_value = "data/runs/anchor")]
+    out: PathBuf,
+    /// Training config (JSON, `spacer_model::AnchorTrainConfig`); the flags below override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Folder of training texture photos (default: $SPACER_TEXTURES/train, then
+    /// ../shared/textures/train).
+    #[arg(long)]
+    textures: Option<PathBuf>,
+    /// Folder of real labelled validation sets (default: ../shared/val).
+    #[arg(long)]
+    val_dir: Option<PathBuf>,
+    /// Folder with the taef2 weights (else `SPACER_VAE_DIR`, the cache, a download).
+    #[arg(long)]
+    vae: Option<PathBuf>,
+    /// Synthetic scenes drawn.
+    #[arg(long)]
+    scenes: Option<usize>,
+    /// Optimiser steps (0: only score the initial metric).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Validate every this many steps.
+    #[arg(long)]
+    val_every: Option<u64>,
+    /// Learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Seed of the scenes and batches.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Initial metric scales of the latent, colour and spread blocks, e.g. `7,10,5`.
+    #[arg(long, value_delimiter = ',')]
+    init_scales: Option<Vec<f32>>,
+    /// Half-width of the final costmap smoothing box.
+    #[arg(long)]
+    smooth: Option<u32>,
+    /// Half-width of the colour box.
+    #[arg(long)]
+    colour_radius: Option<u32>,
+    /// Half-width of the spread box.
+    #[arg(long)]
+    spread_radius: Option<u32>,
+    /// Extra scales the image is encoded at (each one more latent block), e.g. `0.5`.
+    #[arg(long, value_delimiter = ',')]
+    extra_scales: Option<Vec<f32>>,
+    /// Pixels per clicked patch in the terrain likelihood (0: the patch's mean).
+    #[arg(long)]
+    kernel_samples: Option<usize>,
+    /// Weight of the expected-cost error in the loss.
+    #[arg(long)]
+    cost_weight: Option<f64>,
+    /// Write the best checkpoint to this folder as well (e.g. data/checkpoints/spacer-anchored).
+    #[arg(long)]
+    ship: Option<PathBuf>,
+}
+
+fn shared_or(flag: Option<PathBuf>, env: &str, sub: &str, tail: &str) -> PathBuf {
+    flag.or_else(|| std::env::var_os(env).map(|p| PathBuf::from(p).join(tail)))
+        .unwrap_or_else(|| crate::project_root().join("../shared").join(sub).join(tail))
+}
+
+fn config_of(args: &Args) -> anyhow::Result<AnchorTrainConfig> {
+    let mut cfg = match &args.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
+        }
+        None => AnchorTrainConfig::default(),
+    };
+    if let Some(v) = args.scenes {
+        cfg.scenes = v;
+    }
+    if let Some(v) = args.steps {
+        cfg.steps = v;
+    }
+    if let Some(v) = args.val_every {
+        cfg.val_every = v;
+    }
+    if let Some(v) = args.lr {
+        cfg.lr = v;
+    }
+    if let Some(v) = args.seed {
+        cfg.seed = v;
+    }
+    if let Some(v) = &args.init_scales {
+        let [a, b, c] = v[..] else {
+            anyhow::bail!("--init-scales takes three numbers (latent, colour, spread), got {v:?}");
+        };
+        cfg.anchor.init_scales = [a, b, c];
+    }
+    if let Some(v) = args.smooth {
+        cfg.anchor.smooth_radius_px = v;
+    }
+    if let Some(v) = args.colour_radius {
+        cfg.anchor.features.colour_radius_px = v;
+    }
+    if let Some(v) = args.spread_radius {
+        cfg.anchor.features.spread_radius_px = v;
+    }
+    if let Some(v) = &args.extra_scales {
+        cfg.anchor.features.extra_latent_scales = v.clone();
+    }
+    if let Some(v) = args.kernel_samples {
+        cfg.anchor.kernel_samples = v;
+    }
+    if let Some(v) = args.cost_weight {
+        cfg.cost_weight = v;
+    }
+    cfg.validate().context("the training config")?;
+    Ok(cfg)
+}
+
+/// Scores a network on the selection cases.
+fn score(
+    data: &SelectionData,
+    vae: &TinyAutoencoder,
+    net: &AnchorNet,
+    bt: &BradleyTerry,
+) -> anyhow::Result<SelectionScore> {
+    Ok(data.score(&|image, latents, context| {
+        net.costmap_from_latents(vae, image, latents, context, bt)
+            .map(|c| c.costs)
+            .map_err(|e| e.to_string())
+    })?)
+}
+
+fn nearest_patch_score(
+    data: &SelectionData,
+    vae: &TinyAutoencoder,
+    bt: &BradleyTerry,
+) -> anyhow::Result<SelectionScore> {
+    Ok(data.score(&|image, latents, context| {
+        spacer_model::nearest_patch_costmap_from_latents(
+            vae,
+            latents,
+            image.dimensions(),
+            context,
+            bt,
+        )
+        .map(|c| c.costs)
+        .map_err(|e| e.to_string())
+    })?)
+}
+
+pub(crate) fn run(args: Args) -> anyhow::Result<()> {
+    let root = crate::project_root();
+    let cfg = config_of(&args)?;
+    let abs = |p: &Path| {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            root.join(p)
+        }
+    };
+    let out = abs(&args.out);
+    let textures = shared_or(
+        args.textures.clone(),
+        "SPACER_TEXTURES",
+        "textures",
+        "train",
+    );
+    let val_dir = args
+        .val_dir
+        .clone()
+        .unwrap_or_else(|| root.join("../shared/val"));
+    let weights = spacer_model::VaeWeights::resolve(args.vae.as_deref())
+        .context("resolving the taef2 autoencoder weights")?;
+    let vae = spacer_model::load_taef2(&weights).context("loading the taef2 autoencoder")?;
+    let bt = BradleyTerry::default();
+
+    let started = std::time::Instant::now();
+    let selection = SelectionData::load(&val_dir, &vae, &SelectionConfig::default())
+        .with_context(|| format!("loading the validation sets in {}", val_dir.display()))?;
+    let reference = nearest_patch_score(&selection, &vae, &bt)?;
+    println!(
+        "validation: {} cases in {} ({:.0} s); nearest patch objective {:.4}",
+        selection.cases(),
+        val_dir.display(),
+        started.elapsed().as_secs_f64(),
+        reference.objective()
+    );
+    print!("{}", reference.table(None));
+
+    let samples = if cfg.steps == 0 {
+        Vec::new()
+    } else {
+        let bank = spacer_synth::TextureBank::from_dir(&textures, cfg.synth.texture_side())
+            .with_context(|| format!("loading the training textures in {}", textures.display()))?;
+        let started = std::time::Instant::now();
+        let bar = indicatif::ProgressBar::new(cfg.scenes as u64);
+        let samples = spacer_model::build_anchor_samples(&vae, &bank, &cfg, |_| bar.inc(1))
+            .context("building the training scenes")?;
+        bar.finish_and_clear();
+        println!(
+            "training scenes: {} usable of {} ({:.0} s)",
+            samples.len(),
+            cfg.scenes,
+            started.elapsed().as_secs_f64()
+        );
+        samples
+    };
+    let mut validate = |net: &AnchorNet| -> spacer_model::Result<f64> {
+        score(&selection, &vae, net, &bt)
+            .map(|s| s.objective())
+            .map_err(|e| spacer_model::Error::Input(format!("validation: {e:#}")))
+    };
+    let report = if cfg.steps == 0 {
+        let net = AnchorNet::init(cfg.anchor.clone())?;
+        let v = validate(&net)?;
+        std::fs::create_dir_all(&out)?;
+        net.save(&out.join(spacer_model::ANCHOR_BEST_DIR))?;
+        spacer_model::AnchorTrainReport {
+            best: net,
+            best_val: Some(v),
+            best_step: 0,
+            log: Vec::new(),
+        }
+    } else {
+        let started = std::time::Instant::now();
+        let r = spacer_model::train_anchor(&samples, &cfg, &out, &mut validate)
+            .context("training the anchored metric")?;
+        println!(
+            "training: {} steps in {:.0} s",
+            cfg.steps,
+            started.elapsed().as_secs_f64()
+        );
+        r
+    };
+    let best = score(&selection, &vae, &report.best, &bt)?;
+    println!(
+        "best: step {}, objective {:.4} ({:.3}x nearest patch)",
+        report.best_step,
+        best.objective(),
+        best.objective() / reference.objective()
+    );
+    print!("{}", best.table(Some(&reference)));
+    if let Some(ship) = &args.ship {
+        report.best.save(&abs(ship))?;
+        println!("shipped to {}", abs(ship).display());
+    }
+    Ok(())
+}
