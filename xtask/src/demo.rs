@@ -16,12 +16,17 @@ pub(crate) struct Args {
     /// The example manifest (default: data/examples/demo/example.json).
     #[arg(long)]
     example: Option<PathBuf>,
-    /// Costmap method; default: spacer when a checkpoint is found, else nearest-patch.
+    /// Costmap method (default: spacer, the context-anchored costmap).
     #[arg(long, value_enum)]
     method: Option<MethodChoice>,
-    /// SPACER checkpoint folder (default: data/checkpoints/spacer-default).
+    /// Checkpoint folder of the paper's network, for --method spacer-paper (default:
+    /// data/checkpoints/spacer-default).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// Checkpoint folder of the context-anchored costmap (default:
+    /// data/checkpoints/spacer-anchored).
+    #[arg(long)]
+    anchor: Option<PathBuf>,
     /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, cache, download).
     #[arg(long)]
     vae_dir: Option<PathBuf>,
@@ -39,9 +44,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         let dir = root.join("data/checkpoints/spacer-default");
         dir.is_dir().then_some(dir)
     });
+    let anchor = args.anchor.or_else(|| {
+        let dir = root.join("data/checkpoints/spacer-anchored");
+        dir.is_dir().then_some(dir)
+    });
     let (engine, notices) = build_engine(&EngineOptions {
         method: args.method,
         checkpoint,
+        anchor,
         vae_dir: args.vae_dir,
         planner: LatticePlanner::default(),
         refine: args.refine.config(),

@@ -202,6 +202,23 @@ pub fn default_checkpoint_candidates() -> Vec<PathBuf> {
     out
 }
 
+/// Where the context-anchored checkpoint is looked for, in order: `SPACER_ANCHOR`, then
+/// `data/checkpoints/spacer-anchored` under the current folder and under this workspace.
+pub fn default_anchor_candidates() -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Some(dir) = std::env::var_os("SPACER_ANCHOR") {
+        out.push(PathBuf::from(dir));
+    }
+    out.push(PathBuf::from("data/checkpoints/spacer-anchored"));
+    out.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/checkpoints/spacer-anchored"));
+    out
+}
+
+/// The first anchored checkpoint directory among the candidates that exists.
+pub fn find_default_anchor() -> Option<PathBuf> {
+    default_anchor_candidates().into_iter().find(|p| p.is_dir())
+}
+
 /// The first checkpoint directory among the candidates that exists.
 pub fn find_default_checkpoint() -> Option<PathBuf> {
     default_checkpoint_candidates()

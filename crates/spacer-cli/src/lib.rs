@@ -21,9 +21,10 @@ pub use demo::{
 };
 pub use elicit::{ElicitConfig, Elicitation, Pick};
 pub use engine::{
-    cell_to_pixel, check_dimensions, decode_image, default_checkpoint_candidates,
-    find_default_checkpoint, load_image, pixel_to_cell, CostmapMethod, Engine, PathPlanner,
-    PlannedPath, Progress, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
+    cell_to_pixel, check_dimensions, decode_image, default_anchor_candidates,
+    default_checkpoint_candidates, find_default_anchor, find_default_checkpoint, load_image,
+    pixel_to_cell, CostmapMethod, Engine, PathPlanner, PlannedPath, Progress, MAX_IMAGE_PIXELS,
+    MAX_IMAGE_SIDE,
 };
 pub use error::{Error, Result};
 pub use example::{build_example, Example, ExampleConfig, ExampleTerrain};
@@ -33,8 +34,8 @@ pub use export::{
     NAV2_FREE, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_MAX_GRADED, NAV2_UNKNOWN,
 };
 pub use methods::{
-    build_engine, EngineOptions, MethodChoice, NearestPatchMethod, RefineFlags, SpacerMethod,
-    MULTISCALE_ABOVE_PX,
+    build_engine, AnchorMethod, EngineOptions, MethodChoice, NearestPatchMethod, RefineFlags,
+    SpacerMethod, MULTISCALE_ABOVE_PX,
 };
 pub use planner::{cost_grid, LatticePlanner, DEFAULT_COST_PER_M};
 pub use raster::CostRaster;

@@ -56,12 +56,17 @@ struct DemoArgs {
 
 #[derive(Args, Clone)]
 struct EngineArgs {
-    /// Costmap method; default: spacer when a checkpoint is found, else nearest-patch.
+    /// Costmap method (default: spacer, the context-anchored costmap).
     #[arg(long, value_enum)]
     method: Option<MethodChoice>,
-    /// SPACER checkpoint folder (default: $SPACER_CHECKPOINT, then data/checkpoints/spacer-default).
+    /// Checkpoint folder of the paper's network, for --method spacer-paper (default:
+    /// $SPACER_CHECKPOINT, then data/checkpoints/spacer-default).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// Checkpoint folder of the context-anchored costmap (default: $SPACER_ANCHOR, then
+    /// data/checkpoints/spacer-anchored).
+    #[arg(long)]
+    anchor: Option<PathBuf>,
     /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, cache, download).
     #[arg(long)]
     vae_dir: Option<PathBuf>,
@@ -83,6 +88,7 @@ impl EngineArgs {
         let (engine, notices) = build_engine(&EngineOptions {
             method: self.method,
             checkpoint: self.checkpoint.clone(),
+            anchor: self.anchor.clone(),
             vae_dir: self.vae_dir.clone(),
             planner,
             refine: self.refine.config(),

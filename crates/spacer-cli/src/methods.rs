@@ -1,5 +1,6 @@
-//! The costmap methods: SPACER (a trained checkpoint) and the training-free nearest-patch
-//! costmap, and the choice between them (`--method`, default SPACER when a checkpoint exists).
+//! The costmap methods: SPACER (the context-anchored costmap, the default), the paper's
+//! network (`spacer-paper`, a trained UNet checkpoint) and the training-free nearest-patch
+//! costmap, and the choice between them (`--method`).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -7,14 +8,19 @@ use std::sync::Arc;
 use image::RgbImage;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
-use crate::engine::{find_default_checkpoint, CostmapMethod, Engine, Progress};
+use crate::engine::{
+    find_default_anchor, find_default_checkpoint, CostmapMethod, Engine, Progress,
+};
 use crate::{CostRaster, Error, LatticePlanner, Result};
 
 /// Which costmap method to use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum MethodChoice {
-    /// The trained SPACER model (needs a checkpoint).
+    /// SPACER's context-anchored costmap: each pixel softly assigned to the clicked terrains by
+    /// a metric learned on synthetic scenes (the default; docs/MODEL.md).
     Spacer,
+    /// The paper's network: latent UNet and frozen decoder (needs its checkpoint).
+    SpacerPaper,
     /// The training-free nearest-patch costmap (frozen encoder only).
     NearestPatch,
 }
@@ -61,16 +67,20 @@ impl RefineFlags {
 /// Where the model files come from.
 #[derive(Debug, Clone, Default)]
 pub struct EngineOptions {
-    /// The method; `None`: SPACER when a checkpoint is found, else nearest-patch.
+    /// The method; `None`: [`MethodChoice::Spacer`].
     pub method: Option<MethodChoice>,
-    /// Checkpoint directory (default: see [`crate::default_checkpoint_candidates`]).
+    /// The paper network's checkpoint directory (default: see
+    /// [`crate::default_checkpoint_candidates`]).
     pub checkpoint: Option<PathBuf>,
+    /// The context-anchored checkpoint directory (default: see
+    /// [`crate::default_anchor_candidates`]).
+    pub anchor: Option<PathBuf>,
     /// Folder of the frozen autoencoder weights (default: `SPACER_VAE_DIR`, cache, download).
     pub vae_dir: Option<PathBuf>,
     /// The planner.
     pub planner: LatticePlanner,
-    /// Refine SPACER's costmaps with the training-free context refinement
-    /// ([`spacer_model::refine_costmap`]) and these settings. Only for SPACER.
+    /// Refine the paper network's costmaps with the training-free context refinement
+    /// ([`spacer_model::refine_costmap`]) and these settings. Only for `spacer-paper`.
     pub refine: Option<spacer_model::RefineConfig>,
 }
 
@@ -124,10 +134,58 @@ impl CostmapMethod for NearestPatchMethod {
     }
 }
 
+/// SPACER's context-anchored costmap ([`spacer_model::AnchorNet`]).
+pub struct AnchorMethod {
+    net: spacer_model::AnchorNet,
+    vae: spacer_model::TinyAutoencoder,
+    bt: BradleyTerry,
+}
+
+impl AnchorMethod {
+    /// Loads the anchored checkpoint in `dir` and the frozen encoder.
+    pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
+        let net = spacer_model::AnchorNet::load(dir).map_err(|e| costmap_error("spacer", e))?;
+        let weights =
+            spacer_model::VaeWeights::resolve(vae_dir).map_err(|e| costmap_error("spacer", e))?;
+        let vae = spacer_model::TinyAutoencoder::load(
+            &weights,
+            spacer_model::TaesdVariant::Taef2,
+            &candle_core::Device::Cpu,
+        )
+        .map_err(|e| costmap_error("spacer", e))?;
+        Ok(Self {
+            net,
+            vae,
+            bt: BradleyTerry::default(),
+        })
+    }
+}
+
+impl CostmapMethod for AnchorMethod {
+    fn name(&self) -> &'static str {
+        "spacer"
+    }
+
+    fn costmap(
+        &self,
+        image: &RgbImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<CostRaster> {
+        progress.set(0.05, "spacer: encoding the image");
+        let costmap = self
+            .net
+            .costmap(&self.vae, image, context, &self.bt)
+            .map_err(|e| costmap_error("spacer", e))?;
+        progress.set(0.95, "spacer: done");
+        raster_from(costmap, "spacer")
+    }
+}
+
 /// Images with a side above this many pixels go through SPACER's multiscale tiling.
 pub const MULTISCALE_ABOVE_PX: u32 = 512;
 
-/// The trained SPACER model of a checkpoint, optionally with the context refinement.
+/// The paper's network of a checkpoint, optionally with the context refinement.
 pub struct SpacerMethod {
     model: spacer_model::Spacer,
     refine: Option<spacer_model::RefineConfig>,
@@ -161,9 +219,9 @@ impl SpacerMethod {
 impl CostmapMethod for SpacerMethod {
     fn name(&self) -> &'static str {
         if self.refine.is_some() {
-            "spacer-refined"
+            "spacer-paper-refined"
         } else {
-            "spacer"
+            "spacer-paper"
         }
     }
 
@@ -226,38 +284,44 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
             ));
         }
     }
-    let checkpoint = opts.checkpoint.clone().or_else(find_default_checkpoint);
-    let method: Arc<dyn CostmapMethod> = match (opts.method, &checkpoint) {
-        (Some(MethodChoice::NearestPatch), _) if opts.refine.is_some() => {
-            return Err(costmap_error(
-                "nearest-patch",
-                "--refine refines SPACER's costmaps; the nearest-patch costmap already has the context's gaps, so drop --refine or use --method spacer",
-            ))
-        }
-        (Some(MethodChoice::NearestPatch), _) => Arc::new(NearestPatchMethod::load(opts.vae_dir.as_deref())?),
-        (Some(MethodChoice::Spacer), None) => {
+    if let Some(dir) = &opts.anchor {
+        if !dir.is_dir() {
             return Err(costmap_error(
                 "spacer",
-                "no SPACER checkpoint found (looked at --checkpoint, SPACER_CHECKPOINT and data/checkpoints/spacer-default); pass --checkpoint DIR, or --method nearest-patch for the training-free costmap",
-            ))
+                format!("the anchored checkpoint folder {} does not exist; pass the folder holding anchor.json and anchor.safetensors", dir.display()),
+            ));
         }
-        (Some(MethodChoice::Spacer), Some(dir)) => Arc::new(spacer_method(dir, opts)?),
-        (None, Some(dir)) => {
-            notices.push(format!("costmaps by SPACER, checkpoint {}", dir.display()));
-            Arc::new(spacer_method(dir, opts)?)
+    }
+    let method = opts.method.unwrap_or(MethodChoice::Spacer);
+    if opts.refine.is_some() && method != MethodChoice::SpacerPaper {
+        return Err(costmap_error(
+            "spacer",
+            "--refine refines the paper network's costmaps; add --method spacer-paper, or drop --refine (the default costmap already has the context's gaps)",
+        ));
+    }
+    let method: Arc<dyn CostmapMethod> = match method {
+        MethodChoice::NearestPatch => Arc::new(NearestPatchMethod::load(opts.vae_dir.as_deref())?),
+        MethodChoice::SpacerPaper => {
+            let Some(dir) = opts.checkpoint.clone().or_else(find_default_checkpoint) else {
+                return Err(costmap_error(
+                    "spacer-paper",
+                    "no checkpoint of the paper's network found (looked at --checkpoint, SPACER_CHECKPOINT and data/checkpoints/spacer-default); pass --checkpoint DIR",
+                ));
+            };
+            notices.push(format!(
+                "costmaps by the paper's network, checkpoint {}",
+                dir.display()
+            ));
+            Arc::new(spacer_method(&dir, opts)?)
         }
-        (None, None) => {
-            if opts.refine.is_some() {
-                notices.push(
-                    "--refine has no effect on the nearest-patch costmap (no SPACER checkpoint found)"
-                        .to_owned(),
-                );
-            }
-            notices.push(
-                "no SPACER checkpoint found (data/checkpoints/spacer-default, SPACER_CHECKPOINT or --checkpoint); using the training-free nearest-patch costmap (--method nearest-patch silences this)"
-                    .to_owned(),
-            );
-            Arc::new(NearestPatchMethod::load(opts.vae_dir.as_deref())?)
+        MethodChoice::Spacer => {
+            let Some(dir) = opts.anchor.clone().or_else(find_default_anchor) else {
+                return Err(costmap_error(
+                    "spacer",
+                    "no anchored checkpoint found (looked at --anchor, SPACER_ANCHOR and data/checkpoints/spacer-anchored); pass --anchor DIR, or --method nearest-patch for the training-free costmap",
+                ));
+            };
+            Arc::new(AnchorMethod::load(&dir, opts.vae_dir.as_deref())?)
         }
     };
     Ok((
