@@ -1,20 +1,35 @@
 //! `cargo xtask eval`: the paper's experiments (Q1 costmap accuracy, Q2 planned paths, Q3
-//! ablations, runtimes) on the real labelled sets; writes `docs/results/`.
+//! ablations, runtimes) on every labelled set of a folder; the full run writes `docs/results/`.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use spacer_eval::{resolve_eval_dir, run_eval, EvalConfig};
+use spacer_eval::{
+    default_out_dir, q1_summary_lines, resolve_eval_dir, run_eval, EvalConfig, MethodId, Question,
+};
 
 /// Arguments of this task.
 #[derive(clap::Args)]
 pub(crate) struct Args {
-    /// A handful of images at 128 px: a smoke test in under two minutes.
+    /// A handful of images at 128 px: a smoke test in under two minutes (written under
+    /// `target/eval-quick` unless `--out` is given).
     #[arg(long)]
     quick: bool,
-    /// Directory of the evaluation sets (default: `SPACER_EVAL_DIR`, then `../shared/eval`).
+    /// Directory of the evaluation sets: every subfolder with `images/`, `labels/`,
+    /// `legend.tsv` (and its `preferences.json`, docs/EVAL.md) is evaluated (default:
+    /// `SPACER_EVAL_DIR`, then `../shared/eval`).
     #[arg(long)]
     eval_dir: Option<PathBuf>,
+    /// Questions to answer, comma separated: q1, q2, q3, runtimes (default: all).
+    #[arg(long, value_name = "LIST")]
+    questions: Option<String>,
+    /// Methods to run, comma separated short names: oracle, spacer, spacer-ref, ordering-only,
+    /// nearest-patch, nearest-colour, seg-weighted, seg-argmax (default: every available one).
+    #[arg(long, value_name = "LIST")]
+    methods: Option<String>,
+    /// Random orderings per image in Q1 (0: none).
+    #[arg(long, default_value_t = 2)]
+    random_orderings: usize,
     /// SPACER checkpoint directory (default: `data/checkpoints/spacer-default`).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -30,9 +45,10 @@ pub(crate) struct Args {
     /// Seed of every random choice (clicks, start/goal pairs, baseline training).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output directory.
-    #[arg(long, default_value = "docs/results")]
-    out: PathBuf,
+    /// Output directory (default: `docs/results` for the full run of every question and method
+    /// on the default sets, `target/eval-quick` with `--quick`, else `target/eval-partial`).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// Working resolution: longest image side in pixels (default 192, quick 128).
     #[arg(long)]
     max_side: Option<u32>,
@@ -67,6 +83,15 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     if let Some(s) = args.max_side {
         flag("--max-side", s.to_string());
     }
+    if let Some(q) = &args.questions {
+        flag("--questions", q.clone());
+    }
+    if let Some(m) = &args.methods {
+        flag("--methods", m.clone());
+    }
+    if args.random_orderings != 2 {
+        flag("--random-orderings", args.random_orderings.to_string());
+    }
     cfg.extra_flags.extend(args.refine.flags());
     cfg.refine = args.refine.config();
     if let Some(c) = args.checkpoint {
@@ -81,14 +106,30 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     if let Some(s) = args.max_side {
         cfg.max_side = s;
     }
+    if let Some(q) = &args.questions {
+        cfg.questions = Question::parse_list(q).context("--questions")?;
+    }
+    if let Some(m) = &args.methods {
+        cfg.methods = Some(MethodId::parse_list(m).context("--methods")?);
+    }
+    cfg.random_orderings = args.random_orderings;
     cfg.vae = args.vae;
-    cfg.out_dir = abs(args.out);
+    cfg.out_dir = match args.out {
+        Some(out) => abs(out),
+        None => default_out_dir(&root, &cfg),
+    };
     let outcome = run_eval(&cfg).context("evaluation failed")?;
     for f in &outcome.files {
         println!("wrote {}", f.display());
     }
     for (m, why) in &outcome.results.missing {
         println!("missing: {}: {why}", m.label());
+    }
+    if cfg.questions.contains(&Question::Q1) {
+        println!("Q1 mean total MAE per set (x: ratio to nearest patch):");
+        for line in q1_summary_lines(&outcome.results) {
+            println!("{line}");
+        }
     }
     println!(
         "done in {:.0} s; tables in {}",

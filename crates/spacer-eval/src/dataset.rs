@@ -1,11 +1,12 @@
-//! Loading the real labelled evaluation sets (`images/`, `labels/`, `legend.tsv`) at a working
-//! resolution.
+//! Loading the labelled evaluation sets (`images/`, `labels/`, `legend.tsv`,
+//! `preferences.json`) at a working resolution.
 
 use std::path::{Path, PathBuf};
 
 use image::{GrayImage, RgbImage};
 
 use crate::error::{Error, Result};
+use crate::preferences::{Environment, SetPreferences};
 
 /// The label value that marks pixels without a class.
 pub const IGNORE_LABEL: u8 = 255;
@@ -99,7 +100,8 @@ impl Legend {
 pub struct EvalImage {
     /// The file stem (`Tile1_image_part_001`).
     pub stem: String,
-    /// The group the image belongs to: the large tile for Dubai (`Tile1`), else the set name.
+    /// The group the image belongs to: the first Q2 environment of the set whose prefix its stem
+    /// starts with (`E1`), else the set name.
     pub group: String,
     /// The RGB image at the working resolution.
     pub image: RgbImage,
@@ -116,6 +118,8 @@ pub struct EvalSet {
     pub name: String,
     /// Its legend.
     pub legend: Legend,
+    /// Its `preferences.json`, validated against the legend.
+    pub preferences: SetPreferences,
     /// Its images, sorted by stem.
     pub images: Vec<EvalImage>,
 }
@@ -128,11 +132,6 @@ pub struct LoadConfig {
     pub max_side: u32,
     /// Load at most this many images (sorted by stem), spread evenly over the groups.
     pub limit: Option<usize>,
-    /// Class names whose pixels are treated as ignored (e.g. `unlabeled`, `sky`).
-    pub ignore_names: Vec<String>,
-    /// A class name whose rows are cropped from the top of the image where they are the
-    /// majority (the paper crops the sky from RELLIS-3D); `None` crops nothing.
-    pub crop_top_class: Option<String>,
 }
 
 impl Default for LoadConfig {
@@ -140,20 +139,22 @@ impl Default for LoadConfig {
         LoadConfig {
             max_side: 256,
             limit: None,
-            ignore_names: vec!["unlabeled".into()],
-            crop_top_class: None,
         }
     }
 }
 
-/// The names of the subdirectories of `root` that hold a `legend.tsv`, sorted.
+/// The names of the subdirectories of `root` that hold `images/`, `labels/` and `legend.tsv`,
+/// sorted. (Each must also hold a `preferences.json`; [`load_set`] says so when it does not.)
 pub fn discover_sets(root: &Path) -> Result<Vec<String>> {
     let entries = std::fs::read_dir(root).map_err(|e| Error::io(root, e))?;
     let mut names = Vec::new();
     for entry in entries {
         let entry = entry.map_err(|e| Error::io(root, e))?;
         let path = entry.path();
-        if path.join("legend.tsv").is_file() {
+        if path.join("legend.tsv").is_file()
+            && path.join("images").is_dir()
+            && path.join("labels").is_dir()
+        {
             if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
                 names.push(name.to_string());
             }
@@ -168,15 +169,17 @@ pub fn discover_sets(root: &Path) -> Result<Vec<String>> {
     Ok(names)
 }
 
-/// The group of an image: the part of a Dubai stem before `_image_part`, else the set name.
-pub fn group_of(set: &str, stem: &str) -> String {
-    match stem.find("_image_part") {
-        Some(pos) => stem[..pos].to_string(),
-        None => set.to_string(),
-    }
+/// The group of an image: the first of the set's environments whose prefix its stem starts
+/// with, else the set name.
+pub fn group_of(set: &str, environments: &[Environment], stem: &str) -> String {
+    environments
+        .iter()
+        .find(|e| e.contains(stem))
+        .map_or_else(|| set.to_string(), |e| e.name.clone())
 }
 
-/// Loads one set from `root/name`.
+/// Loads one set from `root/name`: its legend, its `preferences.json` (which classes are
+/// ignored and which is cropped from the top), and its images and labels.
 pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
     if cfg.max_side < 16 {
         return Err(Error::Config(format!(
@@ -189,6 +192,7 @@ pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
     let legend_text =
         std::fs::read_to_string(&legend_path).map_err(|e| Error::io(&legend_path, e))?;
     let legend = Legend::parse(&legend_text, &legend_path)?;
+    let preferences = SetPreferences::read(&dir, &legend)?;
     let images_dir = dir.join("images");
     let labels_dir = dir.join("labels");
     let mut stems = Vec::new();
@@ -213,14 +217,16 @@ pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
             reason: "no .jpg or .png image".into(),
         });
     }
-    let stems = select_spread(stems, cfg.limit, |(stem, _)| group_of(name, stem));
+    let stems = select_spread(stems, cfg.limit, |(stem, _)| {
+        group_of(name, &preferences.environments, stem)
+    });
     let mut ignore_ids: Vec<u8> = Vec::new();
-    for n in &cfg.ignore_names {
+    for n in &preferences.ignore {
         if let Some(c) = legend.by_name(n) {
             ignore_ids.push(c.id);
         }
     }
-    let crop_id = cfg
+    let crop_id = preferences
         .crop_top_class
         .as_deref()
         .and_then(|n| legend.by_name(n))
@@ -277,7 +283,7 @@ pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
             }
         }
         images.push(EvalImage {
-            group: group_of(name, &stem),
+            group: group_of(name, &preferences.environments, &stem),
             stem,
             image,
             labels,
@@ -287,6 +293,7 @@ pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
     Ok(EvalSet {
         name: name.to_string(),
         legend,
+        preferences,
         images,
     })
 }
@@ -432,12 +439,69 @@ mod tests {
 
     #[test]
     fn spread_selection_covers_groups() {
+        let envs: Vec<Environment> = (1..=4)
+            .map(|i| Environment {
+                name: format!("E{i}"),
+                prefix: format!("Tile{i}"),
+            })
+            .collect();
         let items: Vec<(String, u32)> = (0..12)
             .map(|i| (format!("Tile{}_image_part_{:03}", i / 3 + 1, i % 3), i))
             .collect();
-        let picked = select_spread(items, Some(4), |(s, _)| group_of("d", s));
-        let groups: Vec<String> = picked.iter().map(|(s, _)| group_of("d", s)).collect();
-        assert_eq!(groups, vec!["Tile1", "Tile2", "Tile3", "Tile4"]);
+        let picked = select_spread(items, Some(4), |(s, _)| group_of("d", &envs, s));
+        let groups: Vec<String> = picked
+            .iter()
+            .map(|(s, _)| group_of("d", &envs, s))
+            .collect();
+        assert_eq!(groups, vec!["E1", "E2", "E3", "E4"]);
+        assert_eq!(group_of("d", &envs, "Other_001"), "d");
+    }
+
+    #[test]
+    fn a_set_reads_its_preferences_and_needs_them() {
+        let root = tempfile::tempdir().expect("temp dir");
+        let dir = root.path().join("mine");
+        for sub in ["images", "labels"] {
+            std::fs::create_dir_all(dir.join(sub)).expect("mkdir");
+        }
+        std::fs::write(
+            dir.join("legend.tsv"),
+            "id\tname\tr\tg\tb\n0\troad\t0\t0\t0\n1\tgrass\t0\t0\t0\n2\tsky\t0\t0\t0\n",
+        )
+        .expect("legend");
+        for stem in ["A_001", "B_001"] {
+            RgbImage::new(32, 32)
+                .save(dir.join("images").join(format!("{stem}.png")))
+                .expect("image");
+            GrayImage::from_fn(32, 32, |x, y| {
+                image::Luma([if y < 4 { 2 } else { (x / 16) as u8 }])
+            })
+            .save(dir.join("labels").join(format!("{stem}.png")))
+            .expect("labels");
+        }
+        // A folder without images/ or labels/ is not a set.
+        std::fs::create_dir_all(root.path().join("notes")).expect("mkdir");
+        std::fs::write(root.path().join("notes/legend.tsv"), "0\tx\t0\t0\t0\n").expect("w");
+        assert_eq!(discover_sets(root.path()).expect("sets"), vec!["mine"]);
+        let err = load_set(root.path(), "mine", &LoadConfig::default()).expect_err("no prefs");
+        assert!(matches!(err, Error::MissingPreferences { .. }), "{err}");
+        assert!(err.to_string().contains("mine/preferences.json"), "{err}");
+        std::fs::write(
+            dir.join("preferences.json"),
+            r#"{"version": 1, "ignore": ["sky"], "crop_top_class": null,
+                "orderings": {"P1": ["road", "grass"]},
+                "environments": [{"name": "V1", "prefix": "B"}]}"#,
+        )
+        .expect("prefs");
+        let set = load_set(root.path(), "mine", &LoadConfig::default()).expect("set");
+        assert_eq!(
+            set.preferences.ordering_list()[0].classes,
+            vec!["road", "grass"]
+        );
+        let groups: Vec<&str> = set.images.iter().map(|i| i.group.as_str()).collect();
+        assert_eq!(groups, vec!["mine", "V1"]);
+        // The sky is ignored.
+        assert!(set.images[0].labels.pixels().all(|p| p.0[0] != 2));
     }
 
     #[test]

@@ -32,12 +32,29 @@ pub enum Error {
     },
     /// No evaluation data where it was looked for.
     #[error(
-        "no evaluation sets found in {path}: pass --eval-dir DIR or set SPACER_EVAL_DIR to the \
-         directory holding aerial-dubai/, aerial-loveda/, ..."
+        "no evaluation sets found in {path}: pass --eval-dir DIR or set SPACER_EVAL_DIR to a \
+         directory whose subfolders each hold images/, labels/, legend.tsv and preferences.json \
+         (docs/EVAL.md)"
     )]
     NoEvalData {
         /// The directory searched.
         path: PathBuf,
+    },
+    /// A set has no `preferences.json`.
+    #[error("{}", crate::preferences::missing_help(path))]
+    MissingPreferences {
+        /// The file that should exist.
+        path: PathBuf,
+    },
+    /// A set's `preferences.json` is invalid.
+    #[error("invalid {path}: field `{field}`: {reason}")]
+    Preferences {
+        /// The file.
+        path: PathBuf,
+        /// The offending field (`orderings.P1`, `version`, ...).
+        field: String,
+        /// What is wrong.
+        reason: String,
     },
     /// The configuration asks for something impossible.
     #[error("invalid evaluation configuration: {0}")]

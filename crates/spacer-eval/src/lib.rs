@@ -1,15 +1,18 @@
 //! The paper's experiments on real labelled maps: baselines, tables and figures.
 //!
-//! [`run_eval`] loads the labelled sets ([`load_set`]) at a working resolution, builds the
-//! preference settings ([`orderings_for`], [`PreferenceSetting`]) and their ground-truth costs
-//! with spacer-prefs' context-level inverse, simulates the operator's clicks
-//! ([`simulate_operator`]), runs every method ([`MethodSet`]: SPACER, ordering-only SPACER,
-//! nearest patch, the segmentation baseline, the oracle), and measures Q1 (MAE after the
-//! paper's min/max normalisation, [`normalise_to_gt`], [`mae`]), Q2 (40-heading lattice A* of
-//! spacer-plan, Hausdorff distance and regrets) and the Q3 ablations. It writes
-//! `results.json`, `runtimes.json`, `RESULTS.md` and the figures. See `docs/EVAL.md`.
+//! [`run_eval`] loads every labelled set of a folder ([`discover_sets`], [`load_set`]) at a
+//! working resolution, with its preference settings ([`SetPreferences`]: the set's
+//! `preferences.json`), builds the fixed and the random orderings ([`PreferenceSetting`],
+//! [`random_settings`]) and their ground-truth costs with spacer-prefs' context-level inverse,
+//! simulates the operator's clicks ([`simulate_operator`]), runs the methods ([`MethodSet`]:
+//! SPACER, ordering-only SPACER, nearest patch, nearest colour, the segmentation baseline, the
+//! oracle), and measures Q1 (MAE after the paper's min/max normalisation, [`normalise_to_gt`],
+//! [`mae`]), Q2 (40-heading lattice A* of spacer-plan, Hausdorff distance and regrets) and the
+//! Q3 ablations. It writes `results.json`, `runtimes.json`, `RESULTS.md` and the figures. See
+//! `docs/EVAL.md`.
 #![deny(missing_docs)]
 
+mod baselines;
 mod clicks;
 mod dataset;
 mod error;
@@ -17,6 +20,7 @@ mod figures;
 mod methods;
 mod metrics;
 mod planning;
+mod preferences;
 mod prefs_bridge;
 mod raster;
 mod records;
@@ -25,6 +29,7 @@ mod run;
 mod segmentation;
 mod settings;
 
+pub use baselines::nearest_colour_costmap;
 pub use clicks::{
     simulate_operator, ClassSites, Click, ClickConfig, ClickSites, ClickedPair, ContextLength,
     SimulatedContext,
@@ -45,17 +50,20 @@ pub use planning::{
     evaluate_method, plan_ground_truth, planning_grid, sample_endpoints, DeploymentMetrics,
     PlanSetup, TimedPath,
 };
+pub use preferences::{
+    Environment, Orderings, SetPreferences, PREFERENCES_FILE, PREFERENCES_VERSION,
+};
 pub use prefs_bridge::{infer_terrain_costs, strength_from_gap, to_preference_context};
 pub use raster::{downsample_mean, fill_nearest, oracle_costmap};
 pub use records::{
     ClassShare, EvalResults, MethodRuntime, Q1Record, Q2Record, Q3CheckpointRecord,
-    Q3ContextRecord, Runtimes, SetSummary, RESULTS_VERSION,
+    Q3ContextRecord, RandomOrdering, Runtimes, SetSummary, RESULTS_VERSION,
 };
-pub use report::{render_markdown, spacer_losses, RunSettings};
-pub use run::{run_eval, EvalConfig, EvalOutcome, EVAL_SETS};
+pub use report::{q1_summary_lines, render_markdown, spacer_losses, RunSettings};
+pub use run::{default_out_dir, run_eval, EvalConfig, EvalOutcome, Question};
 pub use segmentation::{SegConfig, SegmentationBaseline};
 pub use settings::{
-    crop_class_for, environments, ignored_classes_for, orderings_for, ClassCosts, Environment,
-    Ordering, PreferenceSetting, FIGURE_SWEEP_STRENGTHS, Q1_STRENGTHS, Q2_SWEEP_STRENGTHS,
-    SWEEP_BASE_STRENGTH,
+    present_classes, random_settings, ClassCosts, Ordering, PreferenceSetting,
+    FIGURE_SWEEP_STRENGTHS, Q1_STRENGTHS, Q2_SWEEP_STRENGTHS, RANDOM_MIN_SHARE, RANDOM_SETTING,
+    RANDOM_STRENGTHS, SWEEP_BASE_STRENGTH,
 };

@@ -1,5 +1,5 @@
-//! The costmap methods compared: SPACER, ordering-only SPACER, nearest patch, the segmentation
-//! baseline (weighted and argmax cost assignment) and the oracle.
+//! The costmap methods compared: SPACER, ordering-only SPACER, nearest patch, nearest colour,
+//! the segmentation baseline (weighted and argmax cost assignment) and the oracle.
 
 use std::time::Instant;
 
@@ -33,6 +33,9 @@ pub enum MethodId {
     OrderingOnly,
     /// Training-free nearest patch in the frozen encoder's latent space.
     NearestPatch,
+    /// Training-free nearest colour: each pixel takes the cost of the clicked patch of nearest
+    /// mean RGB ([`crate::nearest_colour_costmap`]).
+    NearestColour,
     /// Segmentation baseline, probability-weighted cost assignment.
     SegWeighted,
     /// Segmentation baseline, argmax cost assignment.
@@ -41,12 +44,13 @@ pub enum MethodId {
 
 impl MethodId {
     /// Every method, in table order.
-    pub const ALL: [MethodId; 7] = [
+    pub const ALL: [MethodId; 8] = [
         MethodId::Oracle,
         MethodId::Spacer,
         MethodId::SpacerRefined,
         MethodId::OrderingOnly,
         MethodId::NearestPatch,
+        MethodId::NearestColour,
         MethodId::SegWeighted,
         MethodId::SegArgmax,
     ];
@@ -59,6 +63,7 @@ impl MethodId {
             MethodId::SpacerRefined => "SPACER + context refinement",
             MethodId::OrderingOnly => "Ordering-only (PACER-like)",
             MethodId::NearestPatch => "Nearest patch (training-free)",
+            MethodId::NearestColour => "Nearest colour (training-free)",
             MethodId::SegWeighted => "Segmentation (weighted) *",
             MethodId::SegArgmax => "Segmentation (argmax) *",
         }
@@ -72,9 +77,51 @@ impl MethodId {
             MethodId::SpacerRefined => "spacer-ref",
             MethodId::OrderingOnly => "ordering-only",
             MethodId::NearestPatch => "nearest-patch",
+            MethodId::NearestColour => "nearest-colour",
             MethodId::SegWeighted => "seg-weighted",
             MethodId::SegArgmax => "seg-argmax",
         }
+    }
+
+    /// The method of a [`MethodId::short`] name.
+    pub fn from_short(name: &str) -> Option<MethodId> {
+        MethodId::ALL.into_iter().find(|m| m.short() == name)
+    }
+
+    /// Parses a comma-separated list of short names (`nearest-patch,nearest-colour`) into
+    /// methods in table order, without repeats.
+    pub fn parse_list(list: &str) -> Result<Vec<MethodId>> {
+        let mut wanted = Vec::new();
+        for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            let Some(m) = MethodId::from_short(name) else {
+                let known: Vec<&str> = MethodId::ALL.iter().map(|m| m.short()).collect();
+                return Err(Error::Config(format!(
+                    "unknown method `{name}`: use a comma-separated list of {}",
+                    known.join(", ")
+                )));
+            };
+            wanted.push(m);
+        }
+        if wanted.is_empty() {
+            return Err(Error::Config("no method given".into()));
+        }
+        Ok(MethodId::ALL
+            .into_iter()
+            .filter(|m| wanted.contains(m))
+            .collect())
+    }
+
+    /// Whether the method needs a SPACER checkpoint.
+    pub fn needs_spacer(self) -> bool {
+        matches!(
+            self,
+            MethodId::Spacer | MethodId::SpacerRefined | MethodId::OrderingOnly
+        )
+    }
+
+    /// Whether the method needs the trained segmentation baseline.
+    pub fn needs_segmentation(self) -> bool {
+        matches!(self, MethodId::SegWeighted | MethodId::SegArgmax)
     }
 }
 
@@ -121,12 +168,9 @@ impl MethodSet<'_> {
     pub fn available(&self) -> Vec<MethodId> {
         MethodId::ALL
             .into_iter()
-            .filter(|m| match m {
-                MethodId::Spacer | MethodId::SpacerRefined | MethodId::OrderingOnly => {
-                    self.spacer.is_some()
-                }
-                MethodId::SegWeighted | MethodId::SegArgmax => self.seg.is_some(),
-                MethodId::Oracle | MethodId::NearestPatch => true,
+            .filter(|m| {
+                (!m.needs_spacer() || self.spacer.is_some())
+                    && (!m.needs_segmentation() || self.seg.is_some())
             })
             .collect()
     }
@@ -205,6 +249,10 @@ impl MethodSet<'_> {
                     .map_err(|e| fail(m, e.to_string()))?
                     .costs
                 }
+                MethodId::NearestColour => {
+                    crate::baselines::nearest_colour_costmap(&q.image.image, &ctx, &self.bt)
+                        .map_err(|e| fail(m, e.to_string()))?
+                }
                 MethodId::SegWeighted | MethodId::SegArgmax => {
                     let Some(seg) = self.seg else { continue };
                     if seg_cache.is_none() {
@@ -254,4 +302,21 @@ impl MethodSet<'_> {
 /// Encodes an evaluation image once for the methods that work on latents.
 pub fn encode_for_methods(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
     crate::segmentation::encode_image(vae, image)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn short_names_round_trip_and_lists_parse() {
+        for m in MethodId::ALL {
+            assert_eq!(MethodId::from_short(m.short()), Some(m));
+        }
+        let l = MethodId::parse_list("nearest-colour, nearest-patch,nearest-colour").expect("list");
+        assert_eq!(l, vec![MethodId::NearestPatch, MethodId::NearestColour]);
+        let e = MethodId::parse_list("nearest-patch,pacer").expect_err("unknown");
+        assert!(e.to_string().contains("`pacer`") && e.to_string().contains("nearest-colour"));
+        assert!(MethodId::parse_list(" , ").is_err());
+    }
 }

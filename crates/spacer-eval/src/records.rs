@@ -3,16 +3,31 @@
 use serde::{Deserialize, Serialize};
 
 use crate::methods::MethodId;
+use crate::preferences::Environment;
+use crate::run::Question;
 
-/// Version of the `results.json` layout.
-pub const RESULTS_VERSION: u32 = 1;
+/// Version of the `results.json` layout (2: random orderings, `questions`, the sets'
+/// environments).
+pub const RESULTS_VERSION: u32 = 2;
+
+/// The random ordering behind a Q1 record of setting `R`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RandomOrdering {
+    /// Which of the image's draws (0-based).
+    pub draw: usize,
+    /// The classes present in the image, cheapest first.
+    pub classes: Vec<String>,
+    /// The strength of each adjacent pair.
+    pub strengths: Vec<f32>,
+}
 
 /// One Q1 measurement: one method on one image under one ordering.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Q1Record {
     /// Evaluation set.
     pub set: String,
-    /// `P1`, `P2`, `P3`.
+    /// A fixed ordering of the set's `preferences.json` (`P1`, `P2`, `P3`), or `R` for a
+    /// random ordering.
     pub setting: String,
     /// Image stem.
     pub image: String,
@@ -24,12 +39,15 @@ pub struct Q1Record {
     pub per_class: Vec<(u8, f64, u64)>,
     /// Pairs in the operator's context.
     pub n_pairs: usize,
+    /// The random ordering (setting `R` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub random: Option<RandomOrdering>,
 }
 
 /// One Q2 measurement: one method in one deployment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Q2Record {
-    /// `E1` .. `E7`.
+    /// The environment's name (`E1`), from the set's `preferences.json`.
     pub env: String,
     /// Image stem.
     pub image: String,
@@ -109,8 +127,11 @@ pub struct SetSummary {
     pub sizes: Vec<(u32, u32)>,
     /// Classes by pixel share, descending.
     pub classes: Vec<ClassShare>,
-    /// The ground-truth class costs of each Q1 ordering: `(ordering, [(class name, cost)])`.
+    /// The ground-truth class costs of each fixed Q1 ordering: `(ordering, [(class name,
+    /// cost)])`.
     pub q1_costs: Vec<(String, Vec<(String, f32)>)>,
+    /// The set's Q2 environments.
+    pub environments: Vec<Environment>,
 }
 
 /// Every raw number of a run (deterministic for a seed).
@@ -122,6 +143,10 @@ pub struct EvalResults {
     pub seed: u64,
     /// Whether this was a `--quick` run.
     pub quick: bool,
+    /// The questions answered.
+    pub questions: Vec<Question>,
+    /// Random orderings per image in Q1.
+    pub random_orderings: usize,
     /// Bradley-Terry scale used for contexts and ground truth.
     pub beta: f32,
     /// The SPACER checkpoint used (directory name), if any.

@@ -6,6 +6,7 @@ use std::fmt::Write as _;
 
 use crate::methods::MethodId;
 use crate::records::{EvalResults, Q2Record, Runtimes};
+use crate::settings::{RANDOM_MIN_SHARE, RANDOM_SETTING, RANDOM_STRENGTHS};
 
 /// How the run was set up, for the report's header.
 #[derive(Debug, Clone)]
@@ -63,21 +64,27 @@ fn methods_present(r: &EvalResults) -> Vec<MethodId> {
         .collect()
 }
 
-/// Renders the whole report.
-pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> String {
+/// Renders the whole report; the runtimes table only when `rt` is given.
+pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) -> String {
     let mut md = String::new();
     let methods = methods_present(r);
     let _ = writeln!(md, "# SPACER evaluation results\n");
     let _ = writeln!(
         md,
-        "Produced by `{}`{}. Everything below except the runtimes is deterministic for the seed; \
-         every raw number is in `results.json`, the timings in `runtimes.json`. How the data, \
-         settings, operators and baselines are built: `docs/EVAL.md`.\n",
+        "Produced by `{}`{}{}. Everything below except the runtimes is deterministic for the \
+         seed; every raw number is in `results.json`, the timings in `runtimes.json`. How the \
+         data, settings, operators and baselines are built: `docs/EVAL.md`.\n",
         s.command,
         if r.quick {
             " (**quick smoke run: a handful of images, not the full evaluation**)"
         } else {
             ""
+        },
+        if r.questions.len() < crate::run::Question::ALL.len() {
+            let names: Vec<&str> = r.questions.iter().map(|q| q.name()).collect();
+            format!(" (questions {} only)", names.join(", "))
+        } else {
+            String::new()
         }
     );
     let _ = writeln!(
@@ -116,7 +123,16 @@ pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> Strin
     let _ = writeln!(
         md,
         "Total MAE is the mean over images of each costmap's MAE; class MAE is over all pixels of \
-         that class in the set. Columns: the three most frequent classes of the set.\n"
+         that class in the set. Columns: the three most frequent classes of the set. Settings: the \
+         set's fixed orderings, then `{RANDOM_SETTING}`, {} random orderings per image (seeded \
+         permutations of the classes with at least {:.0}% of the image's labelled pixels, each \
+         adjacent pair's strength uniform in [{:.2}, {:.2}]; the other classes' pixels are left \
+         out of those rows), so that no prior about which terrain is cheap can stand in for the \
+         context.\n",
+        r.random_orderings,
+        100.0 * RANDOM_MIN_SHARE,
+        RANDOM_STRENGTHS.start(),
+        RANDOM_STRENGTHS.end()
     );
     for set in &r.sets {
         let top: Vec<_> = set.classes.iter().take(3).collect();
@@ -138,10 +154,17 @@ pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> Strin
         }
         let _ = writeln!(md, "{header}");
         let _ = writeln!(md, "|{}", "---|".repeat(3 + top.len()));
-        for (p, _) in &set.q1_costs {
+        let mut settings: Vec<&str> = set.q1_costs.iter().map(|(p, _)| p.as_str()).collect();
+        if r.q1
+            .iter()
+            .any(|q| q.set == set.name && q.setting == RANDOM_SETTING)
+        {
+            settings.push(RANDOM_SETTING);
+        }
+        for p in settings {
             let recs: Vec<_> =
                 r.q1.iter()
-                    .filter(|q| q.set == set.name && &q.setting == p)
+                    .filter(|q| q.set == set.name && q.setting == p)
                     .collect();
             let totals: Vec<(MethodId, Option<f64>)> = methods
                 .iter()
@@ -180,7 +203,7 @@ pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> Strin
             for (i, &m) in methods.iter().enumerate() {
                 let mut row = format!(
                     "| {} | {} | {} |",
-                    if i == 0 { p.as_str() } else { "" },
+                    if i == 0 { p } else { "" },
                     m.label(),
                     cell(totals[i].1, best_total.filter(|_| m != MethodId::Oracle), 4)
                 );
@@ -206,13 +229,28 @@ pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> Strin
     };
     if !envs.is_empty() {
         let _ = writeln!(md, "## Q2: planned paths (lower is better)\n");
+        let described: Vec<String> = r
+            .sets
+            .iter()
+            .flat_map(|set| {
+                set.environments.iter().map(move |e| {
+                    let n = set.images.iter().filter(|i| e.contains(i)).count();
+                    let which = if e.prefix.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" `{}*`", e.prefix)
+                    };
+                    format!("{} {}{which} ({n} images)", e.name, set.name)
+                })
+            })
+            .collect();
         let _ = writeln!(
             md,
-            "Environments: E1-E4 the four Dubai large tiles (9 images each), E5 LoveDA, E6 Potsdam, \
-             E7 Vaihingen in false colour (vegetation looks red: the non-visually-canonical case). \
-             Means over every deployment (image x strength x start/goal pair); Hausdorff distance in \
-             planning-grid cells. A method that found no path is counted in `unreached` and left out \
-             of the mean.\n"
+            "Environments (each set's `preferences.json`, its first ordering): {}. Means over every \
+             deployment (image x strength x start/goal pair); Hausdorff distance in planning-grid \
+             cells. A method that found no path is counted in `unreached` and left out of the \
+             mean.\n",
+            described.join(", ")
         );
         let metric = |q: &Q2Record, k: usize| match k {
             0 => q.hausdorff_cells,
@@ -274,7 +312,146 @@ pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> Strin
         );
     }
 
-    // Q3.
+    if r.questions.contains(&crate::run::Question::Q3) {
+        q3_section(&mut md, r);
+    }
+
+    if let Some(rt) = rt {
+        runtimes_section(&mut md, r, rt);
+    }
+
+    // Where SPACER loses.
+    let _ = writeln!(md, "## Where SPACER loses\n");
+    let losses = spacer_losses(r);
+    if !methods.contains(&MethodId::Spacer) {
+        let _ = writeln!(md, "SPACER was not evaluated (no checkpoint).\n");
+    } else if losses.is_empty() {
+        let _ = writeln!(
+            md,
+            "Nowhere: SPACER is best (oracle aside) in every table cell.\n"
+        );
+    } else {
+        for l in losses {
+            let _ = writeln!(md, "- {l}");
+        }
+        let _ = writeln!(md);
+    }
+    if !r.figures.is_empty() {
+        let _ = writeln!(md, "## Figures\n");
+        for f in &r.figures {
+            let _ = writeln!(md, "- [{f}]({f})");
+        }
+        let _ = writeln!(md);
+    }
+    md
+}
+
+/// Every table cell where a non-oracle method beats SPACER.
+pub fn spacer_losses(r: &EvalResults) -> Vec<String> {
+    let mut out = Vec::new();
+    // Q1 totals.
+    let mut q1: BTreeMap<(String, String, MethodId), Vec<f64>> = BTreeMap::new();
+    for q in &r.q1 {
+        q1.entry((q.set.clone(), q.setting.clone(), q.method))
+            .or_default()
+            .push(q.total);
+    }
+    let mut keys: Vec<(String, String)> =
+        q1.keys().map(|(s, p, _)| (s.clone(), p.clone())).collect();
+    keys.dedup();
+    for (set, p) in keys {
+        let Some(sp) = q1
+            .get(&(set.clone(), p.clone(), MethodId::Spacer))
+            .and_then(|v| mean(v))
+        else {
+            continue;
+        };
+        for m in MethodId::ALL {
+            if matches!(m, MethodId::Spacer | MethodId::Oracle) {
+                continue;
+            }
+            if let Some(v) = q1.get(&(set.clone(), p.clone(), m)).and_then(|v| mean(v)) {
+                if v < sp {
+                    out.push(format!(
+                        "Q1 {set} {p}: {} total MAE {v:.4} < SPACER {sp:.4}",
+                        m.label()
+                    ));
+                }
+            }
+        }
+    }
+    // Q2.
+    let mut q2: BTreeMap<(String, usize, MethodId), Vec<f64>> = BTreeMap::new();
+    for q in &r.q2 {
+        for (k, v) in [q.hausdorff_cells, q.rho_star, q.rho_hat]
+            .iter()
+            .enumerate()
+        {
+            if let Some(v) = v {
+                q2.entry((q.env.clone(), k, q.method)).or_default().push(*v);
+            }
+        }
+    }
+    let names = ["Hausdorff", "rho_star", "rho_hat"];
+    let mut keys: Vec<(String, usize)> = q2.keys().map(|(e, k, _)| (e.clone(), *k)).collect();
+    keys.dedup();
+    for (env, k) in keys {
+        let Some(sp) = q2
+            .get(&(env.clone(), k, MethodId::Spacer))
+            .and_then(|v| mean(v))
+        else {
+            continue;
+        };
+        for m in MethodId::ALL {
+            if matches!(m, MethodId::Spacer | MethodId::Oracle) {
+                continue;
+            }
+            if let Some(v) = q2.get(&(env.clone(), k, m)).and_then(|v| mean(v)) {
+                if v < sp - 1e-9 {
+                    out.push(format!(
+                        "Q2 {env} {}: {} {v:.2} < SPACER {sp:.2}",
+                        names[k],
+                        m.label()
+                    ));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The runtimes table and the lines under it.
+fn runtimes_section(md: &mut String, r: &EvalResults, rt: &Runtimes) {
+    let _ = writeln!(
+        md,
+        "## Runtimes (this machine, {} threads, working resolution; not deterministic)\n",
+        rt.threads
+    );
+    let _ = writeln!(md, "| Method | seconds per image | images timed |");
+    let _ = writeln!(md, "|---|---|---|");
+    for m in &rt.methods {
+        let _ = writeln!(md, "| {} | {:.3} | {} |", m.method.label(), m.mean_s, m.n);
+    }
+    let _ = writeln!(
+        md,
+        "\nFrozen encoder alone: {:.3} s per image (included above for nearest patch and \
+         segmentation). 40-heading A*: {:.3} s per query ({} queries). Segmentation baseline \
+         training: {:.1} s (0 when cached). Whole run: {:.0} s.\n",
+        rt.encoder_mean_s, rt.planner_mean_s, rt.planner_n, rt.seg_training_s, rt.total_s
+    );
+    if let Some((loss, acc, kinds)) = &r.seg_baseline {
+        let _ = writeln!(
+            md,
+            "Segmentation baseline: {} synthetic kinds, final training loss {loss:.3}, accuracy on \
+             its training cells {:.1}%.\n",
+            kinds.len(),
+            100.0 * acc
+        );
+    }
+}
+
+/// The ablation tables.
+fn q3_section(md: &mut String, r: &EvalResults) {
     let _ = writeln!(md, "## Q3: ablations\n");
     if !r.q3_context.is_empty() {
         let _ = writeln!(
@@ -387,131 +564,53 @@ pub fn render_markdown(r: &EvalResults, rt: &Runtimes, s: &RunSettings) -> Strin
         let _ = writeln!(md, "- Missing: {why}");
     }
     let _ = writeln!(md);
-
-    // Runtimes.
-    let _ = writeln!(
-        md,
-        "## Runtimes (this machine, {} threads, working resolution; not deterministic)\n",
-        rt.threads
-    );
-    let _ = writeln!(md, "| Method | seconds per image | images timed |");
-    let _ = writeln!(md, "|---|---|---|");
-    for m in &rt.methods {
-        let _ = writeln!(md, "| {} | {:.3} | {} |", m.method.label(), m.mean_s, m.n);
-    }
-    let _ = writeln!(
-        md,
-        "\nFrozen encoder alone: {:.3} s per image (included above for nearest patch and \
-         segmentation). 40-heading A*: {:.3} s per query ({} queries). Segmentation baseline \
-         training: {:.1} s (0 when cached). Whole run: {:.0} s.\n",
-        rt.encoder_mean_s, rt.planner_mean_s, rt.planner_n, rt.seg_training_s, rt.total_s
-    );
-    if let Some((loss, acc, kinds)) = &r.seg_baseline {
-        let _ = writeln!(
-            md,
-            "Segmentation baseline: {} synthetic kinds, final training loss {loss:.3}, accuracy on \
-             its training cells {:.1}%.\n",
-            kinds.len(),
-            100.0 * acc
-        );
-    }
-
-    // Where SPACER loses.
-    let _ = writeln!(md, "## Where SPACER loses\n");
-    let losses = spacer_losses(r);
-    if !methods.contains(&MethodId::Spacer) {
-        let _ = writeln!(md, "SPACER was not evaluated (no checkpoint).\n");
-    } else if losses.is_empty() {
-        let _ = writeln!(
-            md,
-            "Nowhere: SPACER is best (oracle aside) in every table cell.\n"
-        );
-    } else {
-        for l in losses {
-            let _ = writeln!(md, "- {l}");
-        }
-        let _ = writeln!(md);
-    }
-    if !r.figures.is_empty() {
-        let _ = writeln!(md, "## Figures\n");
-        for f in &r.figures {
-            let _ = writeln!(md, "- [{f}]({f})");
-        }
-        let _ = writeln!(md);
-    }
-    md
 }
 
-/// Every table cell where a non-oracle method beats SPACER.
-pub fn spacer_losses(r: &EvalResults) -> Vec<String> {
-    let mut out = Vec::new();
-    // Q1 totals.
-    let mut q1: BTreeMap<(String, String, MethodId), Vec<f64>> = BTreeMap::new();
-    for q in &r.q1 {
-        q1.entry((q.set.clone(), q.setting.clone(), q.method))
-            .or_default()
-            .push(q.total);
-    }
-    let mut keys: Vec<(String, String)> =
-        q1.keys().map(|(s, p, _)| (s.clone(), p.clone())).collect();
-    keys.dedup();
-    for (set, p) in keys {
-        let Some(sp) = q1
-            .get(&(set.clone(), p.clone(), MethodId::Spacer))
-            .and_then(|v| mean(v))
-        else {
-            continue;
+/// One line per set for the terminal: the mean Q1 total MAE of each method over the fixed
+/// orderings and over the random orderings, each with its ratio to nearest patch (`x1.00` for
+/// nearest patch itself; no ratio when nearest patch was not run).
+pub fn q1_summary_lines(r: &EvalResults) -> Vec<String> {
+    let methods = methods_present(r);
+    let mut lines = Vec::new();
+    for set in &r.sets {
+        let part = |random: bool| -> Option<String> {
+            let mean_of = |m: MethodId| {
+                let v: Vec<f64> =
+                    r.q1.iter()
+                        .filter(|q| q.set == set.name && q.method == m)
+                        .filter(|q| (q.setting == RANDOM_SETTING) == random)
+                        .map(|q| q.total)
+                        .collect();
+                mean(&v)
+            };
+            let np = mean_of(MethodId::NearestPatch);
+            let cells: Vec<String> = methods
+                .iter()
+                .filter_map(|&m| {
+                    let v = mean_of(m)?;
+                    Some(match np {
+                        Some(np) if np > 0.0 => format!("{} {v:.4} (x{:.2})", m.short(), v / np),
+                        _ => format!("{} {v:.4}", m.short()),
+                    })
+                })
+                .collect();
+            (!cells.is_empty()).then(|| cells.join(", "))
         };
-        for m in MethodId::ALL {
-            if matches!(m, MethodId::Spacer | MethodId::Oracle) {
-                continue;
+        let fixed: Vec<&str> = set.q1_costs.iter().map(|(p, _)| p.as_str()).collect();
+        let mut line = format!("q1 {} ({} images):", set.name, set.images.len());
+        match part(false) {
+            Some(p) => {
+                let _ = write!(line, " fixed {}: {p};", fixed.join("/"));
             }
-            if let Some(v) = q1.get(&(set.clone(), p.clone(), m)).and_then(|v| mean(v)) {
-                if v < sp {
-                    out.push(format!(
-                        "Q1 {set} {p}: {} total MAE {v:.4} < SPACER {sp:.4}",
-                        m.label()
-                    ));
-                }
-            }
+            None => line.push_str(" fixed: none;"),
         }
-    }
-    // Q2.
-    let mut q2: BTreeMap<(String, usize, MethodId), Vec<f64>> = BTreeMap::new();
-    for q in &r.q2 {
-        for (k, v) in [q.hausdorff_cells, q.rho_star, q.rho_hat]
-            .iter()
-            .enumerate()
-        {
-            if let Some(v) = v {
-                q2.entry((q.env.clone(), k, q.method)).or_default().push(*v);
+        match part(true) {
+            Some(p) => {
+                let _ = write!(line, " random {RANDOM_SETTING}: {p}");
             }
+            None => line.push_str(" random: none"),
         }
+        lines.push(line);
     }
-    let names = ["Hausdorff", "rho_star", "rho_hat"];
-    let mut keys: Vec<(String, usize)> = q2.keys().map(|(e, k, _)| (e.clone(), *k)).collect();
-    keys.dedup();
-    for (env, k) in keys {
-        let Some(sp) = q2
-            .get(&(env.clone(), k, MethodId::Spacer))
-            .and_then(|v| mean(v))
-        else {
-            continue;
-        };
-        for m in MethodId::ALL {
-            if matches!(m, MethodId::Spacer | MethodId::Oracle) {
-                continue;
-            }
-            if let Some(v) = q2.get(&(env.clone(), k, m)).and_then(|v| mean(v)) {
-                if v < sp - 1e-9 {
-                    out.push(format!(
-                        "Q2 {env} {}: {} {v:.2} < SPACER {sp:.2}",
-                        names[k],
-                        m.label()
-                    ));
-                }
-            }
-        }
-    }
-    out
+    lines
 }

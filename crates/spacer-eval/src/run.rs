@@ -9,11 +9,14 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 use spacer_model::{Spacer, TaesdVariant, TinyAutoencoder, VaeWeights};
 use spacer_prefs::BradleyTerry;
 
 use crate::clicks::{simulate_operator, ClickConfig, ClickSites, ContextLength, SimulatedContext};
-use crate::dataset::{load_set, EvalImage, EvalSet, LoadConfig, IGNORE_LABEL};
+use crate::dataset::{
+    discover_sets, load_set, resolve_eval_dir, EvalImage, EvalSet, LoadConfig, IGNORE_LABEL,
+};
 use crate::error::{Error, Result};
 use crate::figures;
 use crate::methods::{encode_for_methods, MethodId, MethodOutput, MethodSet, Query};
@@ -21,26 +24,89 @@ use crate::metrics::{gt_costmap, mae, normalise_to_gt};
 use crate::planning::{
     evaluate_method, plan_ground_truth, planning_grid, sample_endpoints, PlanSetup,
 };
+use crate::preferences::SetPreferences;
 use crate::raster::{downsample_mean, fill_nearest};
 use crate::records::{
     ClassShare, EvalResults, MethodRuntime, Q1Record, Q2Record, Q3CheckpointRecord,
-    Q3ContextRecord, Runtimes, SetSummary, RESULTS_VERSION,
+    Q3ContextRecord, RandomOrdering, Runtimes, SetSummary, RESULTS_VERSION,
 };
 use crate::report;
 use crate::segmentation::{write_atomic, SegConfig, SegmentationBaseline};
 use crate::settings::{
-    crop_class_for, environments, ignored_classes_for, orderings_for, ClassCosts,
-    PreferenceSetting, FIGURE_SWEEP_STRENGTHS, Q2_SWEEP_STRENGTHS,
+    random_settings, ClassCosts, PreferenceSetting, FIGURE_SWEEP_STRENGTHS, Q2_SWEEP_STRENGTHS,
 };
 
-/// The sets evaluated, in order.
-pub const EVAL_SETS: [&str; 5] = [
-    "aerial-dubai",
-    "aerial-loveda",
-    "aerial-potsdam",
-    "aerial-vaihingen-irrg",
-    "offroad-rellis3d",
-];
+/// A part of the evaluation that can be asked for on its own (`--questions q1,q2`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Question {
+    /// Costmap accuracy (fixed and random orderings).
+    Q1,
+    /// Planned paths in the environments, and the figures.
+    Q2,
+    /// The ablations: context length and the loss/head checkpoints.
+    Q3,
+    /// The timings (`runtimes.json` and the report's last table).
+    Runtimes,
+}
+
+impl Question {
+    /// Every question, in run order.
+    pub const ALL: [Question; 4] = [Question::Q1, Question::Q2, Question::Q3, Question::Runtimes];
+
+    /// The name on the command line (`q1`, ..., `runtimes`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Question::Q1 => "q1",
+            Question::Q2 => "q2",
+            Question::Q3 => "q3",
+            Question::Runtimes => "runtimes",
+        }
+    }
+
+    /// Parses a comma-separated list of names (`q1,runtimes`) into questions in run order,
+    /// without repeats.
+    pub fn parse_list(list: &str) -> Result<Vec<Question>> {
+        let mut wanted = Vec::new();
+        for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            let Some(q) = Question::ALL.into_iter().find(|q| q.name() == name) else {
+                return Err(Error::Config(format!(
+                    "unknown question `{name}`: use a comma-separated list of q1, q2, q3, runtimes"
+                )));
+            };
+            wanted.push(q);
+        }
+        if wanted.is_empty() {
+            return Err(Error::Config("no question given".into()));
+        }
+        Ok(Question::ALL
+            .into_iter()
+            .filter(|q| wanted.contains(q))
+            .collect())
+    }
+}
+
+/// Where a run writes when no output directory is given: the committed `docs/results` only for
+/// the full run (every question and method on the default sets, not `--quick`);
+/// `target/eval-quick` for a quick run; `target/eval-partial` for any other run (some questions
+/// or methods, or one's own sets), so that no smoke or selection run overwrites tracked files.
+pub fn default_out_dir(workspace_root: &Path, cfg: &EvalConfig) -> PathBuf {
+    if cfg.quick {
+        return workspace_root.join("target/eval-quick");
+    }
+    let same_dir = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    };
+    let full = cfg.questions == Question::ALL
+        && cfg.methods.is_none()
+        && same_dir(&cfg.eval_dir, &resolve_eval_dir(None, workspace_root));
+    if full {
+        workspace_root.join("docs/results")
+    } else {
+        workspace_root.join("target/eval-partial")
+    }
+}
 
 /// Everything a run needs.
 #[derive(Debug, Clone)]
@@ -58,8 +124,15 @@ pub struct EvalConfig {
     pub synth_data: PathBuf,
     /// Where the trained segmentation baseline is cached.
     pub cache_dir: PathBuf,
-    /// Output directory (`docs/results`).
+    /// Output directory ([`default_out_dir`] unless one is given).
     pub out_dir: PathBuf,
+    /// The questions to answer (default: all).
+    pub questions: Vec<Question>,
+    /// The methods to run (`None`: every available one). The segmentation baseline is trained
+    /// only when one of its variants is asked for.
+    pub methods: Option<Vec<MethodId>>,
+    /// Random orderings per image in Q1 (0: none).
+    pub random_orderings: usize,
     /// Seed of every random choice.
     pub seed: u64,
     /// A handful of images, small resolution: a smoke test in under two minutes.
@@ -96,6 +169,9 @@ impl EvalConfig {
             synth_data: workspace_root.join("data/runs/synth-train"),
             cache_dir: workspace_root.join("target/spacer-eval-cache"),
             out_dir: workspace_root.join("docs/results"),
+            questions: Question::ALL.to_vec(),
+            methods: None,
+            random_orderings: 2,
             seed,
             quick: false,
             max_side: 192,
@@ -113,11 +189,13 @@ impl EvalConfig {
         }
     }
 
-    /// The `--quick` settings: one image per Dubai tile and per other set, 128 px, one
-    /// deployment per image and two strengths.
+    /// The `--quick` settings: one image per environment of a set (one for a set without
+    /// environments), 128 px, one deployment per image and two strengths; written under
+    /// `target/eval-quick`.
     pub fn quick(workspace_root: &Path, eval_dir: PathBuf, seed: u64) -> Self {
         let mut cfg = Self::full(workspace_root, eval_dir, seed);
         cfg.quick = true;
+        cfg.out_dir = default_out_dir(workspace_root, &cfg);
         cfg.max_side = 128;
         cfg.images_per_set = Some(4);
         cfg.q3_images_per_set = 1;
@@ -152,7 +230,7 @@ pub(crate) fn derive_seed(seed: u64, label: &str) -> u64 {
     h
 }
 
-fn rng_for(seed: u64, label: &str) -> ChaCha8Rng {
+pub(crate) fn rng_for(seed: u64, label: &str) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(derive_seed(seed, label))
 }
 
@@ -204,8 +282,20 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &device)
         .map_err(|e| Error::Config(format!("frozen autoencoder: {e}")))?;
 
+    let asks = |q: Question| cfg.questions.contains(&q);
+    let requested: Vec<MethodId> = cfg
+        .methods
+        .clone()
+        .unwrap_or_else(|| MethodId::ALL.to_vec());
     let mut missing: Vec<(MethodId, String)> = Vec::new();
-    let spacer = load_spacer(cfg.checkpoint.as_deref(), &weights, &mut missing);
+    // Loaded even when no SPACER method is asked for: its beta sets the ground truth, so that
+    // every run on a checkpoint measures against the same costs.
+    let (spacer, spacer_missing) = load_spacer(cfg.checkpoint.as_deref(), &weights);
+    if let Some(reason) = spacer_missing {
+        for m in requested.iter().filter(|m| m.needs_spacer()) {
+            missing.push((*m, reason.clone()));
+        }
+    }
     let checkpoint_name = spacer.as_ref().and_then(|_| {
         cfg.checkpoint
             .as_ref()
@@ -219,12 +309,17 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let bt = BradleyTerry::new(beta).map_err(|e| Error::Config(e.to_string()))?;
 
     let t_seg = Instant::now();
-    let seg = match load_seg(&vae, cfg) {
-        Ok(s) => Some(s),
-        Err(e) => {
+    let seg_wanted = requested.iter().any(|m| m.needs_segmentation())
+        && [Question::Q1, Question::Q2, Question::Runtimes]
+            .into_iter()
+            .any(asks);
+    let seg = match seg_wanted.then(|| load_seg(&vae, cfg)) {
+        None => None,
+        Some(Ok(s)) => Some(s),
+        Some(Err(e)) => {
             tracing::warn!("segmentation baseline unavailable: {e}");
-            for m in [MethodId::SegWeighted, MethodId::SegArgmax] {
-                missing.push((m, e.to_string()));
+            for m in requested.iter().filter(|m| m.needs_segmentation()) {
+                missing.push((*m, e.to_string()));
             }
             None
         }
@@ -237,31 +332,45 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         bt,
         refine: cfg.refine,
     };
-    let available = methods.available();
+    let available: Vec<MethodId> = methods
+        .available()
+        .into_iter()
+        .filter(|m| requested.contains(m))
+        .collect();
     let mut timer = Timer::default();
 
-    // Sets.
+    // Sets: every subfolder with images/, labels/ and legend.tsv.
     let mut sets: Vec<(EvalSet, Vec<Prepared>)> = Vec::new();
-    for name in EVAL_SETS {
-        if !cfg.eval_dir.join(name).join("legend.tsv").is_file() {
-            tracing::warn!(set = name, "evaluation set not found; skipped");
-            continue;
-        }
-        let limit = if cfg.quick && name != "aerial-dubai" {
-            Some(1)
+    for name in discover_sets(&cfg.eval_dir)? {
+        // Quick: one image per environment (spread over them), one for a set without any.
+        let limit = if cfg.quick {
+            let per_env = environment_count(&cfg.eval_dir.join(&name))?.max(1);
+            Some(cfg.images_per_set.map_or(per_env, |n| n.min(per_env)))
         } else {
             cfg.images_per_set
         };
-        let load = LoadConfig {
-            max_side: cfg.max_side,
-            limit,
-            ignore_names: ignored_classes_for(name),
-            crop_top_class: crop_class_for(name),
-        };
-        if orderings_for(name).is_none() {
-            continue;
+        let set = load_set(
+            &cfg.eval_dir,
+            &name,
+            &LoadConfig {
+                max_side: cfg.max_side,
+                limit,
+            },
+        )?;
+        for env in &set.preferences.environments {
+            if let Some((other, _)) = sets.iter().find(|(s, _)| {
+                s.preferences
+                    .environments
+                    .iter()
+                    .any(|e| e.name == env.name)
+            }) {
+                return Err(Error::Config(format!(
+                    "environment `{}` is defined by both {} and {}: give each a name of its own \
+                     in preferences.json",
+                    env.name, other.name, set.name
+                )));
+            }
         }
-        let set = load_set(&cfg.eval_dir, name, &load)?;
         let class_ids: Vec<u8> = set.legend.classes.iter().map(|c| c.id).collect();
         let mut prepared = Vec::with_capacity(set.images.len());
         for image in &set.images {
@@ -276,25 +385,16 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
                 sites,
             });
         }
-        tracing::info!(set = name, images = prepared.len(), "loaded");
+        tracing::info!(set = %name, images = prepared.len(), "loaded");
         sets.push((set, prepared));
     }
-    if sets.is_empty() {
-        return Err(Error::NoEvalData {
-            path: cfg.eval_dir.clone(),
-        });
-    }
 
-    // Q1.
+    // Q1: the fixed orderings of each set, then the random orderings of each image.
     let mut q1 = Vec::new();
     let mut summaries = Vec::new();
     for (set, prepared) in &sets {
-        let Some(orderings) = orderings_for(&set.name) else {
-            continue;
-        };
         let mut q1_costs = Vec::new();
-        for ordering in &orderings {
-            let ordering = ordering.restricted_to(&set.legend);
+        for ordering in set.preferences.ordering_list() {
             let setting = PreferenceSetting::q1(&ordering);
             let costs = setting.class_costs(&set.legend, &bt)?;
             q1_costs.push((
@@ -306,6 +406,9 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
                     .map(|(n, c)| (n.clone(), *c))
                     .collect(),
             ));
+            if !asks(Question::Q1) {
+                continue;
+            }
             for p in prepared {
                 let label = format!("q1/{}/{}/{}", set.name, setting.label, p.image.stem);
                 let Some((sim, outs)) = run_methods(
@@ -320,22 +423,52 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
                 else {
                     continue;
                 };
-                let gt = gt_costmap(&p.image.labels, &costs.lut());
-                for o in outs {
-                    let norm = normalise_to_gt(&o.costs, &gt);
-                    let m = mae(&norm, &gt, &p.image.labels);
-                    q1.push(Q1Record {
-                        set: set.name.clone(),
-                        setting: setting.label.clone(),
-                        image: p.image.stem.clone(),
-                        method: o.method,
-                        total: m.total,
-                        per_class: m.per_class,
-                        n_pairs: sim.pairs.len(),
-                    });
-                }
+                q1.extend(q1_records(set, &setting, p, &costs, &sim, outs, None));
             }
             tracing::info!(set = %set.name, setting = %setting.label, "q1 done");
+        }
+        if asks(Question::Q1) && cfg.random_orderings > 0 {
+            for p in prepared {
+                let draw_label = format!("q1-random/{}/{}", set.name, p.image.stem);
+                let draws = random_settings(
+                    &p.image.labels,
+                    &set.legend,
+                    cfg.random_orderings,
+                    &mut rng_for(cfg.seed, &draw_label),
+                );
+                for (k, setting) in draws.iter().enumerate() {
+                    let costs = setting.class_costs(&set.legend, &bt)?;
+                    let label =
+                        format!("q1/{}/{}/{}", set.name, setting.ordering.name, p.image.stem);
+                    let Some((sim, outs)) = run_methods(
+                        &methods,
+                        p,
+                        &costs,
+                        ContextLength::Chain,
+                        &mut rng_for(cfg.seed, &label),
+                        &available,
+                        &mut timer,
+                    )?
+                    else {
+                        continue;
+                    };
+                    let random = RandomOrdering {
+                        draw: k,
+                        classes: setting.ordering.classes.clone(),
+                        strengths: setting.strengths.clone(),
+                    };
+                    q1.extend(q1_records(
+                        set,
+                        setting,
+                        p,
+                        &costs,
+                        &sim,
+                        outs,
+                        Some(random),
+                    ));
+                }
+            }
+            tracing::info!(set = %set.name, "q1 random orderings done");
         }
         summaries.push(set_summary(set, prepared, q1_costs));
     }
@@ -346,17 +479,21 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let planner_cfg = cfg.plan.planner_config();
     let mut planner =
         spacer_plan::Planner::new(&planner_cfg).map_err(|e| Error::Plan(e.to_string()))?;
-    for env in environments() {
-        let Some((set, prepared)) = sets.iter().find(|(s, _)| s.name == env.set) else {
-            continue;
-        };
-        let Some(orderings) = orderings_for(&set.name) else {
-            continue;
-        };
-        let ordering = orderings[0].restricted_to(&set.legend);
+    let q2_envs: Vec<_> = sets
+        .iter()
+        .filter(|_| asks(Question::Q2))
+        .flat_map(|(set, prepared)| {
+            set.preferences
+                .environments
+                .iter()
+                .map(move |env| (set, prepared, env))
+        })
+        .collect();
+    for (set, prepared, env) in q2_envs {
+        let ordering = set.preferences.primary_ordering();
         let images: Vec<&Prepared> = prepared
             .iter()
-            .filter(|p| p.image.group == env.group)
+            .filter(|p| env.contains(&p.image.stem))
             .collect();
         for (si, &strength) in cfg.q2_strengths.iter().enumerate() {
             let setting = PreferenceSetting::sweep(&ordering, strength);
@@ -468,12 +605,8 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     .into_iter()
     .filter(|m| available.contains(m))
     .collect();
-    for (set, prepared) in &sets {
-        let Some(orderings) = orderings_for(&set.name) else {
-            continue;
-        };
-        let ordering = orderings[0].restricted_to(&set.legend);
-        let setting = PreferenceSetting::q1(&ordering);
+    for (set, prepared) in sets.iter().filter(|_| asks(Question::Q3)) {
+        let setting = PreferenceSetting::q1(&set.preferences.primary_ordering());
         let costs = setting.class_costs(&set.legend, &bt)?;
         for p in prepared.iter().take(cfg.q3_images_per_set) {
             let gt = gt_costmap(&p.image.labels, &costs.lut());
@@ -506,15 +639,42 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         }
     }
 
-    // Q3: loss and head checkpoints.
+    // Q3: loss and head checkpoints (when SPACER is asked for).
     let (q3_checkpoints, missing_ablations) =
-        checkpoint_ablations(cfg, &weights, &vae, &bt, &sets)?;
+        if asks(Question::Q3) && requested.contains(&MethodId::Spacer) {
+            checkpoint_ablations(cfg, &weights, &vae, &bt, &sets)?
+        } else {
+            (Vec::new(), Vec::new())
+        };
 
-    // Figures.
+    // Runtimes alone: one timed query per image and method (the first ordering's Q1 setting,
+    // its own seeds, nothing recorded) when no question above timed any.
+    if asks(Question::Runtimes) && timer.method.is_empty() {
+        for (set, prepared) in &sets {
+            let setting = PreferenceSetting::q1(&set.preferences.primary_ordering());
+            let costs = setting.class_costs(&set.legend, &bt)?;
+            for p in prepared {
+                let label = format!("runtimes/{}/{}", set.name, p.image.stem);
+                run_methods(
+                    &methods,
+                    p,
+                    &costs,
+                    ContextLength::Chain,
+                    &mut rng_for(cfg.seed, &label),
+                    &available,
+                    &mut timer,
+                )?;
+            }
+        }
+    }
+
+    // Figures (with Q2, whose deployments they show).
     let fig_dir = cfg.out_dir.join("figures");
     let mut figure_files = Vec::new();
-    if let Some(f) = strength_sweep_figure(cfg, &methods, &sets, &bt, &fig_dir)? {
-        figure_files.push(f);
+    if asks(Question::Q2) {
+        if let Some(f) = strength_sweep_figure(cfg, &methods, &sets, &bt, &fig_dir)? {
+            figure_files.push(f);
+        }
     }
     if !cases.is_empty() {
         figure_files.push(qualitative_figure(&cases, &available, &fig_dir)?);
@@ -527,6 +687,8 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         version: RESULTS_VERSION,
         seed: cfg.seed,
         quick: cfg.quick,
+        questions: cfg.questions.clone(),
+        random_orderings: cfg.random_orderings,
         beta,
         checkpoint: checkpoint_name,
         max_side: cfg.max_side,
@@ -590,8 +752,11 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         Ok(path)
     };
     files.push(json(&results, "results.json")?);
-    files.push(json(&runtimes, "runtimes.json")?);
-    let md = report::render_markdown(&results, &runtimes, &cfg_summary(cfg));
+    let timed = asks(Question::Runtimes).then_some(&runtimes);
+    if timed.is_some() {
+        files.push(json(&runtimes, "runtimes.json")?);
+    }
+    let md = report::render_markdown(&results, timed, &cfg_summary(cfg));
     let md_path = cfg.out_dir.join("RESULTS.md");
     write_atomic(&md_path, md.as_bytes())?;
     files.push(md_path);
@@ -679,30 +844,61 @@ fn run_methods(
     Ok(Some((sim, outs)))
 }
 
+/// The SPACER checkpoint, or why there is none.
 fn load_spacer(
     checkpoint: Option<&Path>,
     weights: &VaeWeights,
-    missing: &mut Vec<(MethodId, String)>,
-) -> Option<Spacer> {
+) -> (Option<Spacer>, Option<String>) {
     let reason = match checkpoint {
         None => "no checkpoint given".to_string(),
         Some(dir) if !dir.join("config.json").is_file() => {
             format!("no checkpoint at {} (config.json missing)", dir.display())
         }
         Some(dir) => match Spacer::load(dir, weights) {
-            Ok(s) => return Some(s),
+            Ok(s) => return (Some(s), None),
             Err(e) => format!("checkpoint {} cannot be loaded: {e}", dir.display()),
         },
     };
-    tracing::warn!("SPACER rows will be reported missing: {reason}");
-    for m in [
-        MethodId::Spacer,
-        MethodId::SpacerRefined,
-        MethodId::OrderingOnly,
-    ] {
-        missing.push((m, reason.clone()));
-    }
-    None
+    tracing::warn!("no SPACER checkpoint: {reason}");
+    (None, Some(reason))
+}
+
+/// How many Q2 environments a set's `preferences.json` defines (read ahead of the set, to
+/// size a quick run).
+fn environment_count(set_dir: &Path) -> Result<usize> {
+    let legend_path = set_dir.join("legend.tsv");
+    let text = std::fs::read_to_string(&legend_path).map_err(|e| Error::io(&legend_path, e))?;
+    let legend = crate::dataset::Legend::parse(&text, &legend_path)?;
+    Ok(SetPreferences::read(set_dir, &legend)?.environments.len())
+}
+
+/// The Q1 records of one query: each method's costmap normalised and scored.
+fn q1_records(
+    set: &EvalSet,
+    setting: &PreferenceSetting,
+    p: &Prepared,
+    costs: &ClassCosts,
+    sim: &SimulatedContext,
+    outs: Vec<MethodOutput>,
+    random: Option<RandomOrdering>,
+) -> Vec<Q1Record> {
+    let gt = gt_costmap(&p.image.labels, &costs.lut());
+    outs.into_iter()
+        .map(|o| {
+            let norm = normalise_to_gt(&o.costs, &gt);
+            let m = mae(&norm, &gt, &p.image.labels);
+            Q1Record {
+                set: set.name.clone(),
+                setting: setting.label.clone(),
+                image: p.image.stem.clone(),
+                method: o.method,
+                total: m.total,
+                per_class: m.per_class,
+                n_pairs: sim.pairs.len(),
+                random: random.clone(),
+            }
+        })
+        .collect()
 }
 
 /// The Bradley-Terry scale of the synthetic data (its manifest, else the generator's default).
@@ -773,6 +969,7 @@ fn set_summary(
             .collect(),
         classes,
         q1_costs,
+        environments: set.preferences.environments.clone(),
     }
 }
 
@@ -828,11 +1025,8 @@ fn checkpoint_ablations(
         };
         let mut timer = Timer::default();
         for (set, prepared) in sets {
-            let Some(orderings) = orderings_for(&set.name) else {
-                continue;
-            };
-            for ordering in &orderings {
-                let setting = PreferenceSetting::q1(&ordering.restricted_to(&set.legend));
+            for ordering in set.preferences.ordering_list() {
+                let setting = PreferenceSetting::q1(&ordering);
                 let costs = setting.class_costs(&set.legend, bt)?;
                 for p in prepared.iter().take(cfg.q3_images_per_set) {
                     let label = format!("q1/{}/{}/{}", set.name, setting.label, p.image.stem);
@@ -905,9 +1099,7 @@ fn strength_sweep_figure(
     let Some((set, prepared)) = pick else {
         return Ok(None);
     };
-    let Some(orderings) = orderings_for(&set.name) else {
-        return Ok(None);
-    };
+    let orderings = set.preferences.ordering_list();
     let p = &prepared[0];
     let method = if methods.spacer.is_some() {
         MethodId::Spacer
@@ -918,10 +1110,9 @@ fn strength_sweep_figure(
     let mut row_labels = Vec::new();
     let mut timer = Timer::default();
     for ordering in &orderings {
-        let ordering = ordering.restricted_to(&set.legend);
         let mut row = vec![p.image.image.clone()];
         for &s in &FIGURE_SWEEP_STRENGTHS {
-            let setting = PreferenceSetting::sweep(&ordering, s);
+            let setting = PreferenceSetting::sweep(ordering, s);
             let costs = setting.class_costs(&set.legend, bt)?;
             // The same seed for every strength: the same clicks, only the strength changes.
             let label = format!("sweep/{}/{}/{}", set.name, ordering.name, p.image.stem);
@@ -997,6 +1188,7 @@ fn method_color(m: MethodId) -> image::Rgb<u8> {
         MethodId::SpacerRefined => image::Rgb([120, 0, 40]),
         MethodId::OrderingOnly => image::Rgb([255, 140, 0]),
         MethodId::NearestPatch => image::Rgb([30, 144, 255]),
+        MethodId::NearestColour => image::Rgb([120, 200, 60]),
         MethodId::SegWeighted => image::Rgb([200, 0, 200]),
         MethodId::SegArgmax => image::Rgb([0, 200, 200]),
     }
@@ -1105,4 +1297,45 @@ fn paths_figure(c: &QualitativeCase, dir: &Path) -> Result<PathBuf> {
     let path = dir.join(format!("paths_{}.png", c.env));
     figures::save_png_atomic(&out, &path)?;
     Ok(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_full_run_writes_the_committed_results_by_default() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let committed = root.join("docs/results");
+        let sets = resolve_eval_dir(None, &root);
+        // A quick run, as the integration test and `cargo xtask eval --quick` build it.
+        let quick = EvalConfig::quick(&root, sets.clone(), 0);
+        assert_eq!(quick.out_dir, root.join("target/eval-quick"));
+        assert_eq!(default_out_dir(&root, &quick), quick.out_dir);
+        assert!(!quick.out_dir.starts_with(&committed));
+        // The full run writes docs/results; a selection or one's own sets do not.
+        let full = EvalConfig::full(&root, sets.clone(), 0);
+        assert_eq!(default_out_dir(&root, &full), committed);
+        let mut q1_only = full.clone();
+        q1_only.questions = vec![Question::Q1];
+        let mut some_methods = full.clone();
+        some_methods.methods = Some(vec![MethodId::NearestPatch]);
+        let own = EvalConfig::full(&root, root.join("../shared/val"), 0);
+        for cfg in [q1_only, some_methods, own] {
+            let out = default_out_dir(&root, &cfg);
+            assert_eq!(out, root.join("target/eval-partial"));
+            assert!(!out.starts_with(&committed));
+        }
+    }
+
+    #[test]
+    fn questions_parse_in_run_order() {
+        assert_eq!(
+            Question::parse_list("runtimes,q1").expect("list"),
+            vec![Question::Q1, Question::Runtimes]
+        );
+        let e = Question::parse_list("q1,q4").expect_err("unknown");
+        assert!(e.to_string().contains("`q4`"));
+        assert!(Question::parse_list("").is_err());
+    }
 }

@@ -1,7 +1,13 @@
-//! Preference settings: the fixed orderings P1..P3 per dataset, the strengths, the planning
-//! environments E1..E7, and the ground-truth class costs they imply.
+//! Preference settings: orderings with the strengths of their adjacent pairs (the fixed ones of
+//! a set's `preferences.json`, and seeded random ones per image), and the ground-truth class
+//! costs they imply.
 
-use crate::dataset::Legend;
+use image::GrayImage;
+use rand::seq::SliceRandom;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::dataset::{Legend, IGNORE_LABEL};
 use crate::error::{Error, Result};
 use crate::prefs_bridge;
 
@@ -22,7 +28,7 @@ pub const FIGURE_SWEEP_STRENGTHS: [f32; 5] = [0.05, 0.25, 0.50, 0.75, 0.95];
 /// A total ordering over class names, lowest cost (most preferred) first.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Ordering {
-    /// `P1`, `P2` or `P3`.
+    /// `P1`, `P2`, ... as in `preferences.json`; `R1`, `R2`, ... for random orderings.
     pub name: String,
     /// Class names, most preferred first.
     pub classes: Vec<String>,
@@ -31,9 +37,9 @@ pub struct Ordering {
 /// An ordering plus the strength of each adjacent pair.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PreferenceSetting {
-    /// A short label (`P1`, `P1/s=0.05`).
+    /// A short label (`P1`, `P1/s=0.05`, `R`).
     pub label: String,
-    /// The ordering, restricted to the classes of the legend.
+    /// The ordering.
     pub ordering: Ordering,
     /// `strengths[i]` is the strength of `classes[i]` preferred to `classes[i + 1]`.
     pub strengths: Vec<f32>,
@@ -74,131 +80,6 @@ impl ClassCosts {
             lut[c as usize] = self.unit[i];
         }
         lut
-    }
-}
-
-fn names(list: &[&str]) -> Vec<String> {
-    list.iter().map(|s| s.to_string()).collect()
-}
-
-/// The three orderings of a dataset (documented in `docs/EVAL.md`), `None` for an unknown set.
-pub fn orderings_for(set: &str) -> Option<[Ordering; 3]> {
-    let (p1, p2, p3): (&[&str], &[&str], &[&str]) = match set {
-        "aerial-dubai" => (
-            // A wheeled robot that likes roads and must stay out of water.
-            &["road", "land_unpaved", "vegetation", "building", "water"],
-            // An off-road robot that avoids roads.
-            &["vegetation", "land_unpaved", "road", "water", "building"],
-            // A lawn-protecting operator with an amphibious robot.
-            &["land_unpaved", "road", "water", "vegetation", "building"],
-        ),
-        "aerial-loveda" => (
-            &[
-                "road",
-                "barren",
-                "background",
-                "agriculture",
-                "forest",
-                "building",
-                "water",
-            ],
-            &[
-                "agriculture",
-                "forest",
-                "barren",
-                "background",
-                "road",
-                "water",
-                "building",
-            ],
-            &[
-                "barren",
-                "road",
-                "forest",
-                "water",
-                "agriculture",
-                "background",
-                "building",
-            ],
-        ),
-        "aerial-potsdam" | "aerial-vaihingen-irrg" => (
-            &[
-                "impervious_surface",
-                "low_vegetation",
-                "clutter_background",
-                "tree",
-                "car",
-                "building",
-            ],
-            &[
-                "low_vegetation",
-                "tree",
-                "impervious_surface",
-                "clutter_background",
-                "building",
-                "car",
-            ],
-            &[
-                "tree",
-                "impervious_surface",
-                "low_vegetation",
-                "car",
-                "building",
-                "clutter_background",
-            ],
-        ),
-        "offroad-rellis3d" => (
-            &[
-                "asphalt", "concrete", "dirt", "grass", "mud", "puddle", "rubble", "bush", "log",
-                "water", "tree", "fence", "barrier", "pole", "object", "building", "vehicle",
-                "person",
-            ],
-            &[
-                "grass", "dirt", "mud", "bush", "puddle", "asphalt", "concrete", "rubble", "log",
-                "water", "tree", "fence", "barrier", "pole", "object", "building", "vehicle",
-                "person",
-            ],
-            &[
-                "mud", "puddle", "water", "grass", "bush", "dirt", "rubble", "log", "concrete",
-                "asphalt", "tree", "fence", "barrier", "pole", "object", "building", "vehicle",
-                "person",
-            ],
-        ),
-        _ => return None,
-    };
-    let mk = |name: &str, list: &[&str]| Ordering {
-        name: name.to_string(),
-        classes: names(list),
-    };
-    Some([mk("P1", p1), mk("P2", p2), mk("P3", p3)])
-}
-
-/// Class names that are not terrain and are ignored in a set (pixels become ignored).
-pub fn ignored_classes_for(set: &str) -> Vec<String> {
-    match set {
-        "aerial-dubai" => names(&["unlabeled"]),
-        "offroad-rellis3d" => names(&["sky"]),
-        _ => Vec::new(),
-    }
-}
-
-/// The class whose top rows are cropped (the sky of the RELLIS-3D camera frame).
-pub fn crop_class_for(set: &str) -> Option<String> {
-    (set == "offroad-rellis3d").then(|| "sky".to_string())
-}
-
-impl Ordering {
-    /// The ordering restricted to the classes that the legend has.
-    pub fn restricted_to(&self, legend: &Legend) -> Ordering {
-        Ordering {
-            name: self.name.clone(),
-            classes: self
-                .classes
-                .iter()
-                .filter(|c| legend.by_name(c).is_some())
-                .cloned()
-                .collect(),
-        }
     }
 }
 
@@ -286,41 +167,74 @@ impl PreferenceSetting {
     }
 }
 
-/// A planning environment of Q2.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Environment {
-    /// `E1` .. `E7`.
-    pub name: String,
-    /// The evaluation set it comes from.
-    pub set: String,
-    /// The image group (a Dubai large tile, or the set name).
-    pub group: String,
-    /// Whether its terrain looks as it usually does (false for the false-colour Vaihingen).
-    pub visually_canonical: bool,
+/// The label of the random orderings in the Q1 tables and `results.json`.
+pub const RANDOM_SETTING: &str = "R";
+
+/// The smallest share of an image's labelled pixels that puts a class into its random
+/// orderings.
+pub const RANDOM_MIN_SHARE: f64 = 0.02;
+
+/// The range the strength of each adjacent pair of a random ordering is drawn from, uniformly.
+pub const RANDOM_STRENGTHS: std::ops::RangeInclusive<f32> = 0.15..=0.65;
+
+/// The classes of the legend that cover at least `min_share` of the labelled (not ignored)
+/// pixels of a label image, ascending by id.
+pub fn present_classes(labels: &GrayImage, legend: &Legend, min_share: f64) -> Vec<u8> {
+    let mut counts = [0u64; 256];
+    for p in labels.pixels() {
+        counts[p.0[0] as usize] += 1;
+    }
+    counts[IGNORE_LABEL as usize] = 0;
+    let labelled: u64 = counts.iter().sum();
+    let mut ids: Vec<u8> = legend
+        .classes
+        .iter()
+        .map(|c| c.id)
+        .filter(|&id| {
+            let n = counts[id as usize];
+            n > 0 && n as f64 >= min_share * labelled as f64
+        })
+        .collect();
+    ids.sort_unstable();
+    ids
 }
 
-/// The environments E1..E7: the four Dubai large tiles, LoveDA, Potsdam, Vaihingen (IRRG).
-pub fn environments() -> Vec<Environment> {
-    let mk = |name: &str, set: &str, group: &str, canonical: bool| Environment {
-        name: name.into(),
-        set: set.into(),
-        group: group.into(),
-        visually_canonical: canonical,
-    };
-    vec![
-        mk("E1", "aerial-dubai", "Tile1", true),
-        mk("E2", "aerial-dubai", "Tile2", true),
-        mk("E3", "aerial-dubai", "Tile3", true),
-        mk("E4", "aerial-dubai", "Tile4", true),
-        mk("E5", "aerial-loveda", "aerial-loveda", true),
-        mk("E6", "aerial-potsdam", "aerial-potsdam", true),
-        mk(
-            "E7",
-            "aerial-vaihingen-irrg",
-            "aerial-vaihingen-irrg",
-            false,
-        ),
-    ]
+/// `n` random settings of one image: each a seeded permutation of the classes present in the
+/// image ([`present_classes`] with [`RANDOM_MIN_SHARE`]) with a strength drawn uniformly from
+/// [`RANDOM_STRENGTHS`] for each adjacent pair, so that no prior about which terrain is cheap
+/// can stand in for the operator's context. Labelled [`RANDOM_SETTING`]; the ordering's name
+/// numbers the draw (`R1`, `R2`, ...). Empty when fewer than two classes are present.
+pub fn random_settings(
+    labels: &GrayImage,
+    legend: &Legend,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<PreferenceSetting> {
+    let present = present_classes(labels, legend, RANDOM_MIN_SHARE);
+    if present.len() < 2 {
+        return Vec::new();
+    }
+    (0..n)
+        .map(|k| {
+            let mut ids = present.clone();
+            ids.shuffle(rng);
+            let strengths = (0..ids.len() - 1)
+                .map(|_| rng.gen_range(RANDOM_STRENGTHS))
+                .collect();
+            let classes = ids
+                .iter()
+                .filter_map(|&id| legend.by_id(id).map(|c| c.name.clone()))
+                .collect();
+            PreferenceSetting {
+                label: RANDOM_SETTING.to_string(),
+                ordering: Ordering {
+                    name: format!("{RANDOM_SETTING}{}", k + 1),
+                    classes,
+                },
+                strengths,
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -337,23 +251,15 @@ mod tests {
     }
 
     #[test]
-    fn every_known_set_has_three_distinct_orderings() {
-        for set in crate::run::EVAL_SETS {
-            let o = orderings_for(set).expect("orderings");
-            assert!(o[0].classes != o[1].classes && o[1].classes != o[2].classes);
-            let mut a = o[0].classes.clone();
-            let mut b = o[2].classes.clone();
-            a.sort();
-            b.sort();
-            assert_eq!(a, b, "{set}: orderings over different classes");
-        }
-    }
-
-    #[test]
     fn class_costs_follow_the_ordering_and_strengths() {
         let bt = spacer_prefs::BradleyTerry { beta: 5.0 };
         let legend = legend();
-        let o = orderings_for("aerial-dubai").expect("dubai")[0].restricted_to(&legend);
+        let o = Ordering {
+            name: "P1".into(),
+            classes: ["road", "land_unpaved", "vegetation", "building", "water"]
+                .map(String::from)
+                .to_vec(),
+        };
         let costs = PreferenceSetting::q1(&o)
             .class_costs(&legend, &bt)
             .expect("costs");
@@ -373,5 +279,54 @@ mod tests {
             .class_costs(&legend, &bt)
             .expect("strong");
         assert!(weak.unit[1] - weak.unit[0] < strong.unit[1] - strong.unit[0]);
+    }
+
+    #[test]
+    fn random_orderings_are_seeded_and_only_use_present_classes() {
+        use rand::SeedableRng;
+        let legend = legend();
+        // 100 pixels: road 60, water 38, vegetation 1 (below 2 % of the 99 labelled), one
+        // ignored; building and land_unpaved absent.
+        let mut px = vec![2u8; 60];
+        px.extend([4u8; 38]);
+        px.push(3);
+        px.push(IGNORE_LABEL);
+        let labels = GrayImage::from_raw(10, 10, px).expect("size");
+        assert_eq!(
+            present_classes(&labels, &legend, RANDOM_MIN_SHARE),
+            vec![2, 4]
+        );
+        let draw =
+            |seed| random_settings(&labels, &legend, 6, &mut ChaCha8Rng::seed_from_u64(seed));
+        let a = draw(3);
+        assert_eq!(a, draw(3), "same seed, same orderings");
+        assert_ne!(a, draw(4));
+        assert_eq!(a.len(), 6);
+        let mut orders = std::collections::BTreeSet::new();
+        for (k, s) in a.iter().enumerate() {
+            assert_eq!(s.label, RANDOM_SETTING);
+            assert_eq!(s.ordering.name, format!("R{}", k + 1));
+            let mut sorted = s.ordering.classes.clone();
+            sorted.sort();
+            assert_eq!(sorted, vec!["road", "water"]);
+            assert_eq!(s.strengths.len(), 1);
+            assert!(s.strengths.iter().all(|v| RANDOM_STRENGTHS.contains(v)));
+            orders.insert(s.ordering.classes.clone());
+        }
+        assert_eq!(orders.len(), 2, "both permutations appear in six draws");
+        // Five present classes: every draw orders all five, with fresh strengths, and its
+        // ground truth spans [0, 1].
+        let labels =
+            GrayImage::from_fn(40, 40, |x, y| image::Luma([((x / 10 + y / 20) % 5) as u8]));
+        let s = random_settings(&labels, &legend, 2, &mut ChaCha8Rng::seed_from_u64(0));
+        assert_eq!(s[0].ordering.classes.len(), 5);
+        assert_ne!(s[0].strengths, s[1].strengths);
+        let bt = spacer_prefs::BradleyTerry { beta: 5.0 };
+        let costs = s[0].class_costs(&legend, &bt).expect("costs");
+        assert_eq!(costs.unit[0], 0.0);
+        assert!((costs.unit[4] - 1.0).abs() < 1e-6);
+        // One class only: no random ordering.
+        let one = GrayImage::from_pixel(8, 8, image::Luma([2]));
+        assert!(random_settings(&one, &legend, 2, &mut ChaCha8Rng::seed_from_u64(0)).is_empty());
     }
 }

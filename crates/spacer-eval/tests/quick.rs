@@ -1,9 +1,10 @@
 //! Runs the `--quick` evaluation into a temporary directory with whatever checkpoint exists and
-//! checks its outputs; then checks that a run is byte-identical for a seed.
+//! checks its outputs; then checks that a run is byte-identical for a seed, and that a
+//! selection of questions and methods runs only those.
 
 use std::path::{Path, PathBuf};
 
-use spacer_eval::{run_eval, EvalConfig, MethodId};
+use spacer_eval::{run_eval, EvalConfig, MethodId, Question, RANDOM_SETTING};
 
 fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -33,16 +34,43 @@ fn quick_run_writes_tables_json_and_figures() {
     let r = &outcome.results;
     assert!(r.quick);
     assert_eq!(r.sets.len(), 5, "all five sets are evaluated");
-    // Every set has Q1 numbers for the training-free methods, in [0, 1].
+    // Every set has Q1 numbers for the training-free methods, in [0, 1], for its fixed
+    // orderings and for the random ones.
     for set in &r.sets {
-        for m in [MethodId::Oracle, MethodId::NearestPatch] {
-            let n =
-                r.q1.iter()
-                    .filter(|q| q.set == set.name && q.method == m)
-                    .count();
-            assert!(n > 0, "{} has no Q1 row for {:?}", set.name, m);
+        for m in [
+            MethodId::Oracle,
+            MethodId::NearestPatch,
+            MethodId::NearestColour,
+        ] {
+            for random in [false, true] {
+                let n =
+                    r.q1.iter()
+                        .filter(|q| q.set == set.name && q.method == m)
+                        .filter(|q| (q.setting == RANDOM_SETTING) == random)
+                        .count();
+                assert!(
+                    n > 0,
+                    "{} has no Q1 row for {m:?} (random {random})",
+                    set.name
+                );
+            }
         }
     }
+    // The random rows name their draw, over classes the legend has.
+    for q in r.q1.iter().filter(|q| q.setting == RANDOM_SETTING) {
+        let draw = q.random.as_ref().expect("a random row names its ordering");
+        assert!(draw.draw < r.random_orderings);
+        assert_eq!(draw.strengths.len() + 1, draw.classes.len());
+        assert!(draw
+            .strengths
+            .iter()
+            .all(|s| spacer_eval::RANDOM_STRENGTHS.contains(s)));
+    }
+    assert!(r
+        .q1
+        .iter()
+        .filter(|q| q.setting != RANDOM_SETTING)
+        .all(|q| q.random.is_none()));
     assert!(r.q1.iter().all(|q| (0.0..=1.0).contains(&q.total)));
     // The oracle beats nearest patch on average.
     let mean = |m: MethodId| {
@@ -55,7 +83,8 @@ fn quick_run_writes_tables_json_and_figures() {
     };
     assert!(mean(MethodId::Oracle) < mean(MethodId::NearestPatch));
     // Q2 covers the non-Dubai environments; at 128 px a Dubai tile may show a single
-    // clickable class and then has no deployment.
+    // clickable class and then has no deployment. Nearest colour plans too.
+    assert!(r.q2.iter().any(|q| q.method == MethodId::NearestColour));
     for e in ["E5", "E6", "E7"] {
         assert!(r.q2.iter().any(|q| q.env == e), "no deployment in {e}");
     }
@@ -94,7 +123,9 @@ fn a_run_is_deterministic_for_a_seed() {
             std::fs::copy(e.path(), dst.join(sub).join(e.file_name())).expect("copy");
         }
     }
-    std::fs::copy(src.join("legend.tsv"), dst.join("legend.tsv")).expect("copy legend");
+    for file in ["legend.tsv", "preferences.json"] {
+        std::fs::copy(src.join(file), dst.join(file)).expect("copy legend and preferences");
+    }
     let mut outputs = Vec::new();
     for _ in 0..2 {
         let out = tempfile::tempdir().expect("temp dir");
@@ -116,4 +147,45 @@ fn a_run_is_deterministic_for_a_seed() {
         outputs.push((json, figs));
     }
     assert!(outputs[0] == outputs[1], "same seed, different outputs");
+}
+
+#[test]
+fn a_selection_runs_only_its_questions_and_methods() {
+    let root = workspace_root();
+    let out = tempfile::tempdir().expect("temp dir");
+    let mut cfg = EvalConfig::quick(&root, eval_dir(), 3);
+    cfg.vae = vae_dir();
+    cfg.questions = vec![Question::Q1];
+    cfg.methods = Some(vec![MethodId::NearestPatch, MethodId::NearestColour]);
+    cfg.random_orderings = 1;
+    cfg.out_dir = out.path().to_path_buf();
+    let outcome = run_eval(&cfg).expect("evaluation");
+    let r = &outcome.results;
+    assert!(r.q2.is_empty() && r.q3_context.is_empty() && r.q3_checkpoints.is_empty());
+    assert!(r.figures.is_empty());
+    assert!(r.seg_baseline.is_none(), "no segmentation method asked for");
+    assert!(
+        r.missing.is_empty(),
+        "nothing asked for is missing: {:?}",
+        r.missing
+    );
+    assert!(r
+        .q1
+        .iter()
+        .all(|q| matches!(q.method, MethodId::NearestPatch | MethodId::NearestColour)));
+    let per_image = |random: bool| {
+        r.q1.iter()
+            .filter(|q| q.method == MethodId::NearestPatch)
+            .filter(|q| (q.setting == RANDOM_SETTING) == random)
+            .count()
+    };
+    assert!(per_image(true) > 0 && per_image(true) <= per_image(false));
+    assert!(!out.path().join("runtimes.json").exists());
+    let md = std::fs::read_to_string(out.path().join("RESULTS.md")).expect("RESULTS.md");
+    assert!(md.contains("| R |") && !md.contains("## Q2") && !md.contains("## Runtimes"));
+    let lines = spacer_eval::q1_summary_lines(r);
+    assert_eq!(lines.len(), r.sets.len());
+    assert!(lines
+        .iter()
+        .all(|l| l.contains("nearest-patch") && l.contains("(x1.00)") && l.contains("random R")));
 }

@@ -1,0 +1,238 @@
+//! The cheapest baseline: nearest colour. Every pixel takes the cost of the clicked patch whose
+//! mean RGB is nearest to its own colour; no encoder, no training.
+
+use image::RgbImage;
+use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
+
+use crate::error::{Error, Result};
+
+/// The nearest-colour costmap of `image` under `context`, at the image's size, row-major.
+///
+/// 1. The context's terrains get costs from spacer-prefs' context-level inverse
+///    ([`infer_costs`], least squares), min/max mapped to [0, 1], exactly as
+///    [`spacer_model::nearest_patch_costmap`] does: a side without a terrain id is its own
+///    terrain (identical patches share one).
+/// 2. Each distinct patch is described by its mean RGB in [0, 1]: over the pixels of a
+///    rectangle, or over the whole image of a file patch.
+/// 3. Each pixel takes the cost of the patch of smallest squared Euclidean RGB distance (ties
+///    to the earlier patch).
+///
+/// Errors when the context is invalid for this image, a file patch cannot be read, or the
+/// inverse fails.
+pub fn nearest_colour_costmap(
+    image: &RgbImage,
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+) -> Result<Vec<f32>> {
+    let fail = |reason: String| Error::Config(format!("nearest colour: {reason}"));
+    context
+        .validate(Some(image.dimensions()))
+        .map_err(|e| fail(e.to_string()))?;
+    let nodes = Nodes::of(context);
+    let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())
+        .map_err(|e| fail(e.to_string()))?;
+    let min = estimate.costs.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = estimate
+        .costs
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    let unit = |terrain: u32| -> f32 {
+        let Some(i) = estimate.terrains.iter().position(|&t| t == terrain) else {
+            return 0.5;
+        };
+        if max - min > 1e-12 {
+            ((estimate.costs[i] - min) / (max - min)) as f32
+        } else {
+            0.5
+        }
+    };
+    let mut means = Vec::with_capacity(nodes.patches.len());
+    for patch in &nodes.patches {
+        means.push(patch_mean_rgb(image, patch)?);
+    }
+    let patch_cost: Vec<f32> = nodes.patch_terrain.iter().map(|&t| unit(t)).collect();
+    Ok(image
+        .pixels()
+        .map(|p| {
+            let c = rgb_unit(p.0);
+            let mut best = (f32::INFINITY, 0usize);
+            for (i, m) in means.iter().enumerate() {
+                let d: f32 = c.iter().zip(m).map(|(a, b)| (a - b) * (a - b)).sum();
+                if d < best.0 {
+                    best = (d, i);
+                }
+            }
+            patch_cost[best.1]
+        })
+        .collect())
+}
+
+fn rgb_unit(p: [u8; 3]) -> [f32; 3] {
+    p.map(|v| f32::from(v) / 255.0)
+}
+
+/// The mean RGB in [0, 1] of a rectangle of `image` (clipped to it) or of a file's image.
+fn patch_mean_rgb(image: &RgbImage, patch: &Patch) -> Result<[f32; 3]> {
+    match patch {
+        Patch::Rect {
+            x,
+            y,
+            width,
+            height,
+        } => {
+            let (w, h) = image.dimensions();
+            let (x1, y1) = ((x + width).min(w), (y + height).min(h));
+            Ok(mean_rgb(image, *x..x1, *y..y1))
+        }
+        Patch::File { path } => {
+            let file = image::open(path)
+                .map_err(|source| Error::Image {
+                    path: path.clone(),
+                    source,
+                })?
+                .to_rgb8();
+            let (w, h) = file.dimensions();
+            Ok(mean_rgb(&file, 0..w, 0..h))
+        }
+    }
+}
+
+fn mean_rgb(image: &RgbImage, xs: std::ops::Range<u32>, ys: std::ops::Range<u32>) -> [f32; 3] {
+    let mut sum = [0f64; 3];
+    let mut n = 0u64;
+    for y in ys {
+        for x in xs.clone() {
+            let c = rgb_unit(image.get_pixel(x, y).0);
+            for (s, v) in sum.iter_mut().zip(c) {
+                *s += f64::from(v);
+            }
+            n += 1;
+        }
+    }
+    sum.map(|s| (s / n.max(1) as f64) as f32)
+}
+
+/// The distinct patches of a context, the terrain of each, and the pairs with both terrain
+/// ids set (a side without an id is its own terrain, numbered above every given id).
+struct Nodes {
+    patches: Vec<Patch>,
+    patch_terrain: Vec<u32>,
+    terrain_pairs: Vec<spacer_prefs::ScaledPreference>,
+}
+
+impl Nodes {
+    fn of(context: &PreferenceContext) -> Self {
+        let mut next_free = context
+            .iter()
+            .flat_map(|p| [p.preferred_terrain, p.other_terrain])
+            .flatten()
+            .max()
+            .map_or(0, |m| m.saturating_add(1));
+        let mut nodes = Nodes {
+            patches: Vec::new(),
+            patch_terrain: Vec::new(),
+            terrain_pairs: Vec::with_capacity(context.len()),
+        };
+        let mut terrain_of = |nodes: &mut Nodes, patch: &Patch, given: Option<u32>| -> u32 {
+            if let Some(i) = nodes.patches.iter().position(|p| p == patch) {
+                if given.is_none() || given == Some(nodes.patch_terrain[i]) {
+                    return nodes.patch_terrain[i];
+                }
+            }
+            let t = given.unwrap_or_else(|| {
+                let t = next_free;
+                next_free = next_free.saturating_add(1);
+                t
+            });
+            nodes.patches.push(patch.clone());
+            nodes.patch_terrain.push(t);
+            t
+        };
+        for pair in context.iter() {
+            let a = terrain_of(&mut nodes, &pair.preferred, pair.preferred_terrain);
+            let b = terrain_of(&mut nodes, &pair.other, pair.other_terrain);
+            nodes.terrain_pairs.push(pair.clone().with_terrains(a, b));
+        }
+        nodes
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use spacer_prefs::ScaledPreference;
+
+    /// 16x8: the left half dark green grass, the right half light grey road, and one
+    /// blue-ish pixel of neither.
+    fn image() -> RgbImage {
+        let mut img = RgbImage::from_fn(16, 8, |x, _| {
+            if x < 8 {
+                image::Rgb([30, 120, 40])
+            } else {
+                image::Rgb([200, 200, 190])
+            }
+        });
+        img.put_pixel(3, 3, image::Rgb([60, 60, 250]));
+        img
+    }
+
+    #[test]
+    fn pixels_take_the_cost_of_the_nearest_mean_colour() {
+        let bt = BradleyTerry { beta: 5.0 };
+        // Road (terrain 1) preferred over grass (terrain 0).
+        let ctx = PreferenceContext::new(vec![ScaledPreference::new(
+            Patch::rect(10, 2, 4, 4),
+            Patch::rect(1, 1, 4, 4),
+            0.6,
+        )
+        .with_terrains(1, 0)])
+        .expect("context");
+        let costs = nearest_colour_costmap(&image(), &ctx, &bt).expect("costmap");
+        assert_eq!(costs.len(), 16 * 8);
+        for y in 0..8 {
+            for x in 0..16 {
+                let want = if x < 8 { 1.0 } else { 0.0 };
+                assert_eq!(costs[y * 16 + x], want, "pixel ({x}, {y})");
+            }
+        }
+        // The grass patch covers the blue pixel (mean pulled towards blue), which is still
+        // nearer to the grass patch than to the grey road.
+        assert_eq!(costs[3 * 16 + 3], 1.0);
+    }
+
+    #[test]
+    fn costs_follow_the_inverse_with_three_terrains() {
+        let bt = BradleyTerry { beta: 5.0 };
+        // Three vertical bands: red, green, blue; red < green (0.3), green < blue (0.3):
+        // equal gaps, so green sits in the middle.
+        let img = RgbImage::from_fn(24, 8, |x, _| match x / 8 {
+            0 => image::Rgb([255, 0, 0]),
+            1 => image::Rgb([0, 255, 0]),
+            _ => image::Rgb([0, 0, 255]),
+        });
+        let r = Patch::rect(0, 0, 8, 8);
+        let g = Patch::rect(8, 0, 8, 8);
+        let b = Patch::rect(16, 0, 8, 8);
+        let ctx = PreferenceContext::new(vec![
+            ScaledPreference::new(r.clone(), g.clone(), 0.3).with_terrains(5, 6),
+            ScaledPreference::new(g, b, 0.3).with_terrains(6, 7),
+            // The red patch again under the same terrain id shares its node.
+            ScaledPreference::new(r, Patch::rect(16, 0, 4, 4), 0.51).with_terrains(5, 7),
+        ])
+        .expect("context");
+        let costs = nearest_colour_costmap(&img, &ctx, &bt).expect("costmap");
+        assert_eq!(costs[0], 0.0);
+        assert!((costs[12] - 0.5).abs() < 0.05, "green {}", costs[12]);
+        assert_eq!(costs[23], 1.0);
+        // A context that does not fit the image is an error, not a panic.
+        let outside = PreferenceContext::new(vec![ScaledPreference::new(
+            Patch::rect(20, 0, 8, 8),
+            Patch::rect(0, 0, 8, 8),
+            0.5,
+        )
+        .with_terrains(0, 1)])
+        .expect("context");
+        assert!(nearest_colour_costmap(&img, &outside, &bt).is_err());
+    }
+}
