@@ -30,7 +30,11 @@ pub(crate) struct Args {
     /// Random orderings per image in Q1 (0: none).
     #[arg(long, default_value_t = 2)]
     random_orderings: usize,
-    /// SPACER checkpoint directory (default: `data/checkpoints/spacer-default`).
+    /// Context-anchored checkpoint directory, SPACER as shipped (default:
+    /// `data/checkpoints/spacer-anchored`).
+    #[arg(long)]
+    anchor: Option<PathBuf>,
+    /// The paper network's checkpoint directory (default: `data/checkpoints/spacer-default`).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Directory whose checkpoints feed the loss/head ablations (default: `data/checkpoints`).
@@ -74,6 +78,9 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     if let Some(c) = &args.checkpoint {
         flag("--checkpoint", c.display().to_string());
     }
+    if let Some(c) = &args.anchor {
+        flag("--anchor", c.display().to_string());
+    }
     if let Some(c) = &args.checkpoints_root {
         flag("--checkpoints-root", c.display().to_string());
     }
@@ -94,6 +101,9 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     }
     cfg.extra_flags.extend(args.refine.flags());
     cfg.refine = args.refine.config();
+    if let Some(c) = args.anchor {
+        cfg.anchor = Some(abs(c));
+    }
     if let Some(c) = args.checkpoint {
         cfg.checkpoint = Some(abs(c));
     }

@@ -321,6 +321,10 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
                     "no anchored checkpoint found (looked at --anchor, SPACER_ANCHOR and data/checkpoints/spacer-anchored); pass --anchor DIR, or --method nearest-patch for the training-free costmap",
                 ));
             };
+            notices.push(format!(
+                "costmaps by SPACER (context-anchored), checkpoint {}",
+                dir.display()
+            ));
             Arc::new(AnchorMethod::load(&dir, opts.vae_dir.as_deref())?)
         }
     };

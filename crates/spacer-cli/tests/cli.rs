@@ -130,6 +130,8 @@ fn bad_input_gives_a_message_not_a_panic() {
         ],
         vec![
             "costmap".into(),
+            "--method".into(),
+            "spacer-paper".into(),
             "--refine".into(),
             "--refine-detail".into(),
             "2".into(),
@@ -142,6 +144,8 @@ fn bad_input_gives_a_message_not_a_panic() {
         ],
         vec![
             "costmap".into(),
+            "--method".into(),
+            "spacer-paper".into(),
             "--refine".into(),
             "--refine-sharpen".into(),
             "0".into(),
@@ -154,6 +158,8 @@ fn bad_input_gives_a_message_not_a_panic() {
         ],
         vec![
             "costmap".into(),
+            "--method".into(),
+            "spacer-paper".into(),
             "--refine".into(),
             "--refine-colour".into(),
             "0".into(),
@@ -167,9 +173,30 @@ fn bad_input_gives_a_message_not_a_panic() {
         vec![
             "costmap".into(),
             "--method".into(),
-            "spacer".into(),
+            "spacer-paper".into(),
             "--checkpoint".into(),
             dir.path().join("no-such-checkpoint").into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "costmap".into(),
+            "--anchor".into(),
+            dir.path().join("no-such-anchor").into(),
+            "--image".into(),
+            example_dir().join("terrain.png").into(),
+            "--prefs".into(),
+            example_dir().join("prefs.json").into(),
+            "--out".into(),
+            dir.path().join("c.png").into(),
+        ],
+        vec![
+            "costmap".into(),
+            "--refine".into(),
             "--image".into(),
             example_dir().join("terrain.png").into(),
             "--prefs".into(),
@@ -187,15 +214,20 @@ fn bad_input_gives_a_message_not_a_panic() {
     }
 }
 
-/// The shipped checkpoint is the default method and gives a costmap of the image's size.
+/// The shipped context-anchored checkpoint is the default method and gives a costmap of the
+/// image's size; the paper's network and its refinement stay reachable by `--method`.
 #[test]
 fn spacer_checkpoint_is_the_default_method() {
-    let checkpoint = crate::support::workspace_root().join("data/checkpoints/spacer-default");
-    assert!(
-        checkpoint.is_dir(),
-        "the shipped checkpoint is missing: {}",
-        checkpoint.display()
-    );
+    for shipped in ["spacer-anchored", "spacer-default"] {
+        let checkpoint = crate::support::workspace_root()
+            .join("data/checkpoints")
+            .join(shipped);
+        assert!(
+            checkpoint.is_dir(),
+            "the shipped checkpoint is missing: {}",
+            checkpoint.display()
+        );
+    }
     let dir = tempfile::tempdir().expect("tempdir");
     // `spacer costmap` on the example with `extra` flags, written to `name`; its stderr.
     let costmap = |extra: &[&str], name: &str| -> String {
@@ -215,13 +247,24 @@ fn spacer_checkpoint_is_the_default_method() {
         assert!(out.status.success(), "{extra:?}: {stderr}");
         stderr
     };
-    let stderr = costmap(&[], "c.npy");
-    assert!(stderr.contains("costmaps by SPACER"), "{stderr}");
+    let stderr = costmap(&[], "a.npy");
+    assert!(
+        stderr.contains("costmaps by SPACER (context-anchored)"),
+        "{stderr}"
+    );
+    let anchored = spacer_plan::CostGrid::load_npy(&dir.path().join("a.npy")).expect("npy");
+    assert_eq!((anchored.width(), anchored.height()), (256, 256));
+    let stderr = costmap(&["--method", "spacer-paper"], "c.npy");
+    assert!(
+        stderr.contains("costmaps by the paper's network"),
+        "{stderr}"
+    );
     let grid = spacer_plan::CostGrid::load_npy(&dir.path().join("c.npy")).expect("npy");
     assert_eq!((grid.width(), grid.height()), (256, 256));
+    assert_ne!(anchored.costs(), grid.costs(), "two methods, two costmaps");
 
     // With the context refinement: the same size, different costs.
-    costmap(&["--refine"], "r.npy");
+    costmap(&["--method", "spacer-paper", "--refine"], "r.npy");
     // The refined costs may leave [0, 1] (the planner clamps them), which spacer-plan's reader
     // rejects; read the float32 payload, which is the file's tail.
     let payload = |name: &str| -> Vec<f32> {
@@ -248,7 +291,16 @@ fn spacer_checkpoint_is_the_default_method() {
 
     // Detail 0 paints each terrain with its level: the decoder's stray pixels go, so the
     // costmap's range shrinks.
-    costmap(&["--refine", "--refine-detail", "0"], "f.npy");
+    costmap(
+        &[
+            "--method",
+            "spacer-paper",
+            "--refine",
+            "--refine-detail",
+            "0",
+        ],
+        "f.npy",
+    );
     let flat = payload("f.npy");
     let range = |v: &[f32]| {
         let (lo, hi) = v
@@ -270,7 +322,18 @@ fn spacer_checkpoint_is_the_default_method() {
         ("--refine-sharpen", "0.5", "s.npy"),
         ("--refine-colour", "0.05", "g.npy"),
     ] {
-        costmap(&["--refine", "--refine-detail", "0", flag, value], name);
+        costmap(
+            &[
+                "--method",
+                "spacer-paper",
+                "--refine",
+                "--refine-detail",
+                "0",
+                flag,
+                value,
+            ],
+            name,
+        );
         let moved_off_the_grid = payload(name);
         assert!(moved_off_the_grid.iter().all(|c| c.is_finite()), "{flag}");
         let moved = flat

@@ -63,10 +63,7 @@ pub use records::{
 pub use report::{q1_summary_lines, render_markdown, spacer_losses, RunSettings};
 pub use run::{default_out_dir, run_eval, EvalConfig, EvalOutcome, Question};
 pub use segmentation::{SegConfig, SegmentationBaseline};
-pub use selection::{
-    SelectionConfig, SelectionData, SelectionMethod, SelectionScore, SetScore, RANDOM_MIN_SHARE,
-    RANDOM_STRENGTHS,
-};
+pub use selection::{SelectionConfig, SelectionData, SelectionMethod, SelectionScore, SetScore};
 pub use settings::{
     present_classes, random_settings, ClassCosts, Ordering, PreferenceSetting,
     FIGURE_SWEEP_STRENGTHS, Q1_STRENGTHS, Q2_SWEEP_STRENGTHS, RANDOM_MIN_SHARE, RANDOM_SETTING,

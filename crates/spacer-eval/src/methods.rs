@@ -6,7 +6,7 @@ use std::time::Instant;
 use candle_core::Tensor;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-use spacer_model::{Spacer, TinyAutoencoder};
+use spacer_model::{AnchorNet, Spacer, TinyAutoencoder};
 use spacer_prefs::BradleyTerry;
 
 use crate::clicks::SimulatedContext;
@@ -23,13 +23,15 @@ use crate::settings::ClassCosts;
 pub enum MethodId {
     /// Labels at the latent grid with the true costs (a lower bound on error).
     Oracle,
-    /// The SPACER model with the operator's context.
+    /// SPACER as shipped: the context-anchored costmap ([`spacer_model::AnchorNet`]).
     Spacer,
-    /// SPACER's costmap after the training-free context refinement
+    /// The paper's network (latent UNet and frozen decoder) with the operator's context.
+    SpacerPaper,
+    /// The paper network's costmap after the training-free context refinement
     /// ([`spacer_model::refine_costmap`], default settings): the gaps between the context's
     /// terrains set to the ones its strengths ask for.
     SpacerRefined,
-    /// SPACER with every strength set to 1 (PACER-like: the ordering only).
+    /// The paper's network with every strength set to 1 (PACER-like: the ordering only).
     OrderingOnly,
     /// Training-free nearest patch in the frozen encoder's latent space.
     NearestPatch,
@@ -44,9 +46,10 @@ pub enum MethodId {
 
 impl MethodId {
     /// Every method, in table order.
-    pub const ALL: [MethodId; 8] = [
+    pub const ALL: [MethodId; 9] = [
         MethodId::Oracle,
         MethodId::Spacer,
+        MethodId::SpacerPaper,
         MethodId::SpacerRefined,
         MethodId::OrderingOnly,
         MethodId::NearestPatch,
@@ -59,8 +62,9 @@ impl MethodId {
     pub fn label(self) -> &'static str {
         match self {
             MethodId::Oracle => "Oracle (labels at latent grid) *",
-            MethodId::Spacer => "SPACER",
-            MethodId::SpacerRefined => "SPACER + context refinement",
+            MethodId::Spacer => "SPACER (context-anchored)",
+            MethodId::SpacerPaper => "SPACER, paper network",
+            MethodId::SpacerRefined => "Paper network + context refinement",
             MethodId::OrderingOnly => "Ordering-only (PACER-like)",
             MethodId::NearestPatch => "Nearest patch (training-free)",
             MethodId::NearestColour => "Nearest colour (training-free)",
@@ -74,6 +78,7 @@ impl MethodId {
         match self {
             MethodId::Oracle => "oracle",
             MethodId::Spacer => "spacer",
+            MethodId::SpacerPaper => "spacer-paper",
             MethodId::SpacerRefined => "spacer-ref",
             MethodId::OrderingOnly => "ordering-only",
             MethodId::NearestPatch => "nearest-patch",
@@ -111,12 +116,17 @@ impl MethodId {
             .collect())
     }
 
-    /// Whether the method needs a SPACER checkpoint.
+    /// Whether the method needs the paper network's checkpoint.
     pub fn needs_spacer(self) -> bool {
         matches!(
             self,
-            MethodId::Spacer | MethodId::SpacerRefined | MethodId::OrderingOnly
+            MethodId::SpacerPaper | MethodId::SpacerRefined | MethodId::OrderingOnly
         )
+    }
+
+    /// Whether the method needs the context-anchored checkpoint.
+    pub fn needs_anchor(self) -> bool {
+        self == MethodId::Spacer
     }
 
     /// Whether the method needs the trained segmentation baseline.
@@ -129,8 +139,10 @@ impl MethodId {
 pub struct MethodSet<'a> {
     /// The frozen autoencoder (nearest patch, segmentation).
     pub vae: &'a TinyAutoencoder,
-    /// The SPACER model, if a checkpoint exists.
+    /// The paper's network, if its checkpoint exists.
     pub spacer: Option<&'a Spacer>,
+    /// The context-anchored costmap, if its checkpoint exists.
+    pub anchor: Option<&'a AnchorNet>,
     /// The segmentation baseline, if it could be trained.
     pub seg: Option<&'a SegmentationBaseline>,
     /// The Bradley-Terry model of the checkpoint (or of the synthetic data).
@@ -170,6 +182,7 @@ impl MethodSet<'_> {
             .into_iter()
             .filter(|m| {
                 (!m.needs_spacer() || self.spacer.is_some())
+                    && (!m.needs_anchor() || self.anchor.is_some())
                     && (!m.needs_segmentation() || self.seg.is_some())
             })
             .collect()
@@ -201,7 +214,14 @@ impl MethodSet<'_> {
                         .map_err(|e| fail(m, e.to_string()))?
                         .costs
                 }
-                MethodId::Spacer | MethodId::SpacerRefined => {
+                MethodId::Spacer => {
+                    let Some(anchor) = self.anchor else { continue };
+                    anchor
+                        .costmap_from_latents(self.vae, &q.image.image, q.latents, &ctx, &self.bt)
+                        .map_err(|e| fail(m, e.to_string()))?
+                        .costs
+                }
+                MethodId::SpacerPaper | MethodId::SpacerRefined => {
                     let Some(spacer) = self.spacer else { continue };
                     if spacer_cache.is_none() {
                         let c = spacer
@@ -212,7 +232,7 @@ impl MethodSet<'_> {
                     let Some((costmap, spacer_s)) = &spacer_cache else {
                         continue;
                     };
-                    if m == MethodId::Spacer {
+                    if m == MethodId::SpacerPaper {
                         out.push(MethodOutput {
                             method: m,
                             costs: costmap.costs.clone(),

@@ -113,8 +113,12 @@ pub fn default_out_dir(workspace_root: &Path, cfg: &EvalConfig) -> PathBuf {
 pub struct EvalConfig {
     /// Directory holding the evaluation sets.
     pub eval_dir: PathBuf,
-    /// The SPACER checkpoint directory (`None` or absent: SPACER rows are reported missing).
+    /// The paper network's checkpoint directory (`None` or absent: its rows are reported
+    /// missing).
     pub checkpoint: Option<PathBuf>,
+    /// The context-anchored checkpoint directory (`None` or absent: SPACER's rows are reported
+    /// missing).
+    pub anchor: Option<PathBuf>,
     /// Directory searched for the Q3 loss/head ablation checkpoints (every subdirectory with a
     /// `config.json`).
     pub checkpoints_root: Option<PathBuf>,
@@ -164,6 +168,7 @@ impl EvalConfig {
         EvalConfig {
             eval_dir,
             checkpoint: Some(workspace_root.join("data/checkpoints/spacer-default")),
+            anchor: Some(workspace_root.join("data/checkpoints/spacer-anchored")),
             checkpoints_root: Some(workspace_root.join("data/checkpoints")),
             vae: None,
             synth_data: workspace_root.join("data/runs/synth-train"),
@@ -325,9 +330,11 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         }
     };
     let seg_training_s = t_seg.elapsed().as_secs_f64();
+    let anchor = load_anchor(cfg.anchor.as_deref());
     let methods = MethodSet {
         vae: &vae,
         spacer: spacer.as_ref(),
+        anchor: anchor.as_ref(),
         seg: seg.as_ref(),
         bt,
         refine: cfg.refine,
@@ -599,6 +606,7 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let mut q3_context = Vec::new();
     let context_methods: Vec<MethodId> = [
         MethodId::Spacer,
+        MethodId::SpacerPaper,
         MethodId::SpacerRefined,
         MethodId::NearestPatch,
     ]
@@ -641,7 +649,7 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
 
     // Q3: loss and head checkpoints (when SPACER is asked for).
     let (q3_checkpoints, missing_ablations) =
-        if asks(Question::Q3) && requested.contains(&MethodId::Spacer) {
+        if asks(Question::Q3) && requested.contains(&MethodId::SpacerPaper) {
             checkpoint_ablations(cfg, &weights, &vae, &bt, &sets)?
         } else {
             (Vec::new(), Vec::new())
@@ -844,6 +852,18 @@ fn run_methods(
     Ok(Some((sim, outs)))
 }
 
+/// The context-anchored checkpoint, if it loads (a warning says why not).
+fn load_anchor(dir: Option<&Path>) -> Option<spacer_model::AnchorNet> {
+    let dir = dir?;
+    match spacer_model::AnchorNet::load(dir) {
+        Ok(net) => Some(net),
+        Err(e) => {
+            tracing::warn!("no context-anchored checkpoint: {e}");
+            None
+        }
+    }
+}
+
 /// The SPACER checkpoint, or why there is none.
 fn load_spacer(
     checkpoint: Option<&Path>,
@@ -1019,6 +1039,7 @@ fn checkpoint_ablations(
         let methods = MethodSet {
             vae,
             spacer: Some(&spacer),
+            anchor: None,
             seg: None,
             bt: *bt,
             refine: cfg.refine,
@@ -1036,7 +1057,7 @@ fn checkpoint_ablations(
                         &costs,
                         ContextLength::Chain,
                         &mut rng_for(cfg.seed, &label),
-                        &[MethodId::Spacer],
+                        &[MethodId::SpacerPaper],
                         &mut timer,
                     )?
                     else {
@@ -1101,7 +1122,7 @@ fn strength_sweep_figure(
     };
     let orderings = set.preferences.ordering_list();
     let p = &prepared[0];
-    let method = if methods.spacer.is_some() {
+    let method = if methods.anchor.is_some() {
         MethodId::Spacer
     } else {
         MethodId::NearestPatch
@@ -1185,6 +1206,7 @@ fn method_color(m: MethodId) -> image::Rgb<u8> {
     match m {
         MethodId::Oracle => image::Rgb([160, 160, 160]),
         MethodId::Spacer => image::Rgb([230, 30, 30]),
+        MethodId::SpacerPaper => image::Rgb([150, 60, 200]),
         MethodId::SpacerRefined => image::Rgb([120, 0, 40]),
         MethodId::OrderingOnly => image::Rgb([255, 140, 0]),
         MethodId::NearestPatch => image::Rgb([30, 144, 255]),

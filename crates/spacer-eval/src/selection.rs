@@ -1,32 +1,24 @@
 //! Model selection on real labelled images: a fixed set of Q1 cases (the set's own orderings
 //! from its `preferences.json`, and seeded random orderings of the classes present in each
-//! image with strengths in [0.15, 0.65]) prepared once, so that a training run can score any
+//! image, [`random_settings`]) prepared once, so that a training run can score any
 //! costmap method on them every few steps.
 
 use std::path::Path;
 
 use candle_core::Tensor;
 use image::RgbImage;
-use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::Deserialize;
 use spacer_model::TinyAutoencoder;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
 use crate::clicks::{simulate_operator, ClickConfig, ClickSites, ContextLength};
-use crate::dataset::{discover_sets, load_set, EvalImage, LoadConfig, IGNORE_LABEL};
+use crate::dataset::{discover_sets, load_set, EvalImage, LoadConfig};
 use crate::error::{Error, Result};
 use crate::methods::encode_for_methods;
 use crate::metrics::{gt_costmap, mae, normalise_to_gt};
 use crate::prefs_bridge::to_preference_context;
-use crate::settings::{Ordering, PreferenceSetting};
-
-/// The range random strengths are drawn from.
-pub const RANDOM_STRENGTHS: std::ops::RangeInclusive<f32> = 0.15..=0.65;
-/// A class takes part in a random ordering when it covers at least this share of the image's
-/// labelled pixels.
-pub const RANDOM_MIN_SHARE: f64 = 0.02;
+use crate::settings::{present_classes, random_settings, PreferenceSetting, RANDOM_MIN_SHARE};
 
 /// How the selection cases are drawn.
 #[derive(Debug, Clone)]
@@ -53,17 +45,6 @@ impl Default for SelectionConfig {
             beta: 5.0,
         }
     }
-}
-
-/// The parts of a set's `preferences.json` selection reads.
-#[derive(Debug, Deserialize)]
-struct SetPreferences {
-    #[serde(default)]
-    ignore: Vec<String>,
-    #[serde(default)]
-    crop_top_class: Option<String>,
-    #[serde(default)]
-    orderings: std::collections::BTreeMap<String, Vec<String>>,
 }
 
 /// One Q1 case: an image, a context and its ground truth.
@@ -160,29 +141,15 @@ impl SelectionData {
             .map_err(|e| Error::Config(format!("selection beta: {e}")))?;
         let mut sets = Vec::new();
         for name in discover_sets(root)? {
-            let prefs_path = root.join(&name).join("preferences.json");
-            let text =
-                std::fs::read_to_string(&prefs_path).map_err(|e| Error::io(&prefs_path, e))?;
-            let prefs: SetPreferences = serde_json::from_str(&text)
-                .map_err(|e| Error::Config(format!("{}: {e}", prefs_path.display())))?;
             let set = load_set(
                 root,
                 &name,
                 &LoadConfig {
                     max_side: cfg.max_side,
                     limit: None,
-                    ignore_names: prefs.ignore.clone(),
-                    crop_top_class: prefs.crop_top_class.clone(),
                 },
             )?;
-            let orderings: Vec<Ordering> = prefs
-                .orderings
-                .iter()
-                .map(|(k, v)| Ordering {
-                    name: k.clone(),
-                    classes: v.clone(),
-                })
-                .collect();
+            let orderings = set.preferences.ordering_list();
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
             rng.set_stream(sets.len() as u64 + 1);
             let mut images = Vec::new();
@@ -190,34 +157,14 @@ impl SelectionData {
             for img in set.images {
                 let latents = encode_for_methods(vae, &img.image)?;
                 let index = images.len();
-                let present = present_classes(&img, &set.legend, &prefs.ignore);
+                let present = present_classes(&img.labels, &set.legend, RANDOM_MIN_SHARE);
                 let sites = ClickSites::find(&img.labels, &present, &cfg.click);
-                let mut settings: Vec<(PreferenceSetting, bool)> = orderings
-                    .iter()
-                    .map(|o| (PreferenceSetting::q1(&o.restricted_to(&set.legend)), false))
-                    .collect();
-                for r in 0..cfg.random_orderings {
-                    let mut order: Vec<u8> = present.clone();
-                    order.shuffle(&mut rng);
-                    let classes: Vec<String> = order
-                        .iter()
-                        .filter_map(|c| set.legend.by_id(*c).map(|i| i.name.clone()))
-                        .collect();
-                    let n = classes.len().saturating_sub(1);
-                    let strengths = (0..n).map(|_| rng.gen_range(RANDOM_STRENGTHS)).collect();
-                    settings.push((
-                        PreferenceSetting {
-                            label: format!("R{r}"),
-                            ordering: Ordering {
-                                name: format!("R{r}"),
-                                classes,
-                            },
-                            strengths,
-                        },
-                        true,
-                    ));
-                }
-                for (setting, random) in settings {
+                let fixed = orderings.iter().map(|o| (PreferenceSetting::q1(o), false));
+                let random =
+                    random_settings(&img.labels, &set.legend, cfg.random_orderings, &mut rng)
+                        .into_iter()
+                        .map(|s| (s, true));
+                for (setting, random) in fixed.chain(random).collect::<Vec<_>>() {
                     if setting.ordering.classes.len() < 2 {
                         continue;
                     }
@@ -295,26 +242,4 @@ impl SelectionData {
         }
         Ok(SelectionScore { sets: out })
     }
-}
-
-/// The classes of an image that cover at least [`RANDOM_MIN_SHARE`] of its labelled pixels and
-/// are not ignored, by class id.
-fn present_classes(img: &EvalImage, legend: &crate::dataset::Legend, ignore: &[String]) -> Vec<u8> {
-    let mut count = [0u64; 256];
-    for p in img.labels.pixels() {
-        count[p.0[0] as usize] += 1;
-    }
-    let labelled: u64 = (0..256)
-        .filter(|&c| c != IGNORE_LABEL as usize)
-        .map(|c| count[c])
-        .sum();
-    (0..=255u8)
-        .filter(|&c| c != IGNORE_LABEL)
-        .filter(|&c| count[c as usize] as f64 >= RANDOM_MIN_SHARE * labelled.max(1) as f64)
-        .filter(|&c| {
-            legend
-                .by_id(c)
-                .is_some_and(|i| !ignore.iter().any(|n| *n == i.name))
-        })
-        .collect()
 }
