@@ -22,7 +22,7 @@ enum What {
 
 #[derive(clap::Args)]
 struct TrainStepArgs {
-    /// Directory with the taef2 weights (else SPACER_VAE_DIR, cache, download).
+    /// Directory with the taef2 weights (else SPACER_VAE_DIR, the repository's copy, cache, download).
     #[arg(long)]
     vae: Option<PathBuf>,
     /// Timed repetitions per workload (after one warm-up run); the table shows medians.

@@ -1,4 +1,4 @@
-//! `cargo xtask fetch-weights [--vae DIR]`: resolve the taef2 autoencoder weights (flag, `SPACER_VAE_DIR`, cache, download), verify their checksums and check that they load.
+//! `cargo xtask fetch-weights [--vae DIR]`: resolve the taef2 autoencoder weights (flag, `SPACER_VAE_DIR`, the repository's `data/models/taef2`, cache, download), verify their checksums and check that they load.
 
 use std::path::PathBuf;
 
@@ -9,7 +9,8 @@ use spacer_model::{sha256_file, TaesdVariant, TinyAutoencoder, VaeWeights};
 #[derive(clap::Args)]
 pub(crate) struct Args {
     /// Directory holding taef2_encoder.pth and taef2_decoder.pth (else SPACER_VAE_DIR, then
-    /// the cache ~/.cache/spacer/taef2, then a download into the cache).
+    /// the repository's data/models/taef2, then the cache ~/.cache/spacer/taef2, then a
+    /// download into the cache).
     #[arg(long)]
     vae: Option<PathBuf>,
 }

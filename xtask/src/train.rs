@@ -47,7 +47,7 @@ pub(crate) struct Args {
     /// Latent cache folder (default: `<out>/cache`, or `<checkpoint>/../cache` for `--eval-only`).
     #[arg(long)]
     cache: Option<PathBuf>,
-    /// Folder with the taef2 weights (else `SPACER_VAE_DIR`, the cache, a download).
+    /// Folder with the taef2 weights (else `SPACER_VAE_DIR`, the repository's copy, the cache, a download).
     #[arg(long)]
     vae: Option<PathBuf>,
     /// Worker threads (default: rayon's choice, `RAYON_NUM_THREADS`).

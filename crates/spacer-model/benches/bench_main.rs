@@ -1,13 +1,11 @@
 //! Criterion benches of the fast NHWC kernels and the frozen taef2 decoder (each checked against stock candle before it is timed).
 
-use std::path::PathBuf;
-
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, Criterion};
 use spacer_model::{
     with_ops_backend, Conv2d, Conv2dConfig, Grad, OpsBackend, TaesdVariant, TinyAutoencoder,
-    VaeWeights,
+    VaeSearch,
 };
 
 fn wave(shape: &[usize]) -> Tensor {
@@ -68,17 +66,15 @@ fn conv(c: &mut Criterion) {
 }
 
 fn decoder(c: &mut Criterion) {
-    let dir = std::env::var_os("SPACER_VAE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models/taef2")
-        });
-    let Ok(weights) = VaeWeights::from_dir(&dir, TaesdVariant::Taef2) else {
-        eprintln!(
-            "taef2 weights not found in {}: decoder bench skipped",
-            dir.display()
-        );
-        return;
+    // SPACER_VAE_DIR, the repository's copy or the cache; never a download.
+    let mut search = VaeSearch::from_env(None);
+    search.download = false;
+    let weights = match search.resolve(TaesdVariant::Taef2) {
+        Ok(w) => w,
+        Err(e) => {
+            eprintln!("decoder bench skipped: {e}");
+            return;
+        }
     };
     let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load");
     let z = wave(&[1, 8, 8, 32]);

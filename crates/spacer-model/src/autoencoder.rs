@@ -256,18 +256,17 @@ impl TinyAutoencoder {
         let dec = load_tensors(weights.decoder(), device)?;
         let enc_vb = VarBuilder::from_tensors(enc, DType::F32, device);
         let dec_vb = VarBuilder::from_tensors(dec, DType::F32, device);
-        Self::new(enc_vb, dec_vb, variant).map_err(|e| Error::Checkpoint {
+        Self::new(enc_vb, dec_vb, variant).map_err(|source| Error::WeightsLoad {
             path: weights
                 .encoder()
                 .parent()
                 .unwrap_or(Path::new("."))
                 .to_path_buf(),
             reason: format!(
-                "the {} autoencoder weights do not fit the {:?} architecture ({e}); \
-                 check the variant and the files",
-                variant.file_stem(),
+                "the files do not fit the {:?} architecture; check the variant and the files",
                 variant
             ),
+            source: Box::new(source),
         })
     }
 
@@ -333,11 +332,12 @@ impl TinyAutoencoder {
 
 /// Reads every tensor of a `.pth` (PyTorch zip pickle) or `.safetensors` file as `f32`.
 fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
-    let bad = |e: candle_core::Error| {
-        Error::Checkpoint {
+    let bad = |source: candle_core::Error| Error::WeightsLoad {
         path: path.to_path_buf(),
-        reason: format!("cannot read the autoencoder weights ({e}); fetch them again with `cargo xtask fetch-weights`"),
-    }
+        reason: "not a readable weights file; replace it with the upstream file (delete it and \
+                 run `cargo xtask fetch-weights`)"
+            .to_owned(),
+        source: Box::new(source),
     };
     let is_safetensors = path.extension().is_some_and(|e| e == "safetensors");
     let tensors: Vec<(String, Tensor)> = if is_safetensors {

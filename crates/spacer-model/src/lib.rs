@@ -33,7 +33,10 @@ pub use nn::{
     Conv2d, Conv2dConfig, FrozenNet, FrozenPrecision, FrozenStep, Grad, GroupNorm, OpsBackend,
     FROZEN_BF16_ENV, STOCK_OPS_ENV,
 };
-pub use weights::{sha256_file, VaeSearch, VaeWeights, NO_DOWNLOAD_ENV, VAE_DIR_ENV};
+pub use weights::{
+    default_download_urls, repo_vae_dir, sha256_file, VaeSearch, VaeWeights, NO_DOWNLOAD_ENV,
+    REPO_VAE_DIR, VAE_DIR_ENV,
+};
 
 // The SPACER network, its training and inference (model helper).
 pub use attention::{ContextTokens, CrossAttention, SelfAttention};

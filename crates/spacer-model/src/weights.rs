@@ -1,7 +1,9 @@
-//! Where the frozen autoencoder's weights come from: a directory flag, `SPACER_VAE_DIR`, the user cache, then a checksum-verified download.
+//! Where the frozen autoencoder's weights come from: a directory flag, `SPACER_VAE_DIR`, the repository's copy, the user cache, then a checksum-verified download.
 
-use std::io::Read;
+use std::ffi::OsString;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use sha2::{Digest, Sha256};
 
@@ -12,11 +14,13 @@ use crate::{Error, Result};
 pub const VAE_DIR_ENV: &str = "SPACER_VAE_DIR";
 /// Environment variable that, set to `1`, forbids the download step (offline machines, CI).
 pub const NO_DOWNLOAD_ENV: &str = "SPACER_NO_DOWNLOAD";
+/// Where a clone of the repository keeps the taef2 weights, relative to its root.
+pub const REPO_VAE_DIR: &str = "data/models/taef2";
 
 /// Upstream commit the taef2 files and checksums come from (madebyollin/taesd).
 const TAESD_COMMIT: &str = "5cccb12dc72074a4be35680c3b108548a7c69978";
 
-/// sha256 of the upstream files, by file name (from `../shared/models/taef2/SOURCE.md`).
+/// sha256 of the upstream files, by file name (`data/models/taef2/SOURCE.md`).
 const KNOWN_SHA256: &[(&str, &str)] = &[
     (
         "taef2_encoder.pth",
@@ -28,6 +32,13 @@ const KNOWN_SHA256: &[(&str, &str)] = &[
     ),
 ];
 
+/// How long a download may wait for the connection.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(20);
+/// How long a download may wait for the next bytes.
+const READ_TIMEOUT: Duration = Duration::from_secs(60);
+/// A download longer than this is not a weights file of this family (each is a few MB).
+const MAX_DOWNLOAD_BYTES: u64 = 256 << 20;
+
 /// Resolved paths of an autoencoder's encoder and decoder weight files.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct VaeWeights {
@@ -37,8 +48,8 @@ pub struct VaeWeights {
 }
 
 impl VaeWeights {
-    /// Resolves the taef2 weights: `flag`, then `SPACER_VAE_DIR`, then the cache directory, then
-    /// a download into the cache (see [`VaeSearch`]).
+    /// Resolves the taef2 weights: `flag`, then `SPACER_VAE_DIR`, then the repository's copy,
+    /// then the cache directory, then a download into the cache (see [`VaeSearch`]).
     pub fn resolve(flag: Option<&Path>) -> Result<Self> {
         VaeSearch::from_env(flag).resolve(TaesdVariant::Taef2)
     }
@@ -47,13 +58,7 @@ impl VaeWeights {
     /// decoder), checksum-verified where the checksum is known. Never downloads.
     pub fn from_dir(dir: &Path, variant: TaesdVariant) -> Result<Self> {
         let find = |part: &str| -> Result<PathBuf> {
-            for ext in ["pth", "safetensors"] {
-                let p = dir.join(format!("{}_{part}.{ext}", variant.file_stem()));
-                if p.is_file() {
-                    return Ok(p);
-                }
-            }
-            Err(missing(dir, variant))
+            find_file(dir, variant, part).ok_or_else(|| missing(dir, variant))
         };
         let w = Self {
             variant,
@@ -81,35 +86,65 @@ impl VaeWeights {
     }
 }
 
+/// `<stem>_<part>.pth` or `.safetensors` in `dir`, if there is one.
+fn find_file(dir: &Path, variant: TaesdVariant, part: &str) -> Option<PathBuf> {
+    ["pth", "safetensors"]
+        .iter()
+        .map(|ext| dir.join(format!("{}_{part}.{ext}", variant.file_stem())))
+        .find(|p| p.is_file())
+}
+
+/// Whether `dir` holds both files of `variant` (verified or not).
+fn holds(dir: &Path, variant: TaesdVariant) -> bool {
+    find_file(dir, variant, "encoder").is_some() && find_file(dir, variant, "decoder").is_some()
+}
+
 /// The places [`VaeWeights::resolve`] looks, in order; build one by hand to control the search
-/// (tests point `cache_dir` at a temporary directory and switch `download` off).
+/// (tests point the folders at temporary directories and switch `download` off).
 #[derive(Debug, Clone)]
 pub struct VaeSearch {
     /// An explicit directory (`--vae DIR`); when set, it must hold the files.
     pub flag: Option<PathBuf>,
     /// `SPACER_VAE_DIR`; when set, it must hold the files.
     pub env_dir: Option<PathBuf>,
+    /// The repository's copy (see [`repo_vae_dir`]); used when it holds the variant's files.
+    pub repo_dir: Option<PathBuf>,
     /// The per-user cache (`$XDG_CACHE_HOME/spacer/taef2` or `~/.cache/spacer/taef2`).
     pub cache_dir: Option<PathBuf>,
     /// Whether to download missing files into `cache_dir` (off when `SPACER_NO_DOWNLOAD=1`).
     pub download: bool,
+    /// The addresses a file `NAME` is downloaded from, tried in order: each with `/NAME`
+    /// appended (see [`default_download_urls`]).
+    pub download_urls: Vec<String>,
 }
 
 impl VaeSearch {
-    /// The search the command-line tools use: `flag`, `SPACER_VAE_DIR`, the user cache, download.
+    /// The search the command-line tools use: `flag`, `SPACER_VAE_DIR`, the repository's copy
+    /// (from the current folder), the user cache, download.
     pub fn from_env(flag: Option<&Path>) -> Self {
-        let env_dir = std::env::var_os(VAE_DIR_ENV)
-            .filter(|v| !v.is_empty())
-            .map(PathBuf::from);
-        let cache_root = std::env::var_os("XDG_CACHE_HOME")
-            .filter(|v| !v.is_empty())
+        let cwd = std::env::current_dir().ok();
+        Self::with_env(flag, |name| std::env::var_os(name), cwd.as_deref())
+    }
+
+    /// The same search with the environment read through `var` and the repository's copy
+    /// looked for from `cwd` upwards (tests pass a fake environment instead of changing the
+    /// process's).
+    pub fn with_env(
+        flag: Option<&Path>,
+        var: impl Fn(&str) -> Option<OsString>,
+        cwd: Option<&Path>,
+    ) -> Self {
+        let var = |name: &str| var(name).filter(|v| !v.is_empty());
+        let cache_root = var("XDG_CACHE_HOME")
             .map(PathBuf::from)
-            .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")));
+            .or_else(|| var("HOME").map(|h| PathBuf::from(h).join(".cache")));
         Self {
             flag: flag.map(Path::to_path_buf),
-            env_dir,
+            env_dir: var(VAE_DIR_ENV).map(PathBuf::from),
+            repo_dir: repo_vae_dir(cwd),
             cache_dir: cache_root.map(|r| r.join("spacer").join("taef2")),
-            download: std::env::var(NO_DOWNLOAD_ENV).map_or(true, |v| v != "1"),
+            download: var(NO_DOWNLOAD_ENV).is_none_or(|v| v != "1"),
+            download_urls: default_download_urls(),
         }
     }
 
@@ -121,37 +156,70 @@ impl VaeSearch {
         if let Some(dir) = &self.env_dir {
             return VaeWeights::from_dir(dir, variant);
         }
-        let Some(cache) = &self.cache_dir else {
-            return Err(missing(Path::new("~/.cache/spacer/taef2"), variant));
-        };
-        if let Ok(w) = VaeWeights::from_dir(cache, variant) {
-            return Ok(w);
+        if let Some(dir) = self.repo_dir.as_deref().filter(|d| holds(d, variant)) {
+            return VaeWeights::from_dir(dir, variant);
         }
-        if !self.download {
-            return Err(missing(cache, variant));
+        let Some(cache) = &self.cache_dir else {
+            let dir = self
+                .repo_dir
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("~/.cache/spacer/taef2"));
+            return Err(missing(&dir, variant));
+        };
+        let cached = VaeWeights::from_dir(cache, variant);
+        match cached {
+            Ok(w) => return Ok(w),
+            // A corrupt cached file is replaced by a fresh download, or reported as it is.
+            Err(Error::WeightsCorrupt { .. }) if self.download => {}
+            Err(e @ Error::WeightsCorrupt { .. }) => return Err(e),
+            Err(e) if !self.download => return Err(e),
+            Err(_) => {}
         }
         for part in ["encoder", "decoder"] {
             let name = format!("{}_{part}.pth", variant.file_stem());
             if known_sha256(&name).is_none() {
+                // Without a known checksum nothing is downloaded.
                 return Err(missing(cache, variant));
             }
-            download(&name, cache)?;
+            let have = cache.join(&name);
+            if !(have.is_file() && verify(&have).is_ok()) {
+                download(&name, cache, variant, &self.download_urls)?;
+            }
         }
         VaeWeights::from_dir(cache, variant)
     }
 }
 
+/// The upstream addresses of the TAESD files: the pinned commit first, then the main branch.
+pub fn default_download_urls() -> Vec<String> {
+    vec![
+        format!("https://github.com/madebyollin/taesd/raw/{TAESD_COMMIT}"),
+        "https://github.com/madebyollin/taesd/raw/main".to_owned(),
+    ]
+}
+
+/// The repository's copy of the taef2 weights: [`REPO_VAE_DIR`] in `start` or the nearest
+/// folder above it that has one, else in the workspace this crate was built in.
+pub fn repo_vae_dir(start: Option<&Path>) -> Option<PathBuf> {
+    let from_start = start.and_then(|s| {
+        s.ancestors()
+            .map(|a| a.join(REPO_VAE_DIR))
+            .find(|d| d.is_dir())
+    });
+    from_start.or_else(|| {
+        // spacer-model lives in `crates/spacer-model` of the workspace.
+        let built_in = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../..")
+            .join(REPO_VAE_DIR);
+        built_in.is_dir().then_some(built_in)
+    })
+}
+
 /// The error for "the files are not there", saying where to put them.
 fn missing(dir: &Path, variant: TaesdVariant) -> Error {
-    let stem = variant.file_stem();
-    Error::Checkpoint {
-        path: dir.to_path_buf(),
-        reason: format!(
-            "the {stem} autoencoder weights are missing: put {stem}_encoder.pth and \
-             {stem}_decoder.pth (from https://github.com/madebyollin/taesd) in this directory, \
-             or point --vae / {VAE_DIR_ENV} at a directory holding them, or run \
-             `cargo xtask fetch-weights` with internet access"
-        ),
+    Error::WeightsMissing {
+        dir: dir.to_path_buf(),
+        stem: variant.file_stem(),
     }
 }
 
@@ -160,6 +228,11 @@ fn known_sha256(file_name: &str) -> Option<&'static str> {
         .iter()
         .find(|(n, _)| *n == file_name)
         .map(|(_, s)| *s)
+}
+
+/// Lowercase hex of a digest.
+fn hex(digest: &[u8]) -> String {
+    digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// sha256 of a file, lowercase hex.
@@ -174,82 +247,107 @@ pub fn sha256_file(path: &Path) -> Result<String> {
         }
         hasher.update(&buf[..n]);
     }
-    Ok(hasher
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
+    Ok(hex(&hasher.finalize()))
 }
 
 /// Checks `path` against the known upstream checksum of its file name, if there is one.
 fn verify(path: &Path) -> Result<()> {
-    match path.file_name().and_then(|n| n.to_str()) {
-        Some(name) => verify_as(path, name),
-        None => Ok(()),
-    }
-}
-
-/// Checks the file at `path` against the known checksum of the upstream file `name`, if any.
-fn verify_as(path: &Path, name: &str) -> Result<()> {
-    let Some(expected) = known_sha256(name) else {
+    let Some(expected) = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(known_sha256)
+    else {
         return Ok(());
     };
-    let got = sha256_file(path)?;
-    if got != expected {
-        return Err(Error::Checkpoint {
+    let found = sha256_file(path)?;
+    if found != expected {
+        return Err(Error::WeightsCorrupt {
             path: path.to_path_buf(),
-            reason: format!(
-                "sha256 of {name} is {got}, expected {expected}: the file is corrupt or a \
-                 different version; delete it and run `cargo xtask fetch-weights`"
-            ),
+            expected: expected.to_owned(),
+            found,
         });
     }
     Ok(())
 }
 
-/// Downloads `name` from upstream into `dir` with `curl`, verifies it, and renames it into place.
-fn download(name: &str, dir: &Path) -> Result<()> {
+/// Downloads `name` into `dir` from the first of `urls` that serves it with the known
+/// checksum: into a temporary file in `dir`, renamed into place once verified.
+fn download(name: &str, dir: &Path, variant: TaesdVariant, urls: &[String]) -> Result<()> {
+    let Some(expected) = known_sha256(name) else {
+        return Err(missing(dir, variant));
+    };
     std::fs::create_dir_all(dir).map_err(|e| Error::io("create", dir, e))?;
     let dest = dir.join(name);
     let part = dir.join(format!(".{name}.part-{}", std::process::id()));
-    let urls = [
-        format!("https://github.com/madebyollin/taesd/raw/{TAESD_COMMIT}/{name}"),
-        format!("https://github.com/madebyollin/taesd/raw/main/{name}"),
-    ];
-    let mut last_err = String::new();
-    for url in &urls {
+    let agent = ureq::AgentBuilder::new()
+        .timeout_connect(CONNECT_TIMEOUT)
+        .timeout_read(READ_TIMEOUT)
+        .build();
+    let mut first_failure: Option<(String, Box<dyn std::error::Error + Send + Sync>)> = None;
+    for base in urls {
+        let url = format!("{}/{name}", base.trim_end_matches('/'));
         tracing::info!(%url, dest = %dest.display(), "downloading autoencoder weights");
-        let status = std::process::Command::new("curl")
-            .args([
-                "--fail",
-                "--location",
-                "--silent",
-                "--show-error",
-                "--retry",
-                "2",
-            ])
-            .arg("--output")
-            .arg(&part)
-            .arg(url)
-            .status();
-        match status {
-            Ok(s) if s.success() => match verify_as(&part, name) {
-                Ok(()) => {
-                    return std::fs::rename(&part, &dest)
-                        .map_err(|e| Error::io("rename", &dest, e));
-                }
-                Err(e) => last_err = e.to_string(),
-            },
-            Ok(s) => last_err = format!("curl exited with {s} for {url}"),
-            Err(e) => last_err = format!("cannot run curl ({e})"),
+        match fetch_to(&agent, &url, &part) {
+            Ok(found) if found == expected => {
+                return std::fs::rename(&part, &dest).map_err(|e| Error::io("rename", &dest, e));
+            }
+            Ok(found) => {
+                let why = format!(
+                    "the file served is truncated or a different version: its sha256 is \
+                     {found}, expected {expected}"
+                );
+                tracing::warn!(%url, "{why}");
+                first_failure.get_or_insert((url, why.into()));
+            }
+            Err(e) => {
+                tracing::warn!(%url, "download failed: {e}");
+                first_failure.get_or_insert((url, e));
+            }
         }
         let _ = std::fs::remove_file(&part);
     }
     let _ = std::fs::remove_file(&part);
-    Err(Error::Checkpoint {
-        path: dir.to_path_buf(),
-        reason: format!(
-            "cannot download {name}: {last_err}; without internet, put {name} in this directory"
-        ),
+    let (url, source) = first_failure.unwrap_or_else(|| {
+        (
+            "(no address)".to_owned(),
+            "no download address is configured".into(),
+        )
+    });
+    Err(Error::WeightsDownload {
+        url,
+        dir: dir.to_path_buf(),
+        stem: variant.file_stem(),
+        source,
     })
+}
+
+/// Streams `url` into `part` and returns the sha256 of what was written.
+fn fetch_to(
+    agent: &ureq::Agent,
+    url: &str,
+    part: &Path,
+) -> std::result::Result<String, Box<dyn std::error::Error + Send + Sync>> {
+    let response = agent.get(url).call()?;
+    let mut body = response.into_reader().take(MAX_DOWNLOAD_BYTES + 1);
+    let mut file = std::fs::File::create(part)
+        .map_err(|e| format!("cannot create {}: {e}", part.display()))?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 16];
+    let mut total = 0u64;
+    loop {
+        let n = body.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        total += n as u64;
+        if total > MAX_DOWNLOAD_BYTES {
+            return Err(format!("the file is larger than {MAX_DOWNLOAD_BYTES} bytes").into());
+        }
+        hasher.update(&buf[..n]);
+        file.write_all(&buf[..n])
+            .map_err(|e| format!("cannot write {}: {e}", part.display()))?;
+    }
+    file.sync_all()
+        .map_err(|e| format!("cannot write {}: {e}", part.display()))?;
+    Ok(hex(&hasher.finalize()))
 }

@@ -1,27 +1,13 @@
-//! The frozen TAESD autoencoder: loading the shared taef2 weights, reconstruction quality, weight resolution.
+//! The frozen TAESD autoencoder: loading the taef2 weights, reconstruction quality, weight resolution (order, checksums, downloads).
 
-use std::path::PathBuf;
+use std::io::{Read, Write};
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use spacer_model::{TaesdVariant, TinyAutoencoder, VaeSearch, VaeWeights};
+use spacer_model::{Error, TaesdVariant, TinyAutoencoder, VaeSearch, VaeWeights, REPO_VAE_DIR};
 
-/// `SPACER_VAE_DIR`, else `../shared/models/taef2` from the workspace root.
-fn vae_dir() -> PathBuf {
-    std::env::var_os("SPACER_VAE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models/taef2")
-        })
-}
-
-/// `SPACER_TEXTURES`, else `../shared/textures` from the workspace root.
-fn textures_dir() -> PathBuf {
-    std::env::var_os("SPACER_TEXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/textures")
-        })
-}
+use crate::fixtures::{textures_dir, vae_dir, workspace_root};
 
 /// A photo as a `(1, size, size, 3)` tensor in [0, 1] (centre crop, then resize).
 fn load_photo(path: &std::path::Path, size: u32) -> Tensor {
@@ -89,10 +75,8 @@ fn checksums_match_the_upstream_files() {
 fn offline_without_files_says_where_to_put_them() {
     let empty = tempfile::tempdir().expect("tempdir");
     let search = VaeSearch {
-        flag: None,
-        env_dir: None,
         cache_dir: Some(empty.path().to_path_buf()),
-        download: false,
+        ..no_search()
     };
     let err = search
         .resolve(TaesdVariant::Taef2)
@@ -104,18 +88,16 @@ fn offline_without_files_says_where_to_put_them() {
     let search = VaeSearch {
         flag: Some(vae_dir()),
         env_dir: Some(empty.path().to_path_buf()),
-        cache_dir: None,
-        download: false,
+        ..no_search()
     };
     assert_eq!(
         search.resolve(TaesdVariant::Taef2).expect("flag").encoder(),
         vae_dir().join("taef2_encoder.pth")
     );
     let search = VaeSearch {
-        flag: None,
         env_dir: Some(vae_dir()),
         cache_dir: Some(empty.path().to_path_buf()),
-        download: false,
+        ..no_search()
     };
     assert!(search.resolve(TaesdVariant::Taef2).is_ok());
 }
@@ -130,4 +112,262 @@ fn bad_shapes_are_errors_not_panics() {
     assert!(vae.decode(&wrong_c).is_err());
     // taef2 files do not fit the 4-channel taesd architecture: a clear error.
     assert!(TinyAutoencoder::load(&weights, TaesdVariant::Taesd, &Device::Cpu).is_err());
+}
+
+/// A search that looks nowhere and never downloads; tests set the fields they need.
+fn no_search() -> VaeSearch {
+    VaeSearch {
+        flag: None,
+        env_dir: None,
+        repo_dir: None,
+        cache_dir: None,
+        download: false,
+        download_urls: Vec::new(),
+    }
+}
+
+/// `dir` with copies of the taef2 files.
+fn copy_weights(dir: &Path) -> PathBuf {
+    std::fs::create_dir_all(dir).expect("mkdir");
+    for name in ["taef2_encoder.pth", "taef2_decoder.pth"] {
+        std::fs::copy(vae_dir().join(name), dir.join(name)).expect("copy weights");
+    }
+    dir.to_path_buf()
+}
+
+fn canonical(p: &Path) -> PathBuf {
+    p.canonicalize()
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn the_flag_beats_the_env_dir_beats_the_repository_copy_beats_the_cache() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let [flag, env, repo, cache] =
+        ["flag", "env", "repo", "cache"].map(|d| copy_weights(&tmp.path().join(d)));
+    let mut search = VaeSearch {
+        flag: Some(flag.clone()),
+        env_dir: Some(env.clone()),
+        repo_dir: Some(repo.clone()),
+        cache_dir: Some(cache.clone()),
+        ..no_search()
+    };
+    let found = |s: &VaeSearch| {
+        let w = s.resolve(TaesdVariant::Taef2).expect("resolves");
+        assert_eq!(w.decoder().parent(), w.encoder().parent());
+        w.encoder().to_path_buf()
+    };
+    let encoder = |dir: &Path| dir.join("taef2_encoder.pth");
+    assert_eq!(found(&search), encoder(&flag));
+    search.flag = None;
+    assert_eq!(found(&search), encoder(&env));
+    search.env_dir = None;
+    assert_eq!(found(&search), encoder(&repo));
+    search.repo_dir = None;
+    assert_eq!(found(&search), encoder(&cache));
+    // A repository copy without this variant's files is passed over, not an error.
+    let taesd_search = VaeSearch {
+        repo_dir: Some(tmp.path().join("repo")),
+        ..no_search()
+    };
+    let err = taesd_search
+        .resolve(TaesdVariant::Taesd)
+        .expect_err("no taesd files anywhere");
+    assert!(matches!(err, Error::WeightsMissing { .. }), "{err}");
+}
+
+#[test]
+fn the_repository_copy_is_found_from_a_folder_below_it() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let copy = copy_weights(&tmp.path().join(REPO_VAE_DIR));
+    let below = tmp.path().join("crates/some-crate/src");
+    std::fs::create_dir_all(&below).expect("mkdir");
+    assert_eq!(spacer_model::repo_vae_dir(Some(&below)), Some(copy));
+    // Outside any clone, the workspace this crate was built in has one.
+    let outside = tempfile::tempdir().expect("tempdir");
+    let built_in = spacer_model::repo_vae_dir(Some(outside.path())).expect("built-in copy");
+    assert_eq!(
+        canonical(&built_in),
+        canonical(&workspace_root().join(REPO_VAE_DIR))
+    );
+}
+
+#[test]
+fn without_flag_or_environment_the_repository_copy_is_used() {
+    let want = canonical(
+        &workspace_root()
+            .join(REPO_VAE_DIR)
+            .join("taef2_encoder.pth"),
+    );
+    // The search `VaeWeights::resolve(None)` makes, in an environment with no variables set
+    // (no SPACER_VAE_DIR, no HOME, so no cache either), from this crate's folder.
+    let cwd = std::env::current_dir().expect("cwd");
+    let mut search = VaeSearch::with_env(None, |_| None, Some(&cwd));
+    assert_eq!(search.env_dir, None);
+    assert_eq!(search.cache_dir, None);
+    search.download = false;
+    let found = search
+        .resolve(TaesdVariant::Taef2)
+        .expect("repository copy");
+    assert_eq!(canonical(found.encoder()), want);
+    if std::env::var_os(spacer_model::VAE_DIR_ENV).is_none() {
+        let found = VaeWeights::resolve(None).expect("repository copy");
+        assert_eq!(canonical(found.encoder()), want);
+    }
+}
+
+#[test]
+fn a_truncated_file_is_reported_with_both_checksums() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = copy_weights(tmp.path());
+    let enc = dir.join("taef2_encoder.pth");
+    let bytes = std::fs::read(&enc).expect("read");
+    std::fs::write(&enc, &bytes[..bytes.len() / 2]).expect("truncate");
+    let found = spacer_model::sha256_file(&enc).expect("hash");
+    let err = VaeWeights::from_dir(&dir, TaesdVariant::Taef2).expect_err("truncated file");
+    let msg = err.to_string();
+    assert!(matches!(err, Error::WeightsCorrupt { .. }), "{msg}");
+    assert!(msg.contains("truncated or corrupt"), "{msg}");
+    assert!(msg.contains(&found), "{msg}");
+    assert!(
+        msg.contains("10a4e1021e89d7551eaf161352da8dbd0b1aa83872ae28b150c1df1ce2f147b6"),
+        "{msg}"
+    );
+    assert!(!msg.contains("checkpoint"), "{msg}");
+    // In the cache, with downloads off, the same error: not "missing".
+    let search = VaeSearch {
+        cache_dir: Some(dir),
+        ..no_search()
+    };
+    let err = search
+        .resolve(TaesdVariant::Taef2)
+        .expect_err("corrupt cache");
+    assert!(matches!(err, Error::WeightsCorrupt { .. }), "{err}");
+}
+
+#[test]
+fn a_failed_download_names_the_address_and_where_to_put_the_files() {
+    let cache = tempfile::tempdir().expect("tempdir");
+    // Port 9 (discard) on the loopback: refused at once, no network involved.
+    let search = VaeSearch {
+        cache_dir: Some(cache.path().to_path_buf()),
+        download: true,
+        download_urls: vec!["http://127.0.0.1:9".to_owned()],
+        ..no_search()
+    };
+    let err = search
+        .resolve(TaesdVariant::Taef2)
+        .expect_err("nothing listens");
+    let msg = err.to_string();
+    assert!(matches!(err, Error::WeightsDownload { .. }), "{msg}");
+    assert!(
+        msg.starts_with(
+            "could not download the autoencoder weights from http://127.0.0.1:9/taef2_encoder.pth ("
+        ),
+        "{msg}"
+    );
+    let put = format!(
+        "put taef2_encoder.pth and taef2_decoder.pth in {} or set SPACER_VAE_DIR",
+        cache.path().display()
+    );
+    assert!(msg.ends_with(&put), "{msg}");
+    assert!(std::error::Error::source(&err).is_some(), "{msg}");
+    let left: Vec<_> = std::fs::read_dir(cache.path()).expect("ls").collect();
+    assert!(left.is_empty(), "the failed download left files behind");
+}
+
+/// Serves `count` requests on the loopback, each answered with `body` for the file it names
+/// (`bodies`, by file name; 404 for any other). Returns the base address.
+fn serve(bodies: Vec<(&'static str, Vec<u8>)>, count: usize) -> String {
+    let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    std::thread::spawn(move || {
+        for stream in listener.incoming().take(count) {
+            let Ok(mut stream) = stream else { continue };
+            let mut request = Vec::new();
+            let mut byte = [0u8; 1];
+            while !request.ends_with(b"\r\n\r\n") && stream.read(&mut byte).unwrap_or(0) == 1 {
+                request.push(byte[0]);
+            }
+            let line = String::from_utf8_lossy(&request).into_owned();
+            let path = line
+                .split_whitespace()
+                .nth(1)
+                .unwrap_or_default()
+                .to_owned();
+            let body = bodies
+                .iter()
+                .find(|(name, _)| path == format!("/{name}"))
+                .map(|(_, b)| b.as_slice());
+            let (status, body) = match body {
+                Some(b) => ("200 OK", b),
+                None => ("404 Not Found", &b""[..]),
+            };
+            let head = format!(
+                "HTTP/1.1 {status}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+                body.len()
+            );
+            let _ = stream.write_all(head.as_bytes());
+            let _ = stream.write_all(body);
+        }
+    });
+    format!("http://{addr}")
+}
+
+#[test]
+fn a_download_is_verified_and_renamed_into_the_cache() {
+    let file = |name: &str| std::fs::read(vae_dir().join(name)).expect("read weights");
+    let (enc, dec) = (file("taef2_encoder.pth"), file("taef2_decoder.pth"));
+    // The first address serves a truncated encoder, the second the real files.
+    let bad = serve(vec![("taef2_encoder.pth", enc[..1000].to_vec())], 1);
+    let good = serve(
+        vec![
+            ("taef2_encoder.pth", enc.clone()),
+            ("taef2_decoder.pth", dec),
+        ],
+        2,
+    );
+    let cache = tempfile::tempdir().expect("tempdir");
+    let search = VaeSearch {
+        cache_dir: Some(cache.path().join("taef2")),
+        download: true,
+        download_urls: vec![bad.clone(), good],
+        ..no_search()
+    };
+    let w = search.resolve(TaesdVariant::Taef2).expect("downloaded");
+    assert_eq!(w.encoder(), cache.path().join("taef2/taef2_encoder.pth"));
+    assert_eq!(std::fs::read(w.encoder()).expect("read"), enc);
+    let mut names: Vec<String> = std::fs::read_dir(cache.path().join("taef2"))
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["taef2_decoder.pth", "taef2_encoder.pth"],
+        "no temporary files left"
+    );
+
+    // Only a truncated file on offer: the error says so, with both checksums.
+    let bad = serve(vec![("taef2_encoder.pth", enc[..1000].to_vec())], 1);
+    let empty = tempfile::tempdir().expect("tempdir");
+    let search = VaeSearch {
+        cache_dir: Some(empty.path().to_path_buf()),
+        download: true,
+        download_urls: vec![bad],
+        ..no_search()
+    };
+    let msg = search
+        .resolve(TaesdVariant::Taef2)
+        .expect_err("truncated download")
+        .to_string();
+    assert!(msg.contains("truncated"), "{msg}");
+    assert!(
+        msg.contains("10a4e1021e89d7551eaf161352da8dbd0b1aa83872ae28b150c1df1ce2f147b6"),
+        "{msg}"
+    );
+    assert!(std::fs::read_dir(empty.path())
+        .expect("ls")
+        .next()
+        .is_none());
 }

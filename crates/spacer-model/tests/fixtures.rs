@@ -1,4 +1,4 @@
-//! Shared fixtures of the model tests: shared-material paths, the frozen autoencoder, tiny synthetic datasets and tiny configs.
+//! Shared fixtures of the model tests: shared-material paths (or the committed copies), the frozen autoencoder, tiny synthetic datasets and tiny configs.
 
 use std::path::{Path, PathBuf};
 
@@ -10,23 +10,42 @@ pub(crate) fn workspace_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// `SPACER_VAE_DIR`, else `../shared/models/taef2` from the workspace root.
+/// The shared material: `SPACER_SHARED`, else `shared` beside the workspace.
+pub(crate) fn shared_root() -> PathBuf {
+    std::env::var_os("SPACER_SHARED")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join("../shared"))
+}
+
+/// The folder named by the environment variable `var`, else `shared` in the shared material
+/// when it is there, else the committed copy `fixture` (relative to the workspace root).
+pub(crate) fn shared_or_fixture(var: &str, shared: &str, fixture: &str) -> PathBuf {
+    if let Some(dir) = std::env::var_os(var).filter(|v| !v.is_empty()) {
+        return PathBuf::from(dir);
+    }
+    let dir = shared_root().join(shared);
+    if dir.is_dir() {
+        dir
+    } else {
+        workspace_root().join(fixture)
+    }
+}
+
+/// The taef2 folder: `SPACER_VAE_DIR`, the shared copy, else the repository's.
 pub(crate) fn vae_dir() -> PathBuf {
-    std::env::var_os("SPACER_VAE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("../shared/models/taef2"))
+    shared_or_fixture("SPACER_VAE_DIR", "models/taef2", spacer_model::REPO_VAE_DIR)
 }
 
-/// `SPACER_TEXTURES`, else `../shared/textures` from the workspace root.
+/// The texture photos (`train/`, `test/`): `SPACER_TEXTURES`, the shared bank, else the
+/// fixtures' eight.
 pub(crate) fn textures_dir() -> PathBuf {
-    std::env::var_os("SPACER_TEXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("../shared/textures"))
+    shared_or_fixture("SPACER_TEXTURES", "textures", "data/fixtures/textures")
 }
 
-/// The taef2 weights from the shared folder.
+/// The taef2 weights of [`vae_dir`].
 pub(crate) fn vae_weights() -> VaeWeights {
-    VaeWeights::resolve(Some(&vae_dir())).expect("taef2 weights in SPACER_VAE_DIR or ../shared")
+    VaeWeights::resolve(Some(&vae_dir())).expect("taef2 weights")
 }
 
 /// The frozen taef2 autoencoder.

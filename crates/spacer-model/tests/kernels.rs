@@ -1,7 +1,6 @@
 //! The fast NHWC kernels against stock candle: values and gradients of every op, and of the whole taef2 decoder.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -286,12 +285,8 @@ fn frozen_conv_in_bf16_is_close_to_f32() {
 }
 
 fn taef2() -> TinyAutoencoder {
-    let dir = std::env::var_os("SPACER_VAE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models/taef2")
-        });
-    let weights = VaeWeights::from_dir(&dir, TaesdVariant::Taef2).expect("taef2 weights");
+    let weights = VaeWeights::from_dir(&crate::fixtures::vae_dir(), TaesdVariant::Taef2)
+        .expect("taef2 weights");
     TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load")
 }
 
