@@ -51,6 +51,13 @@ pub enum Error {
         /// What is wrong and what to do.
         reason: String,
     },
+    /// The frozen autoencoder's weights could not be found, verified, downloaded or loaded
+    /// (its message and source are those of the underlying error, which names the weights).
+    #[error(transparent)]
+    Weights {
+        /// The underlying error (missing, corrupt, not downloadable or unreadable files).
+        source: spacer_model::Error,
+    },
     /// The costmap method could not run.
     #[error("costmap ({method}): {message}")]
     Costmap {

@@ -65,13 +65,26 @@ pub struct EngineOptions {
     pub method: Option<MethodChoice>,
     /// Checkpoint directory (default: see [`crate::default_checkpoint_candidates`]).
     pub checkpoint: Option<PathBuf>,
-    /// Folder of the frozen autoencoder weights (default: `SPACER_VAE_DIR`, cache, download).
+    /// Folder of the frozen autoencoder weights (default: `SPACER_VAE_DIR`, the repository's
+    /// copy, the cache, a download).
     pub vae_dir: Option<PathBuf>,
     /// The planner.
     pub planner: LatticePlanner,
     /// Refine SPACER's costmaps with the training-free context refinement
     /// ([`spacer_model::refine_costmap`]) and these settings. Only for SPACER.
     pub refine: Option<spacer_model::RefineConfig>,
+}
+
+/// The frozen autoencoder's weights for the `--vae` folder `vae_dir`, loaded.
+fn load_autoencoder(vae_dir: Option<&Path>) -> Result<spacer_model::TinyAutoencoder> {
+    let weights =
+        spacer_model::VaeWeights::resolve(vae_dir).map_err(|source| Error::Weights { source })?;
+    spacer_model::TinyAutoencoder::load(
+        &weights,
+        spacer_model::TaesdVariant::Taef2,
+        &candle_core::Device::Cpu,
+    )
+    .map_err(|source| Error::Weights { source })
 }
 
 fn costmap_error(method: &'static str, e: impl std::fmt::Display) -> Error {
@@ -90,16 +103,8 @@ pub struct NearestPatchMethod {
 impl NearestPatchMethod {
     /// Loads the frozen encoder.
     pub fn load(vae_dir: Option<&Path>) -> Result<Self> {
-        let weights = spacer_model::VaeWeights::resolve(vae_dir)
-            .map_err(|e| costmap_error("nearest-patch", e))?;
-        let vae = spacer_model::TinyAutoencoder::load(
-            &weights,
-            spacer_model::TaesdVariant::Taef2,
-            &candle_core::Device::Cpu,
-        )
-        .map_err(|e| costmap_error("nearest-patch", e))?;
         Ok(Self {
-            vae,
+            vae: load_autoencoder(vae_dir)?,
             bt: BradleyTerry::default(),
         })
     }
@@ -136,13 +141,17 @@ pub struct SpacerMethod {
 impl SpacerMethod {
     /// Loads the checkpoint in `dir` and the frozen autoencoder (no refinement).
     pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
-        let weights =
-            spacer_model::VaeWeights::resolve(vae_dir).map_err(|e| costmap_error("spacer", e))?;
+        let weights = spacer_model::VaeWeights::resolve(vae_dir)
+            .map_err(|source| Error::Weights { source })?;
         let model = spacer_model::Spacer::load(dir, &weights).map_err(|e| {
-            costmap_error(
-                "spacer",
-                format!("cannot load the checkpoint {}: {e}", dir.display()),
-            )
+            if e.is_autoencoder_weights() {
+                Error::Weights { source: e }
+            } else {
+                costmap_error(
+                    "spacer",
+                    format!("cannot load the checkpoint {}: {e}", dir.display()),
+                )
+            }
         })?;
         Ok(Self {
             model,

@@ -3,8 +3,9 @@
 //! start and a goal, see a path, run one elicitation, trip an error, and save a screenshot
 //! under `target/browser-artifacts/`.
 //!
-//! Skips (with a printed message) only when chromium or chromedriver is not installed; CI
-//! installs both with `scripts/install-browser-test-deps.sh`.
+//! When chromium or chromedriver is not installed it fails on CI (`CI=true`) and elsewhere
+//! skips with a printed message saying how to install them
+//! (`bash scripts/install-browser-test-deps.sh`, which CI runs first).
 
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -30,6 +31,11 @@ fn find_binary(names: &[&str]) -> Option<PathBuf> {
         }
     }
     None
+}
+
+/// Whether this runs on CI (`CI` set to anything but empty, `0` or `false`).
+fn on_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| !matches!(v.trim(), "" | "0" | "false"))
 }
 
 fn free_port() -> u16 {
@@ -256,7 +262,11 @@ fn page_end_to_end_in_headless_chromium() {
         find_binary(&["chromium", "chromium-browser"]),
         find_binary(&["chromedriver"]),
     ) else {
-        println!("SKIPPED page_end_to_end_in_headless_chromium: chromium and chromedriver are not installed (run scripts/install-browser-test-deps.sh)");
+        let missing = "chromium and chromedriver are not installed; install them with \
+                       `bash scripts/install-browser-test-deps.sh`";
+        // CI must run this test: there a missing browser is a failure, not a skip.
+        assert!(!on_ci(), "{missing} (CI is set, so this test may not skip)");
+        println!("SKIPPED page_end_to_end_in_headless_chromium: {missing}");
         return;
     };
     let server = TestServer::start(spacer_cli::MAX_UPLOAD_BYTES);

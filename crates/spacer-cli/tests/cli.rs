@@ -281,3 +281,71 @@ fn spacer_checkpoint_is_the_default_method() {
         assert!(moved > 0, "{flag} {value} changed no cost");
     }
 }
+
+/// `spacer costmap` on the example from `cwd` with no `SPACER_VAE_DIR`, no cache and no
+/// download, with `extra` flags; its output.
+fn costmap_offline(cwd: &std::path::Path, extra: &[&std::ffi::OsStr]) -> std::process::Output {
+    let image = example_dir().join("terrain.png");
+    let prefs = example_dir().join("prefs.json");
+    Command::new(env!("CARGO_BIN_EXE_spacer"))
+        .current_dir(cwd)
+        .env_remove("SPACER_VAE_DIR")
+        .env_remove("XDG_CACHE_HOME")
+        .env("HOME", cwd)
+        .env("SPACER_NO_DOWNLOAD", "1")
+        .args(["costmap", "--method", "nearest-patch", "--image"])
+        .arg(&image)
+        .arg("--prefs")
+        .arg(&prefs)
+        .arg("--out")
+        .arg(cwd.join("c.png"))
+        .args(extra)
+        .output()
+        .expect("run spacer")
+}
+
+/// Outside any clone, with nothing configured, the binary finds the weights of the workspace
+/// it was built in.
+#[test]
+fn the_binary_finds_the_repository_weights_with_nothing_configured() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = costmap_offline(dir.path(), &[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(dir.path().join("c.png").is_file());
+}
+
+/// Missing or corrupt autoencoder weights read as such, never as a bad SPACER checkpoint.
+#[test]
+fn a_weights_failure_reads_as_a_weights_failure() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let weights = dir.path().join("weights");
+    std::fs::create_dir_all(&weights).expect("mkdir");
+    let flag = [std::ffi::OsStr::new("--vae-dir"), weights.as_os_str()];
+    let stderr = |out: std::process::Output| {
+        assert!(!out.status.success(), "should fail");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let missing = stderr(costmap_offline(dir.path(), &flag));
+    assert!(
+        missing.contains("autoencoder weights are missing"),
+        "{missing}"
+    );
+    assert!(missing.contains("taef2_encoder.pth"), "{missing}");
+    assert!(!missing.contains("checkpoint"), "{missing}");
+    for name in ["taef2_encoder.pth", "taef2_decoder.pth"] {
+        std::fs::copy(vae_dir().join(name), weights.join(name)).expect("copy weights");
+    }
+    let bytes = std::fs::read(weights.join("taef2_decoder.pth")).expect("read");
+    std::fs::write(weights.join("taef2_decoder.pth"), &bytes[..100]).expect("truncate");
+    let corrupt = stderr(costmap_offline(dir.path(), &flag));
+    assert!(corrupt.contains("truncated or corrupt"), "{corrupt}");
+    assert!(
+        corrupt.contains("0a44a31e1ae59eb9dbf9359d24942fd3ef5928162c1800d97a28c61d51be0ab5"),
+        "{corrupt}"
+    );
+    assert!(!corrupt.contains("checkpoint"), "{corrupt}");
+}

@@ -14,12 +14,12 @@ pub(crate) fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// The frozen autoencoder folder: `SPACER_VAE_DIR`, else `../shared/models/taef2` beside the
-/// workspace.
+/// The frozen autoencoder folder: `SPACER_VAE_DIR`, else the repository's copy.
 pub(crate) fn vae_dir() -> PathBuf {
-    std::env::var_os("SPACER_VAE_DIR")
+    std::env::var_os(spacer_model::VAE_DIR_ENV)
+        .filter(|v| !v.is_empty())
         .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("../shared/models/taef2"))
+        .unwrap_or_else(|| workspace_root().join(spacer_model::REPO_VAE_DIR))
 }
 
 /// The shipped example folder.
@@ -30,14 +30,13 @@ pub(crate) fn example_dir() -> PathBuf {
 /// The nearest-patch engine (loaded once per test binary).
 pub(crate) fn engine() -> Engine {
     static METHOD: OnceLock<Arc<NearestPatchMethod>> = OnceLock::new();
-    let method =
-        METHOD
-            .get_or_init(|| {
-                Arc::new(NearestPatchMethod::load(Some(&vae_dir())).expect(
-                    "the frozen autoencoder loads (set SPACER_VAE_DIR to the taef2 folder)",
-                ))
-            })
-            .clone();
+    let method = METHOD
+        .get_or_init(|| {
+            Arc::new(
+                NearestPatchMethod::load(Some(&vae_dir())).expect("the frozen autoencoder loads"),
+            )
+        })
+        .clone();
     Engine {
         method,
         planner: Arc::new(LatticePlanner::default()),
