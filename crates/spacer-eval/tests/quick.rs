@@ -9,30 +9,37 @@ fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-fn eval_dir() -> PathBuf {
-    std::env::var_os("SPACER_EVAL_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("../shared/eval"))
-}
-
-fn vae_dir() -> Option<PathBuf> {
-    if std::env::var_os("SPACER_VAE_DIR").is_some() {
-        return None;
+/// The evaluation sets, and whether they are the shared ones: `SPACER_EVAL_DIR`, else `eval`
+/// of the shared material when it is there (`SPACER_SHARED`, else `shared` beside the
+/// workspace), else the committed fixture (two Dubai tiles).
+fn eval_dir() -> (PathBuf, bool) {
+    if let Some(dir) = std::env::var_os("SPACER_EVAL_DIR").filter(|v| !v.is_empty()) {
+        return (PathBuf::from(dir), true);
     }
-    Some(workspace_root().join("../shared/models/taef2"))
+    let shared = std::env::var_os("SPACER_SHARED")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join("../shared"))
+        .join("eval");
+    if shared.is_dir() {
+        (shared, true)
+    } else {
+        (workspace_root().join("data/fixtures/eval"), false)
+    }
 }
 
 #[test]
 fn quick_run_writes_tables_json_and_figures() {
     let out = tempfile::tempdir().expect("temp dir");
     let root = workspace_root();
-    let mut cfg = EvalConfig::quick(&root, eval_dir(), 0);
-    cfg.vae = vae_dir();
+    let (eval_dir, shared) = eval_dir();
+    let mut cfg = EvalConfig::quick(&root, eval_dir, 0);
     cfg.out_dir = out.path().to_path_buf();
     let outcome = run_eval(&cfg).expect("quick evaluation");
     let r = &outcome.results;
     assert!(r.quick);
-    assert_eq!(r.sets.len(), 5, "all five sets are evaluated");
+    let want_sets = if shared { 5 } else { 1 };
+    assert_eq!(r.sets.len(), want_sets, "every set is evaluated");
     // Every set has Q1 numbers for the training-free methods, in [0, 1].
     for set in &r.sets {
         for m in [MethodId::Oracle, MethodId::NearestPatch] {
@@ -54,10 +61,11 @@ fn quick_run_writes_tables_json_and_figures() {
         v.iter().sum::<f64>() / v.len() as f64
     };
     assert!(mean(MethodId::Oracle) < mean(MethodId::NearestPatch));
-    // Q2 covers the non-Dubai environments; at 128 px a Dubai tile may show a single
-    // clickable class and then has no deployment.
-    for e in ["E5", "E6", "E7"] {
-        assert!(r.q2.iter().any(|q| q.env == e), "no deployment in {e}");
+    // Q2 covers the non-Dubai environments (of the shared sets: the fixture holds only Dubai
+    // tiles); at 128 px a Dubai tile may show a single clickable class and then has no
+    // deployment.
+    for e in ["E5", "E6", "E7"].iter().filter(|_| shared) {
+        assert!(r.q2.iter().any(|q| q.env == *e), "no deployment in {e}");
     }
     assert!(r
         .q2
@@ -84,9 +92,15 @@ fn quick_run_writes_tables_json_and_figures() {
 fn a_run_is_deterministic_for_a_seed() {
     // One small set, small resolution, no checkpoint: twice, byte for byte.
     let root = workspace_root();
-    let src = eval_dir().join("aerial-potsdam");
+    let (eval_dir, shared) = eval_dir();
+    let set = if shared {
+        "aerial-potsdam"
+    } else {
+        "aerial-dubai"
+    };
+    let src = eval_dir.join(set);
     let data = tempfile::tempdir().expect("temp dir");
-    let dst = data.path().join("aerial-potsdam");
+    let dst = data.path().join(set);
     for sub in ["images", "labels"] {
         std::fs::create_dir_all(dst.join(sub)).expect("mkdir");
         for e in std::fs::read_dir(src.join(sub)).expect("read set") {
@@ -99,7 +113,6 @@ fn a_run_is_deterministic_for_a_seed() {
     for _ in 0..2 {
         let out = tempfile::tempdir().expect("temp dir");
         let mut cfg = EvalConfig::quick(&root, data.path().to_path_buf(), 7);
-        cfg.vae = vae_dir();
         cfg.checkpoint = None;
         cfg.checkpoints_root = None;
         cfg.synth_data = data.path().join("no-synthetic-data");

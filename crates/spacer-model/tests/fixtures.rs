@@ -43,6 +43,12 @@ pub(crate) fn textures_dir() -> PathBuf {
     shared_or_fixture("SPACER_TEXTURES", "textures", "data/fixtures/textures")
 }
 
+/// Whether [`textures_dir`] is the shared bank rather than the fixtures (some measured
+/// margins hold only on the shared bank's scenes).
+pub(crate) fn textures_are_shared() -> bool {
+    textures_dir() != workspace_root().join("data/fixtures/textures")
+}
+
 /// The taef2 weights of [`vae_dir`].
 pub(crate) fn vae_weights() -> VaeWeights {
     VaeWeights::resolve(Some(&vae_dir())).expect("taef2 weights")

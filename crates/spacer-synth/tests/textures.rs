@@ -4,10 +4,22 @@ use std::path::PathBuf;
 
 use spacer_synth::{Error, TextureBank};
 
-fn shared_textures() -> PathBuf {
-    match std::env::var_os("SPACER_TEXTURES") {
-        Some(dir) => PathBuf::from(dir),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/textures"),
+/// The texture photos: `SPACER_TEXTURES`, else `textures` of the shared material when it is
+/// there (`SPACER_SHARED`, else `shared` beside the workspace), else the committed fixtures.
+fn shared_or_fixture_textures() -> PathBuf {
+    if let Some(dir) = std::env::var_os("SPACER_TEXTURES").filter(|v| !v.is_empty()) {
+        return PathBuf::from(dir);
+    }
+    let workspace = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let shared = std::env::var_os("SPACER_SHARED")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace.join("../shared"))
+        .join("textures");
+    if shared.is_dir() {
+        shared
+    } else {
+        workspace.join("data/fixtures/textures")
     }
 }
 
@@ -53,10 +65,25 @@ fn tiny_or_unreadable_images_name_the_file() {
 }
 
 #[test]
-fn the_shared_photo_bank_loads() {
-    let dir = shared_textures().join("train");
-    let bank = TextureBank::from_dir(&dir, 256).expect("shared train textures");
-    assert!(bank.kinds().len() >= 12, "kinds {:?}", bank.kinds());
+fn the_photo_bank_loads_with_the_kinds_of_its_provenance() {
+    let root = shared_or_fixture_textures();
+    let dir = root.join("train");
+    let bank = TextureBank::from_dir(&dir, 256).expect("train textures");
+    // Every kind the provenance lists for the training split, and no other.
+    let provenance =
+        std::fs::read_to_string(root.join("PROVENANCE.tsv")).expect("textures/PROVENANCE.tsv");
+    let mut kinds: Vec<&str> = provenance
+        .lines()
+        .skip(1)
+        .filter_map(|row| {
+            let cols: Vec<&str> = row.split('\t').collect();
+            (cols.first() == Some(&"train")).then(|| cols.get(2).copied().unwrap_or_default())
+        })
+        .collect();
+    kinds.sort_unstable();
+    kinds.dedup();
+    assert_eq!(bank.kinds(), kinds);
+    assert!(bank.kinds().len() >= 4, "kinds {:?}", bank.kinds());
     assert!(bank.kinds().iter().any(|k| k == "paving_stones"));
     for t in bank.textures() {
         assert!(t.image.width().min(t.image.height()) <= 256);
