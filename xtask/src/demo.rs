@@ -27,7 +27,7 @@ pub(crate) struct Args {
     /// data/checkpoints/spacer-anchored).
     #[arg(long)]
     anchor: Option<PathBuf>,
-    /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, cache, download).
+    /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, the repository's data/models/taef2, the cache, a download).
     #[arg(long)]
     vae_dir: Option<PathBuf>,
     #[command(flatten)]

@@ -67,7 +67,7 @@ struct EngineArgs {
     /// data/checkpoints/spacer-anchored).
     #[arg(long)]
     anchor: Option<PathBuf>,
-    /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, cache, download).
+    /// Folder with the frozen autoencoder weights (default: $SPACER_VAE_DIR, the repository's data/models/taef2, the cache, a download).
     #[arg(long)]
     vae_dir: Option<PathBuf>,
     /// Headings of the lattice planner.
