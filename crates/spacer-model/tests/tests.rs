@@ -16,3 +16,5 @@ mod train;
 mod infer;
 // Properties of the shipped checkpoint: strength monotonicity, order swap (model helper).
 mod properties;
+// The context-anchored costmap: properties of the shipped checkpoint, training and resume.
+mod anchor;

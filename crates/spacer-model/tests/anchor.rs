@@ -1,0 +1,199 @@
+//! The context-anchored costmap: properties of the shipped checkpoint
+//! (`data/checkpoints/spacer-anchored`: strength monotonicity, pair swap), and training (the
+//! loss falls, a resumed run ends bit-identical to an uninterrupted one).
+
+use proptest::prelude::*;
+use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+use spacer_model::{mask_mean, AnchorNet, AnchorTrainConfig, Costmap};
+use spacer_prefs::{BradleyTerry, PreferenceContext, ScaledPreference};
+use spacer_synth::{generate_scene, procedural_bank, Scene, SynthConfig, TextureBank};
+
+use crate::fixtures::{textures_dir, vae, workspace_root};
+
+/// Cases per property.
+const CASES: u32 = 8;
+
+fn shipped() -> AnchorNet {
+    AnchorNet::load(&workspace_root().join("data/checkpoints/spacer-anchored"))
+        .expect("the shipped anchored checkpoint loads")
+}
+
+fn held_out_scene(index: u64) -> Scene {
+    let bank = TextureBank::from_dir(&textures_dir().join("test"), 256).expect("test textures");
+    let cfg = SynthConfig {
+        k_min: 3,
+        k_max: 4,
+        ..SynthConfig::default()
+    };
+    generate_scene(&bank, &cfg, 0x7e57, index).expect("scene")
+}
+
+fn labels(scene: &Scene) -> Vec<u32> {
+    scene
+        .labels
+        .labels()
+        .iter()
+        .map(|&l| u32::from(l))
+        .collect()
+}
+
+/// `mu_other - mu_preferred` of a pair (terrain ids from the scene).
+fn gap(c: &Costmap, labels: &[u32], p: &ScaledPreference) -> f64 {
+    let (Some(a), Some(b)) = (p.preferred_terrain, p.other_terrain) else {
+        panic!("held-out pairs carry terrain ids")
+    };
+    let mp = mask_mean(&c.costs, labels, a).expect("preferred mask present");
+    let mo = mask_mean(&c.costs, labels, b).expect("other mask present");
+    mo - mp
+}
+
+fn runner() -> TestRunner {
+    TestRunner::new_with_rng(
+        Config {
+            cases: CASES,
+            failure_persistence: None,
+            ..Config::default()
+        },
+        TestRng::deterministic_rng(RngAlgorithm::ChaCha),
+    )
+}
+
+#[test]
+fn raising_a_strength_of_the_default_never_shrinks_that_gap() {
+    let net = shipped();
+    let vae = vae();
+    let bt = BradleyTerry::default();
+    let mut runner = runner();
+    let strategy = (0u64..1000, 0usize..8, 0.05f32..0.6, 0.1f32..0.4);
+    runner
+        .run(&strategy, |(index, pick, low, raise)| {
+            let scene = held_out_scene(index);
+            let labels = labels(&scene);
+            let i = pick % scene.context.pairs.len();
+            let mut ctx = scene.context.clone();
+            ctx.pairs[i].strength = low;
+            let weak = net.costmap(&vae, &scene.image, &ctx, &bt).expect("costmap");
+            ctx.pairs[i].strength = (low + raise).min(1.0);
+            let strong = net.costmap(&vae, &scene.image, &ctx, &bt).expect("costmap");
+            let (g0, g1) = (
+                gap(&weak, &labels, &ctx.pairs[i]),
+                gap(&strong, &labels, &ctx.pairs[i]),
+            );
+            // Only the context's costs change: the relative gap of this pair grows. With one
+            // pair both ends map to 0 and 1 whatever the strength, so compare relative to the
+            // costmap's spread.
+            let spread = |c: &Costmap| {
+                let (lo, hi) = c
+                    .costs
+                    .iter()
+                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+                        (a.min(v), b.max(v))
+                    });
+                f64::from(hi - lo).max(1e-9)
+            };
+            prop_assert!(
+                g1 / spread(&strong) >= g0 / spread(&weak) - 1e-4,
+                "scene {index} pair {i}: strength {low} -> {} changed the gap {g0:.4} -> {g1:.4}",
+                low + raise
+            );
+            Ok(())
+        })
+        .expect("strength monotonicity");
+}
+
+#[test]
+fn swapping_a_pair_flips_the_sign_of_its_gap_in_the_default() {
+    let net = shipped();
+    let vae = vae();
+    let bt = BradleyTerry::default();
+    let mut runner = runner();
+    let strategy = (0u64..1000, 0usize..8, 0.4f32..0.95);
+    runner
+        .run(&strategy, |(index, pick, strength)| {
+            let scene = held_out_scene(index);
+            let labels = labels(&scene);
+            let p = &scene.context.pairs[pick % scene.context.pairs.len()];
+            let mut forward = p.clone();
+            forward.strength = strength;
+            let mut swapped = forward.clone();
+            std::mem::swap(&mut swapped.preferred, &mut swapped.other);
+            std::mem::swap(&mut swapped.preferred_terrain, &mut swapped.other_terrain);
+            let one =
+                |q: &ScaledPreference| PreferenceContext::new(vec![q.clone()]).expect("context");
+            let a = net
+                .costmap(&vae, &scene.image, &one(&forward), &bt)
+                .expect("costmap");
+            let b = net
+                .costmap(&vae, &scene.image, &one(&swapped), &bt)
+                .expect("costmap");
+            let (ga, gb) = (gap(&a, &labels, &forward), gap(&b, &labels, &forward));
+            prop_assert!(
+                ga > 0.0 && gb < 0.0,
+                "scene {index}: gap {ga:.4} forward, {gb:.4} swapped"
+            );
+            Ok(())
+        })
+        .expect("swap flips the gap");
+}
+
+fn tiny_config(steps: u64) -> AnchorTrainConfig {
+    let mut cfg = AnchorTrainConfig {
+        scenes: 6,
+        pixels_per_scene: 256,
+        steps,
+        batch_scenes: 2,
+        val_every: 5,
+        lr: 0.05,
+        ..AnchorTrainConfig::default()
+    };
+    cfg.synth.size_px = 64;
+    cfg.synth.patch_size_px = 16;
+    cfg.synth.k_max = 3;
+    cfg
+}
+
+#[test]
+fn anchored_training_lowers_the_loss_and_resumes_bit_identical() {
+    let vae = vae();
+    let bank = procedural_bank(128, 3).expect("procedural bank");
+    let cfg = tiny_config(20);
+    let samples =
+        spacer_model::build_anchor_samples(&vae, &bank, &cfg, |_| {}).expect("training scenes");
+    assert!(samples.len() >= 3, "{} usable scenes", samples.len());
+    // A stand-in validation: the squared distance of the metric from the identity, so that
+    // the kept checkpoint is determined by the weights alone.
+    let mut validate = |net: &AnchorNet| -> spacer_model::Result<f64> {
+        Ok(f64::from(
+            net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?,
+        ))
+    };
+    let whole = tempfile::tempdir().expect("tmp");
+    let report =
+        spacer_model::train_anchor(&samples, &cfg, whole.path(), &mut validate).expect("training");
+    let first = report
+        .log
+        .iter()
+        .find(|r| r.loss.is_finite())
+        .expect("a logged loss");
+    let last = report.log.last().expect("log");
+    assert!(
+        last.loss < first.loss,
+        "loss {:.4} at step {} -> {:.4} at step {}",
+        first.loss,
+        first.step,
+        last.loss,
+        last.step
+    );
+
+    let split = tempfile::tempdir().expect("tmp");
+    spacer_model::train_anchor(&samples, &tiny_config(10), split.path(), &mut validate)
+        .expect("first half");
+    spacer_model::train_anchor(&samples, &cfg, split.path(), &mut validate).expect("resumed");
+    let a = AnchorNet::load(&whole.path().join(spacer_model::ANCHOR_LAST_DIR)).expect("whole");
+    let b = AnchorNet::load(&split.path().join(spacer_model::ANCHOR_LAST_DIR)).expect("split");
+    assert_eq!(
+        a.metric().to_vec2::<f32>().expect("a"),
+        b.metric().to_vec2::<f32>().expect("b"),
+        "a resumed run ends where an uninterrupted one does"
+    );
+}
