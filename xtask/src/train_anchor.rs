@@ -63,6 +63,16 @@ pub(crate) struct Args {
     /// Weight of the expected-cost error in the loss.
     #[arg(long)]
     cost_weight: Option<f64>,
+    /// Also score the kept network on the first `--synth-scenes` scenes of this synthetic
+    /// folder (held-out scenes from the test textures): pair accuracy, Spearman, MAE.
+    #[arg(long)]
+    synth_val: Option<PathBuf>,
+    /// Scenes of `--synth-val`.
+    #[arg(long, default_value_t = 500)]
+    synth_scenes: usize,
+    /// Only score this anchored checkpoint (on `--val-dir` and `--synth-val`); trains nothing.
+    #[arg(long)]
+    score_only: Option<PathBuf>,
     /// Write the best checkpoint to this folder as well (e.g. data/checkpoints/spacer-anchored).
     #[arg(long)]
     ship: Option<PathBuf>,
@@ -196,6 +206,18 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     );
     print!("{}", reference.table(None));
 
+    if let Some(dir) = &args.score_only {
+        let net = AnchorNet::load(&abs(dir))?;
+        let s = score(&selection, &vae, &net, &bt)?;
+        println!(
+            "{}: objective {:.4} ({:.3}x nearest patch)",
+            dir.display(),
+            s.objective(),
+            s.objective() / reference.objective()
+        );
+        print!("{}", s.table(Some(&reference)));
+        return synth_report(&args, &net, &vae);
+    }
     let samples = if cfg.steps == 0 {
         Vec::new()
     } else {
@@ -253,5 +275,25 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         report.best.save(&abs(ship))?;
         println!("shipped to {}", abs(ship).display());
     }
+    synth_report(&args, &report.best, &vae)
+}
+
+/// The `--synth-val` figures of a network, printed.
+fn synth_report(args: &Args, net: &AnchorNet, vae: &TinyAutoencoder) -> anyhow::Result<()> {
+    let Some(dir) = &args.synth_val else {
+        return Ok(());
+    };
+    let started = std::time::Instant::now();
+    let m = spacer_model::evaluate_anchor(net, vae, dir, args.synth_scenes)
+        .with_context(|| format!("scoring on the synthetic scenes in {}", dir.display()))?;
+    println!(
+        "synthetic ({} scenes of {}, {:.0} s): pair accuracy {:.3}, Spearman {:.3}, MAE {:.4}",
+        m.scenes,
+        dir.display(),
+        started.elapsed().as_secs_f64(),
+        m.pair_accuracy,
+        m.spearman,
+        m.mae
+    );
     Ok(())
 }

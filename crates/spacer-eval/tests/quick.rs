@@ -201,3 +201,53 @@ fn a_selection_runs_only_its_questions_and_methods() {
         .iter()
         .all(|l| l.contains("nearest-patch") && l.contains("(x1.00)") && l.contains("random R")));
 }
+
+/// Model selection scores any method on the same cases: nearest patch beats a constant
+/// costmap, the fixed and the random orderings are both scored, and the objective is their mean.
+#[test]
+fn selection_scores_methods_on_fixed_and_random_orderings() {
+    let root = workspace_root();
+    let vae = spacer_model::load_taef2(
+        &spacer_model::VaeWeights::resolve(None).expect("the repository's autoencoder weights"),
+    )
+    .expect("taef2 loads");
+    let data = spacer_eval::SelectionData::load(
+        &root.join("data/fixtures/eval"),
+        &vae,
+        &spacer_eval::SelectionConfig {
+            max_side: 128,
+            ..spacer_eval::SelectionConfig::default()
+        },
+    )
+    .expect("selection cases");
+    assert!(data.cases() > 0);
+    let bt = spacer_prefs::BradleyTerry::default();
+    let nearest = data
+        .score(&|image, latents, context| {
+            spacer_model::nearest_patch_costmap_from_latents(
+                &vae,
+                latents,
+                image.dimensions(),
+                context,
+                &bt,
+            )
+            .map(|c| c.costs)
+            .map_err(|e| e.to_string())
+        })
+        .expect("nearest patch");
+    let constant = data
+        .score(&|image, _, _| Ok(vec![0.5; (image.width() * image.height()) as usize]))
+        .expect("constant");
+    for s in nearest.sets.iter().chain(&constant.sets) {
+        assert!(s.fixed_mae.is_finite() && s.random_mae.is_finite(), "{s:?}");
+    }
+    assert!(
+        nearest.objective() < constant.objective(),
+        "nearest patch {:.4} against a constant costmap {:.4}",
+        nearest.objective(),
+        constant.objective()
+    );
+    let s = &nearest.sets[0];
+    assert!((nearest.objective() - (s.fixed_mae + s.random_mae) / 2.0).abs() < 1e-12);
+    assert!(nearest.table(Some(&constant)).contains("x)"));
+}

@@ -12,6 +12,7 @@ pub use net::{
     AnchorConfig, AnchorNet, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
 pub use train::{
-    build_anchor_samples, train_anchor, AnchorLogRecord, AnchorSample, AnchorTrainConfig,
-    AnchorTrainReport, Degrade, ANCHOR_BEST_DIR, ANCHOR_LAST_DIR, ANCHOR_TRAIN_CONFIG_VERSION,
+    build_anchor_samples, evaluate_anchor, train_anchor, AnchorLogRecord, AnchorSample,
+    AnchorTrainConfig, AnchorTrainReport, Degrade, ANCHOR_BEST_DIR, ANCHOR_LAST_DIR,
+    ANCHOR_TRAIN_CONFIG_VERSION,
 };

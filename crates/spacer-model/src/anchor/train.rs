@@ -552,3 +552,30 @@ fn append_log(path: &Path, rec: &AnchorLogRecord) -> Result<()> {
     })?;
     writeln!(f, "{line}").map_err(|e| Error::io("write", path, e))
 }
+
+/// Scores a network on the first `n` scenes of a synthetic dataset folder (written by
+/// `cargo xtask synth`, e.g. from the test textures): pair-ordering accuracy, Spearman
+/// correlation of strength and gap, and the costmap MAE after the paper's normalisation, as
+/// [`crate::evaluate_checkpoint`] scores the paper's network.
+pub fn evaluate_anchor(
+    net: &AnchorNet,
+    vae: &TinyAutoencoder,
+    data: &Path,
+    n: usize,
+) -> Result<crate::EvalMetrics> {
+    let ds = spacer_synth::Dataset::open(data).map_err(|e| Error::Dataset(e.to_string()))?;
+    let bt = BradleyTerry::new(ds.manifest().config.beta)?;
+    let mut acc = crate::MetricAccumulator::default();
+    for i in 0..n.min(ds.len()) {
+        let s = ds.get(i).map_err(|e| Error::Dataset(e.to_string()))?;
+        let costmap = net.costmap(vae, &s.image, &s.context, &bt)?;
+        let labels: Vec<u32> = s.labels.iter().map(|&l| u32::from(l)).collect();
+        let pairs: Vec<(u32, u32, f32)> = s
+            .context
+            .iter()
+            .filter_map(|p| Some((p.preferred_terrain?, p.other_terrain?, p.strength)))
+            .collect();
+        acc.add_scene(&costmap.costs, &s.costmap, &labels, &pairs);
+    }
+    Ok(acc.finish())
+}
