@@ -57,9 +57,6 @@ pub(crate) struct Args {
     /// Extra scales the image is encoded at (each one more latent block), e.g. `0.5`.
     #[arg(long, value_delimiter = ',')]
     extra_scales: Option<Vec<f32>>,
-    /// Pixels per clicked patch in the terrain likelihood (0: the patch's mean).
-    #[arg(long)]
-    kernel_samples: Option<usize>,
     /// Weight of the expected-cost error in the loss.
     #[arg(long)]
     cost_weight: Option<f64>,
@@ -124,9 +121,6 @@ fn config_of(args: &Args) -> anyhow::Result<AnchorTrainConfig> {
     }
     if let Some(v) = &args.extra_scales {
         cfg.anchor.features.extra_latent_scales = v.clone();
-    }
-    if let Some(v) = args.kernel_samples {
-        cfg.anchor.kernel_samples = v;
     }
     if let Some(v) = args.cost_weight {
         cfg.cost_weight = v;

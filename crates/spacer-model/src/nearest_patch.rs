@@ -262,14 +262,19 @@ impl LatentGrid {
     }
 }
 
-/// Mean latent of an image file.
-fn file_mean(vae: &TinyAutoencoder, path: &Path) -> Result<Vec<f32>> {
-    let img = image::open(path)
+/// An image file as RGB.
+pub(crate) fn read_rgb(path: &Path) -> Result<RgbImage> {
+    Ok(image::open(path)
         .map_err(|source| Error::Image {
             path: path.to_path_buf(),
             source,
         })?
-        .to_rgb8();
+        .to_rgb8())
+}
+
+/// Mean latent of an image file.
+fn file_mean(vae: &TinyAutoencoder, path: &Path) -> Result<Vec<f32>> {
+    let img = read_rgb(path)?;
     let latents = encode_image(vae, &img)?;
     let grid = LatentGrid::from_tensor(&latents)?;
     Ok(grid.rect_mean(0, 0, grid.w * LATENT_STRIDE, grid.h * LATENT_STRIDE))

@@ -3,59 +3,16 @@
 //! loss falls, a resumed run ends bit-identical to an uninterrupted one).
 
 use proptest::prelude::*;
-use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
-use spacer_model::{mask_mean, AnchorNet, AnchorTrainConfig, Costmap};
+use spacer_model::{AnchorNet, AnchorTrainConfig, Costmap};
 use spacer_prefs::{BradleyTerry, PreferenceContext, ScaledPreference};
-use spacer_synth::{generate_scene, procedural_bank, Scene, SynthConfig, TextureBank};
+use spacer_synth::procedural_bank;
 
-use crate::fixtures::{textures_dir, vae, workspace_root};
-
-/// Cases per property.
-const CASES: u32 = 8;
+use crate::fixtures::{vae, workspace_root};
+use crate::properties::{gap, held_out_scene, labels, runner};
 
 fn shipped() -> AnchorNet {
     AnchorNet::load(&workspace_root().join("data/checkpoints/spacer-anchored"))
         .expect("the shipped anchored checkpoint loads")
-}
-
-fn held_out_scene(index: u64) -> Scene {
-    let bank = TextureBank::from_dir(&textures_dir().join("test"), 256).expect("test textures");
-    let cfg = SynthConfig {
-        k_min: 3,
-        k_max: 4,
-        ..SynthConfig::default()
-    };
-    generate_scene(&bank, &cfg, 0x7e57, index).expect("scene")
-}
-
-fn labels(scene: &Scene) -> Vec<u32> {
-    scene
-        .labels
-        .labels()
-        .iter()
-        .map(|&l| u32::from(l))
-        .collect()
-}
-
-/// `mu_other - mu_preferred` of a pair (terrain ids from the scene).
-fn gap(c: &Costmap, labels: &[u32], p: &ScaledPreference) -> f64 {
-    let (Some(a), Some(b)) = (p.preferred_terrain, p.other_terrain) else {
-        panic!("held-out pairs carry terrain ids")
-    };
-    let mp = mask_mean(&c.costs, labels, a).expect("preferred mask present");
-    let mo = mask_mean(&c.costs, labels, b).expect("other mask present");
-    mo - mp
-}
-
-fn runner() -> TestRunner {
-    TestRunner::new_with_rng(
-        Config {
-            cases: CASES,
-            failure_persistence: None,
-            ..Config::default()
-        },
-        TestRng::deterministic_rng(RngAlgorithm::ChaCha),
-    )
 }
 
 #[test]

@@ -19,7 +19,7 @@ fn shipped() -> Spacer {
     Spacer::load(&dir, &vae_weights()).expect("the shipped checkpoint loads")
 }
 
-fn held_out_scene(index: u64) -> Scene {
+pub(crate) fn held_out_scene(index: u64) -> Scene {
     let bank = TextureBank::from_dir(&textures_dir().join("test"), 256).expect("test textures");
     let cfg = SynthConfig {
         k_min: 3,
@@ -29,7 +29,7 @@ fn held_out_scene(index: u64) -> Scene {
     generate_scene(&bank, &cfg, 0x7e57, index).expect("scene")
 }
 
-fn labels(scene: &Scene) -> Vec<u32> {
+pub(crate) fn labels(scene: &Scene) -> Vec<u32> {
     scene
         .labels
         .labels()
@@ -39,7 +39,7 @@ fn labels(scene: &Scene) -> Vec<u32> {
 }
 
 /// `mu_other - mu_preferred` of pair `pair` of `ctx` (terrain ids from the scene).
-fn gap(c: &Costmap, labels: &[u32], p: &ScaledPreference) -> f64 {
+pub(crate) fn gap(c: &Costmap, labels: &[u32], p: &ScaledPreference) -> f64 {
     let (Some(a), Some(b)) = (p.preferred_terrain, p.other_terrain) else {
         panic!("held-out pairs carry terrain ids")
     };
@@ -48,7 +48,7 @@ fn gap(c: &Costmap, labels: &[u32], p: &ScaledPreference) -> f64 {
     mo - mp
 }
 
-fn runner() -> TestRunner {
+pub(crate) fn runner() -> TestRunner {
     TestRunner::new_with_rng(
         Config {
             cases: CASES,

@@ -287,35 +287,6 @@ impl PixelFeatures {
         let n = ((x1 - x0) * (y1 - y0)) as f64;
         sum.into_iter().map(|s| (s / n) as f32).collect()
     }
-
-    /// At most `max` pixels of a rectangle (clipped to the image), on a regular grid whose
-    /// step is the same along both axes, centred in the rectangle.
-    pub fn rect_samples(
-        &self,
-        x: usize,
-        y: usize,
-        width: usize,
-        height: usize,
-        max: usize,
-    ) -> Vec<Vec<f32>> {
-        let x0 = x.min(self.width - 1);
-        let y0 = y.min(self.height - 1);
-        let x1 = (x + width).clamp(x0 + 1, self.width);
-        let y1 = (y + height).clamp(y0 + 1, self.height);
-        let (w, h) = (x1 - x0, y1 - y0);
-        let mut step = 1;
-        while w.div_ceil(step) * h.div_ceil(step) > max.max(1) {
-            step += 1;
-        }
-        let (ox, oy) = ((w - 1) % step / 2, (h - 1) % step / 2);
-        let mut out = Vec::new();
-        for yy in (y0 + oy..y1).step_by(step) {
-            for xx in (x0 + ox..x1).step_by(step) {
-                out.push(self.pixel(yy * self.width + xx).to_vec());
-            }
-        }
-        out
-    }
 }
 
 /// Each latent cell minus `centre`, scaled to unit length (a zero cell stays zero).

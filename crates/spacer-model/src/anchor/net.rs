@@ -19,7 +19,7 @@ use super::features::{box_mean, describe, FeatureConfig, FeatureLayout, PixelFea
 use crate::autoencoder::TinyAutoencoder;
 use crate::checkpoint::read_json;
 use crate::latent_cache::{save_safetensors_atomic, write_atomic};
-use crate::nearest_patch::{encode_image, unit_costs, ContextNodes, LatentGrid};
+use crate::nearest_patch::{encode_image, read_rgb, unit_costs, ContextNodes, LatentGrid};
 use crate::{Costmap, Error, Result};
 
 /// Version of [`AnchorConfig`].
@@ -48,11 +48,6 @@ pub struct AnchorConfig {
     pub init_scales: [f32; 3],
     /// Half-width of the box that smooths the final costmap (0: none).
     pub smooth_radius_px: u32,
-    /// Pixels each clicked patch contributes to its terrain's likelihood, sampled on a grid
-    /// over the patch (a kernel density over the click's pixels, so that a patch holding two
-    /// looks, such as a road with its markings, matches both); 0: the patch's mean feature.
-    #[serde(default)]
-    pub kernel_samples: usize,
 }
 
 impl Default for AnchorConfig {
@@ -63,7 +58,6 @@ impl Default for AnchorConfig {
             latent_dim: 32,
             init_scales: [7.0, 10.0, 5.0],
             smooth_radius_px: 0,
-            kernel_samples: 0,
         }
     }
 }
@@ -91,10 +85,14 @@ impl AnchorConfig {
             self.features.spread_radius_px,
             self.smooth_radius_px,
         ];
-        if self.kernel_samples > 4096 {
+        let scales = &self.features.extra_latent_scales;
+        if scales.len() > 4
+            || scales
+                .iter()
+                .any(|s| !(s.is_finite() && *s > 0.0 && *s <= 4.0))
+        {
             return Err(Error::Config(format!(
-                "anchor kernel_samples {} must be at most 4096",
-                self.kernel_samples
+                "anchor extra_latent_scales {scales:?}: at most 4 scales, each in (0, 4]"
             )));
         }
         if r.iter().any(|&r| r > 64) {
@@ -257,15 +255,11 @@ impl AnchorNet {
         let nodes = ContextNodes::of(context);
         let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
         let unit = unit_costs(&estimate.terrains, &estimate.costs);
-        let mut atoms: Vec<f32> = Vec::new();
-        let mut atom_terrain = Vec::new();
-        for (patch, &terrain) in nodes.patches.iter().zip(&nodes.patch_terrain) {
-            for a in self.patch_atoms(vae, &feats, &centres, patch)? {
-                atoms.extend(a);
-                atom_terrain.push(terrain);
-            }
+        let mut prototypes: Vec<f32> = Vec::new();
+        for patch in &nodes.patches {
+            prototypes.extend(self.patch_prototype(vae, &feats, &centres, patch)?);
         }
-        let groups = TerrainGroups::of(&atom_terrain);
+        let groups = TerrainGroups::of(&nodes.patch_terrain);
         let terrain_cost: Vec<f32> = groups
             .terrains
             .iter()
@@ -274,7 +268,7 @@ impl AnchorNet {
         let dim = feats.layout().dim();
         let n = feats.width() * feats.height();
         let x = Tensor::from_slice(feats.as_slice(), (n, dim), &Device::Cpu)?;
-        let protos = Tensor::from_vec(atoms, (atom_terrain.len(), dim), &Device::Cpu)?;
+        let protos = Tensor::from_vec(prototypes, (nodes.patches.len(), dim), &Device::Cpu)?;
         let e = x.matmul(&self.metric.t()?)?;
         let p = protos.matmul(&self.metric.t()?)?;
         let c = Tensor::from_slice(&terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
@@ -300,16 +294,15 @@ impl AnchorNet {
         })
     }
 
-    /// What a patch contributes to its terrain's likelihood: its mean feature, or
-    /// [`AnchorConfig::kernel_samples`] of its pixels on a grid. A patch file (encoded with
-    /// `vae`, centred on this image's latent mean) gives its mean feature.
-    fn patch_atoms(
+    /// A patch's prototype: its mean feature over its rectangle, or over a patch file (encoded
+    /// with `vae`, centred on this image's latent means).
+    fn patch_prototype(
         &self,
         vae: &TinyAutoencoder,
         feats: &PixelFeatures,
         centres: &[Vec<f32>],
         patch: &Patch,
-    ) -> Result<Vec<Vec<f32>>> {
+    ) -> Result<Vec<f32>> {
         match patch {
             Patch::Rect {
                 x,
@@ -318,21 +311,13 @@ impl AnchorNet {
                 height,
             } => {
                 let (x, y, w, h) = (*x as usize, *y as usize, *width as usize, *height as usize);
-                if self.config.kernel_samples == 0 {
-                    return Ok(vec![feats.rect_mean(x, y, w, h)]);
-                }
-                Ok(feats.rect_samples(x, y, w, h, self.config.kernel_samples))
+                Ok(feats.rect_mean(x, y, w, h))
             }
             Patch::File { path } => {
-                let img = image::open(path)
-                    .map_err(|source| Error::Image {
-                        path: path.to_path_buf(),
-                        source,
-                    })?
-                    .to_rgb8();
+                let img = read_rgb(path)?;
                 let latents = encode_image(vae, &img)?;
                 let (f, _) = describe(vae, &img, &latents, &self.config.features, Some(centres))?;
-                Ok(vec![f.rect_mean(0, 0, f.width(), f.height())])
+                Ok(f.rect_mean(0, 0, f.width(), f.height()))
             }
         }
     }
