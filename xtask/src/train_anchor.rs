@@ -57,6 +57,9 @@ pub(crate) struct Args {
     /// Extra scales the image is encoded at (each one more latent block), e.g. `0.5`.
     #[arg(long, value_delimiter = ',')]
     extra_scales: Option<Vec<f32>>,
+    /// Add the chromaticity block, at this initial scale.
+    #[arg(long)]
+    chroma: Option<f32>,
     /// Weight of the expected-cost error in the loss.
     #[arg(long)]
     cost_weight: Option<f64>,
@@ -70,9 +73,22 @@ pub(crate) struct Args {
     /// Only score this anchored checkpoint (on `--val-dir` and `--synth-val`); trains nothing.
     #[arg(long)]
     score_only: Option<PathBuf>,
+    /// What the checkpoint is chosen by: `worst-ratio` (the largest ratio to nearest patch over
+    /// the sets and both kinds of ordering) or `mean` (the mean MAE over the sets).
+    #[arg(long, default_value = "worst-ratio")]
+    select_by: SelectBy,
     /// Write the best checkpoint to this folder as well (e.g. data/checkpoints/spacer-anchored).
     #[arg(long)]
     ship: Option<PathBuf>,
+}
+
+/// The validation objective a checkpoint is chosen by.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum SelectBy {
+    /// The largest ratio to nearest patch over the sets and both kinds of ordering.
+    WorstRatio,
+    /// The mean over the sets of the mean of the own-ordering and random-ordering MAE.
+    Mean,
 }
 
 fn shared_or(flag: Option<PathBuf>, env: &str, sub: &str, tail: &str) -> PathBuf {
@@ -121,6 +137,10 @@ fn config_of(args: &Args) -> anyhow::Result<AnchorTrainConfig> {
     }
     if let Some(v) = &args.extra_scales {
         cfg.anchor.features.extra_latent_scales = v.clone();
+    }
+    if let Some(v) = args.chroma {
+        cfg.anchor.features.chroma = true;
+        cfg.anchor.init_chroma_scale = v;
     }
     if let Some(v) = args.cost_weight {
         cfg.cost_weight = v;
@@ -204,10 +224,11 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         let net = AnchorNet::load(&abs(dir))?;
         let s = score(&selection, &vae, &net, &bt)?;
         println!(
-            "{}: objective {:.4} ({:.3}x nearest patch)",
+            "{}: objective {:.4} ({:.3}x nearest patch), worst ratio {:.3}",
             dir.display(),
             s.objective(),
-            s.objective() / reference.objective()
+            s.objective() / reference.objective(),
+            s.worst_ratio(&reference)
         );
         print!("{}", s.table(Some(&reference)));
         return synth_report(&args, &net, &vae);
@@ -230,9 +251,13 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         );
         samples
     };
+    let select_by = args.select_by;
     let mut validate = |net: &AnchorNet| -> spacer_model::Result<f64> {
         score(&selection, &vae, net, &bt)
-            .map(|s| s.objective())
+            .map(|s| match select_by {
+                SelectBy::WorstRatio => s.worst_ratio(&reference),
+                SelectBy::Mean => s.objective(),
+            })
             .map_err(|e| spacer_model::Error::Input(format!("validation: {e:#}")))
     };
     let report = if cfg.steps == 0 {
@@ -259,10 +284,11 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     };
     let best = score(&selection, &vae, &report.best, &bt)?;
     println!(
-        "best: step {}, objective {:.4} ({:.3}x nearest patch)",
+        "best: step {}, objective {:.4} ({:.3}x nearest patch), worst ratio {:.3}",
         report.best_step,
         best.objective(),
-        best.objective() / reference.objective()
+        best.objective() / reference.objective(),
+        best.worst_ratio(&reference)
     );
     print!("{}", best.table(Some(&reference)));
     if let Some(ship) = &args.ship {

@@ -105,6 +105,28 @@ impl SelectionScore {
         per_set.iter().sum::<f64>() / per_set.len().max(1) as f64
     }
 
+    /// The largest ratio to `reference` (e.g. nearest patch) over every set and both kinds
+    /// of ordering: the selection objective when every set must beat the reference (lower is
+    /// better; `NaN` without a common finite cell).
+    pub fn worst_ratio(&self, reference: &SelectionScore) -> f64 {
+        let mut worst = f64::NAN;
+        for s in &self.sets {
+            let Some(r) = reference.sets.iter().find(|r| r.name == s.name) else {
+                continue;
+            };
+            for (a, b) in [(s.fixed_mae, r.fixed_mae), (s.random_mae, r.random_mae)] {
+                if a.is_finite() && b.is_finite() && b > 0.0 {
+                    worst = if worst.is_nan() {
+                        a / b
+                    } else {
+                        worst.max(a / b)
+                    };
+                }
+            }
+        }
+        worst
+    }
+
     /// One line per set with the ratio to a reference score (e.g. nearest patch).
     pub fn table(&self, reference: Option<&SelectionScore>) -> String {
         let mut out = String::new();
@@ -241,5 +263,39 @@ impl SelectionData {
             });
         }
         Ok(SelectionScore { sets: out })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn score(cells: &[(&str, f64, f64)]) -> SelectionScore {
+        SelectionScore {
+            sets: cells
+                .iter()
+                .map(|&(name, fixed_mae, random_mae)| SetScore {
+                    name: name.into(),
+                    fixed_mae,
+                    random_mae,
+                    cases: 1,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn objective_is_the_mean_over_sets_and_worst_ratio_the_largest_cell() {
+        let method = score(&[("a", 0.1, 0.2), ("b", 0.3, f64::NAN)]);
+        let reference = score(&[("a", 0.2, 0.4), ("b", 0.4, 0.4)]);
+        // Set a: (0.1 + 0.2) / 2; set b: only its fixed orderings.
+        assert!((method.objective() - (0.15 + 0.3) / 2.0).abs() < 1e-12);
+        assert!((method.worst_ratio(&reference) - 0.75).abs() < 1e-12);
+        assert!(method.worst_ratio(&score(&[("c", 0.1, 0.1)])).is_nan());
+        let table = method.table(Some(&reference));
+        assert!(
+            table.contains("(0.50x)") && table.contains("(0.75x)"),
+            "{table}"
+        );
     }
 }

@@ -16,6 +16,9 @@ use crate::{Error, Result};
 
 /// Colour channels of the colour and spread blocks.
 const RGB: usize = 3;
+/// Added to the brightness before the chromaticity divides by it, so that near-black pixels
+/// do not get arbitrary chromaticities.
+const CHROMA_FLOOR: f32 = 0.05;
 
 /// Which features each pixel gets, and their windows.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -30,6 +33,10 @@ pub struct FeatureConfig {
     /// Half-width of the box over which the spread block takes each channel's standard
     /// deviation (a texture cue: grass and gravel are rough, water and road are smooth).
     pub spread_radius_px: u32,
+    /// A chromaticity block: the box-mean colour divided by its brightness, which a shadow or
+    /// a change of exposure leaves nearly unchanged.
+    #[serde(default)]
+    pub chroma: bool,
 }
 
 impl Default for FeatureConfig {
@@ -38,6 +45,7 @@ impl Default for FeatureConfig {
             extra_latent_scales: Vec::new(),
             colour_radius_px: 1,
             spread_radius_px: 3,
+            chroma: false,
         }
     }
 }
@@ -49,12 +57,14 @@ pub struct FeatureLayout {
     pub latent_dim: usize,
     /// Latent blocks: the image's own scale first, then each extra scale.
     pub latent_blocks: usize,
+    /// Whether the chromaticity block follows the spread block.
+    pub chroma: bool,
 }
 
 impl FeatureLayout {
     /// Values per pixel.
     pub fn dim(&self) -> usize {
-        self.latents_end() + 2 * RGB
+        self.latents_end() + if self.chroma { 3 * RGB } else { 2 * RGB }
     }
 
     fn latents_end(&self) -> usize {
@@ -75,6 +85,12 @@ impl FeatureLayout {
     pub fn spread(&self) -> std::ops::Range<usize> {
         self.latents_end() + RGB..self.latents_end() + 2 * RGB
     }
+
+    /// The range of the chromaticity block (empty without it).
+    pub fn chroma(&self) -> std::ops::Range<usize> {
+        let start = self.latents_end() + 2 * RGB;
+        start..if self.chroma { start + RGB } else { start }
+    }
 }
 
 /// One latent grid a feature block is read from.
@@ -87,13 +103,27 @@ pub(crate) struct LatentBlock<'a> {
     pub(crate) stride_px: f32,
 }
 
-/// The features of every pixel of an image, row-major, [`FeatureLayout::dim`] values each.
+/// The features of an image's pixels, [`FeatureLayout::dim`] values each, computed a block of
+/// rows at a time ([`PixelFeatures::rows`]) from the unit latent cells and the image's colour
+/// statistics, so that memory grows with the image's pixels only by the 6 colour values each.
 #[derive(Debug, Clone)]
 pub struct PixelFeatures {
     width: usize,
     height: usize,
     layout: FeatureLayout,
-    data: Vec<f32>,
+    blocks: Vec<UnitBlock>,
+    /// Per pixel: the box-mean colour, then the colour spread (interleaved, 6 values).
+    colour: Vec<f32>,
+    chroma: bool,
+}
+
+/// One latent block's centred unit cells and where they sit on the image.
+#[derive(Debug, Clone)]
+struct UnitBlock {
+    cells: Vec<f32>,
+    w: usize,
+    h: usize,
+    stride_px: f32,
 }
 
 /// The mean of the latent cells, the origin the latent block is centred on.
@@ -183,8 +213,8 @@ impl PixelFeatures {
         let layout = FeatureLayout {
             latent_dim: c,
             latent_blocks: blocks.len(),
+            chroma: cfg.chroma,
         };
-        let dim = layout.dim();
         let rgb: Vec<f32> = image
             .as_raw()
             .iter()
@@ -194,53 +224,92 @@ impl PixelFeatures {
         let spread_mean = box_mean(&rgb, width, height, cfg.spread_radius_px as usize);
         let squares: Vec<f32> = rgb.iter().map(|v| v * v).collect();
         let spread_sq = box_mean(&squares, width, height, cfg.spread_radius_px as usize);
+        let mut colour = Vec::with_capacity(width * height * 2 * RGB);
+        for p in 0..width * height {
+            let i = p * RGB;
+            colour.extend_from_slice(&mean[i..i + RGB]);
+            for ch in i..i + RGB {
+                colour.push(
+                    (spread_sq[ch] - spread_mean[ch] * spread_mean[ch])
+                        .max(0.0)
+                        .sqrt(),
+                );
+            }
+        }
+        let blocks = blocks
+            .iter()
+            .map(|b| UnitBlock {
+                cells: unit_cells(b.grid, b.centre),
+                w: b.grid.w,
+                h: b.grid.h,
+                stride_px: b.stride_px,
+            })
+            .collect();
+        Ok(Self {
+            width,
+            height,
+            layout,
+            blocks,
+            colour,
+            chroma: cfg.chroma,
+        })
+    }
 
+    /// The features of the pixels of rows `y0..y1`, row-major.
+    pub fn rows(&self, y0: usize, y1: usize) -> Vec<f32> {
+        self.rect(0, y0, self.width, y1.min(self.height).saturating_sub(y0))
+    }
+
+    /// The features of the pixels of a rectangle (inside the image), row-major.
+    fn rect(&self, x: usize, y: usize, width: usize, height: usize) -> Vec<f32> {
+        let dim = self.layout.dim();
+        let c = self.layout.latent_dim;
         let mut data = vec![0f32; width * height * dim];
-        for (b, block) in blocks.iter().enumerate() {
-            let grid = block.grid;
-            let cells = unit_cells(grid, block.centre);
-            let off = layout.latent(b).start;
-            let axis_x: Vec<_> = (0..width)
-                .map(|x| cell_coord(x, grid.w, block.stride_px))
+        for (b, block) in self.blocks.iter().enumerate() {
+            let off = self.layout.latent(b).start;
+            let axis_x: Vec<_> = (x..x + width)
+                .map(|xx| cell_coord(xx, block.w, block.stride_px))
                 .collect();
-            for y in 0..height {
-                let (y0, y1, fy) = cell_coord(y, grid.h, block.stride_px);
-                for (x, &(x0, x1, fx)) in axis_x.iter().enumerate() {
-                    let p = y * width + x;
+            for row in 0..height {
+                let (y0, y1, fy) = cell_coord(y + row, block.h, block.stride_px);
+                for (col, &(x0, x1, fx)) in axis_x.iter().enumerate() {
+                    let p = row * width + col;
                     let out = &mut data[p * dim + off..p * dim + off + c];
                     let corners = [
-                        (y0 * grid.w + x0, (1.0 - fx) * (1.0 - fy)),
-                        (y0 * grid.w + x1, fx * (1.0 - fy)),
-                        (y1 * grid.w + x0, (1.0 - fx) * fy),
-                        (y1 * grid.w + x1, fx * fy),
+                        (y0 * block.w + x0, (1.0 - fx) * (1.0 - fy)),
+                        (y0 * block.w + x1, fx * (1.0 - fy)),
+                        (y1 * block.w + x0, (1.0 - fx) * fy),
+                        (y1 * block.w + x1, fx * fy),
                     ];
                     for (cell, wgt) in corners {
                         if wgt == 0.0 {
                             continue;
                         }
-                        for (o, v) in out.iter_mut().zip(&cells[cell * c..(cell + 1) * c]) {
+                        let from = &block.cells[cell * c..(cell + 1) * c];
+                        for (o, v) in out.iter_mut().zip(from) {
                             *o += wgt * v;
                         }
                     }
                 }
             }
         }
-        let (colour, spread) = (layout.colour().start, layout.spread().start);
-        for p in 0..width * height {
-            let out = &mut data[p * dim..(p + 1) * dim];
-            for ch in 0..RGB {
-                let i = p * RGB + ch;
-                out[colour + ch] = mean[i];
-                let var = (spread_sq[i] - spread_mean[i] * spread_mean[i]).max(0.0);
-                out[spread + ch] = var.sqrt();
+        let (colour, chroma) = (self.layout.colour().start, self.layout.chroma().start);
+        for row in 0..height {
+            for col in 0..width {
+                let src = ((y + row) * self.width + x + col) * 2 * RGB;
+                let p = row * width + col;
+                let out = &mut data[p * dim..(p + 1) * dim];
+                out[colour..colour + 2 * RGB].copy_from_slice(&self.colour[src..src + 2 * RGB]);
+                if self.chroma {
+                    let m = &self.colour[src..src + RGB];
+                    let brightness = (m[0] + m[1] + m[2]) / 3.0 + CHROMA_FLOOR;
+                    for ch in 0..RGB {
+                        out[chroma + ch] = m[ch] / brightness / 3.0;
+                    }
+                }
             }
         }
-        Ok(Self {
-            width,
-            height,
-            layout,
-            data,
-        })
+        data
     }
 
     /// Width in pixels.
@@ -258,15 +327,9 @@ impl PixelFeatures {
         self.layout
     }
 
-    /// All features, row-major, [`FeatureLayout::dim`] values per pixel.
-    pub fn as_slice(&self) -> &[f32] {
-        &self.data
-    }
-
     /// The features of pixel `idx` (`y * width + x`).
-    pub fn pixel(&self, idx: usize) -> &[f32] {
-        let dim = self.layout.dim();
-        &self.data[idx * dim..(idx + 1) * dim]
+    pub fn pixel(&self, idx: usize) -> Vec<f32> {
+        self.rect(idx % self.width, idx / self.width, 1, 1)
     }
 
     /// The mean feature over a pixel rectangle, clipped to the image (at least one pixel).
@@ -277,11 +340,10 @@ impl PixelFeatures {
         let y1 = (y + height).clamp(y0 + 1, self.height);
         let dim = self.layout.dim();
         let mut sum = vec![0f64; dim];
-        for yy in y0..y1 {
-            for xx in x0..x1 {
-                for (s, v) in sum.iter_mut().zip(self.pixel(yy * self.width + xx)) {
-                    *s += f64::from(*v);
-                }
+        let data = self.rect(x0, y0, x1 - x0, y1 - y0);
+        for px in data.chunks_exact(dim) {
+            for (s, v) in sum.iter_mut().zip(px) {
+                *s += f64::from(*v);
             }
         }
         let n = ((x1 - x0) * (y1 - y0)) as f64;
@@ -402,6 +464,7 @@ mod tests {
             extra_latent_scales: Vec::new(),
             colour_radius_px: 0,
             spread_radius_px: 1,
+            chroma: false,
         };
         let block = LatentBlock {
             grid: &grid,

@@ -46,8 +46,15 @@ pub struct AnchorConfig {
     /// With several latent blocks each gets `latent / sqrt(blocks)`, so that together they
     /// weigh as one.
     pub init_scales: [f32; 3],
+    /// The metric's initial scale of the chromaticity block, when there is one.
+    #[serde(default = "default_chroma_scale")]
+    pub init_chroma_scale: f32,
     /// Half-width of the box that smooths the final costmap (0: none).
     pub smooth_radius_px: u32,
+}
+
+fn default_chroma_scale() -> f32 {
+    10.0
 }
 
 impl Default for AnchorConfig {
@@ -57,6 +64,7 @@ impl Default for AnchorConfig {
             features: FeatureConfig::default(),
             latent_dim: 32,
             init_scales: [7.0, 10.0, 5.0],
+            init_chroma_scale: default_chroma_scale(),
             smooth_radius_px: 0,
         }
     }
@@ -74,7 +82,12 @@ impl AnchorConfig {
         if self.latent_dim == 0 {
             return Err(Error::Config("anchor latent_dim must be at least 1".into()));
         }
-        if self.init_scales.iter().any(|s| !s.is_finite() || *s < 0.0) {
+        if self
+            .init_scales
+            .iter()
+            .chain([&self.init_chroma_scale])
+            .any(|s| !s.is_finite() || *s < 0.0)
+        {
             return Err(Error::Config(format!(
                 "anchor init_scales {:?} must be finite and >= 0",
                 self.init_scales
@@ -108,6 +121,7 @@ impl AnchorConfig {
         FeatureLayout {
             latent_dim: self.latent_dim,
             latent_blocks: 1 + self.features.extra_latent_scales.len(),
+            chroma: self.features.chroma,
         }
     }
 }
@@ -134,6 +148,7 @@ impl AnchorNet {
             .collect();
         blocks.push((layout.colour(), colour));
         blocks.push((layout.spread(), spread));
+        blocks.push((layout.chroma(), config.init_chroma_scale));
         for (range, s) in blocks {
             for i in range {
                 w[i * dim + i] = s;
@@ -266,18 +281,19 @@ impl AnchorNet {
             .map(|t| unit.get(t).copied().unwrap_or(0.5))
             .collect();
         let dim = feats.layout().dim();
-        let n = feats.width() * feats.height();
-        let x = Tensor::from_slice(feats.as_slice(), (n, dim), &Device::Cpu)?;
+        let (fw, fh) = (feats.width(), feats.height());
         let protos = Tensor::from_vec(prototypes, (nodes.patches.len(), dim), &Device::Cpu)?;
-        let e = x.matmul(&self.metric.t()?)?;
         let p = protos.matmul(&self.metric.t()?)?;
         let c = Tensor::from_slice(&terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
-        let mut costs = Vec::with_capacity(n);
-        // Pixels a block at a time, so the (pixels x patches) logits stay small.
-        let block = 1 << 16;
-        for start in (0..n).step_by(block) {
-            let len = block.min(n - start);
-            let logits = groups.terrain_logits(&embedded_logits(&e.narrow(0, start, len)?, &p)?)?;
+        let mut costs = Vec::with_capacity(fw * fh);
+        // A block of rows at a time, so that the features and the (pixels x patches) logits
+        // stay small whatever the image's size.
+        let rows = ((1 << 15) / fw).max(1);
+        for y0 in (0..fh).step_by(rows) {
+            let y1 = (y0 + rows).min(fh);
+            let x = Tensor::from_vec(feats.rows(y0, y1), ((y1 - y0) * fw, dim), &Device::Cpu)?;
+            let e = x.matmul(&self.metric.t()?)?;
+            let logits = groups.terrain_logits(&embedded_logits(&e, &p)?)?;
             let prob = candle_nn::ops::softmax_last_dim(&logits)?;
             costs.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
         }

@@ -248,7 +248,7 @@ pub fn build_anchor_samples(
         let mut sample_labels = Vec::with_capacity(cfg.pixels_per_scene);
         for _ in 0..cfg.pixels_per_scene {
             let (p, k) = eligible[rng.gen_range(0..eligible.len())];
-            sample_feats.extend_from_slice(feats.pixel(p));
+            sample_feats.extend(feats.pixel(p));
             sample_labels.push(k);
         }
         out.push(AnchorSample {
