@@ -449,7 +449,7 @@ pub fn train_anchor(
         log.push(rec);
     }
     while state.step < cfg.steps {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xba7c_4e5);
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0ba7_c4e5);
         rng.set_stream(state.step);
         let mut total: Option<Tensor> = None;
         let (mut ce_sum, mut cost_sum) = (0f64, 0f64);
