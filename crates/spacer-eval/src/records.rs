@@ -149,8 +149,11 @@ pub struct EvalResults {
     pub random_orderings: usize,
     /// Bradley-Terry scale used for contexts and ground truth.
     pub beta: f32,
-    /// The SPACER checkpoint used (directory name), if any.
+    /// The paper network's checkpoint used (directory name), if any.
     pub checkpoint: Option<String>,
+    /// The context-anchored checkpoint used (directory name), if any.
+    #[serde(default)]
+    pub anchor: Option<String>,
     /// Working resolution (longest side, pixels).
     pub max_side: u32,
     /// Planning grid (longest side, cells).

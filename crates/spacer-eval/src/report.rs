@@ -89,12 +89,13 @@ pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) 
     );
     let _ = writeln!(
         md,
-        "- SPACER checkpoint: {}\n- Bradley-Terry beta: {}\n- Working resolution: longest side {} px; \
+        "- SPACER (context-anchored) checkpoint: {}; paper network checkpoint: {}\n- Bradley-Terry beta: {}\n- Working resolution: longest side {} px; \
          click patches {} px\n- Planning: {}-heading lattice A* on grids of at most {} cells per side, \
          length cost {} per cell, {} start/goal pair(s) per image and strength, strengths of the swept \
          pair {:?}\n- `*`: the method is given more information than SPACER (true class costs); the \
          oracle is a bound, not a competitor, and is left out of the bold.\n",
-        r.checkpoint.as_deref().unwrap_or("**none** (SPACER rows missing)"),
+        r.anchor.as_deref().unwrap_or("**none** (SPACER rows missing)"),
+        r.checkpoint.as_deref().unwrap_or("**none** (paper network rows missing)"),
         r.beta,
         s.max_side,
         s.patch_px,

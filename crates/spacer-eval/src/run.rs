@@ -699,6 +699,12 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         random_orderings: cfg.random_orderings,
         beta,
         checkpoint: checkpoint_name,
+        anchor: anchor.as_ref().and_then(|_| {
+            cfg.anchor
+                .as_ref()
+                .and_then(|p| p.file_name())
+                .map(|n| n.to_string_lossy().to_string())
+        }),
         max_side: cfg.max_side,
         plan_max_side: cfg.plan.max_side,
         missing,
