@@ -73,9 +73,10 @@ pub(crate) struct Args {
     /// Only score this anchored checkpoint (on `--val-dir` and `--synth-val`); trains nothing.
     #[arg(long)]
     score_only: Option<PathBuf>,
-    /// What the checkpoint is chosen by: `worst-ratio` (the largest ratio to nearest patch over
-    /// the sets and both kinds of ordering) or `mean` (the mean MAE over the sets).
-    #[arg(long, default_value = "worst-ratio")]
+    /// What the checkpoint is chosen by: `mean` (the mean MAE over the sets, which chose the
+    /// shipped checkpoint) or `worst-ratio` (the largest ratio to nearest patch over the sets and
+    /// both kinds of ordering).
+    #[arg(long, default_value = "mean")]
     select_by: SelectBy,
     /// Write the best checkpoint to this folder as well (e.g. data/checkpoints/spacer-anchored).
     #[arg(long)]
