@@ -67,9 +67,13 @@ pub(crate) struct Args {
     /// folder (held-out scenes from the test textures): pair accuracy, Spearman, MAE.
     #[arg(long)]
     synth_val: Option<PathBuf>,
-    /// Scenes of `--synth-val`.
+    /// Scenes of `--synth-val` scored at the end of the run.
     #[arg(long, default_value_t = 500)]
     synth_scenes: usize,
+    /// Scenes of `--synth-val` scored at every validation, logged beside the real figures
+    /// (0: only at the end).
+    #[arg(long, default_value_t = 100)]
+    synth_every: usize,
     /// Only score this anchored checkpoint (on `--val-dir` and `--synth-val`); trains nothing.
     #[arg(long)]
     score_only: Option<PathBuf>,
@@ -253,17 +257,36 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         samples
     };
     let select_by = args.select_by;
-    let mut validate = |net: &AnchorNet| -> spacer_model::Result<f64> {
-        score(&selection, &vae, net, &bt)
-            .map(|s| match select_by {
-                SelectBy::WorstRatio => s.worst_ratio(&reference),
-                SelectBy::Mean => s.objective(),
-            })
-            .map_err(|e| spacer_model::Error::Input(format!("validation: {e:#}")))
+    let synth_every = args.synth_every;
+    let synth_val = args.synth_val.clone();
+    let mut validate = |net: &AnchorNet| -> spacer_model::Result<spacer_model::Validation> {
+        let s = score(&selection, &vae, net, &bt)
+            .map_err(|e| spacer_model::Error::Input(format!("validation: {e:#}")))?;
+        let mut metrics = std::collections::BTreeMap::new();
+        metrics.insert("val_mae".to_string(), s.objective());
+        metrics.insert("val_worst_ratio".to_string(), s.worst_ratio(&reference));
+        metrics.insert("val_pair_accuracy".to_string(), s.pair_accuracy());
+        for set in &s.sets {
+            metrics.insert(format!("val_{}_own", set.name), set.fixed_mae);
+            metrics.insert(format!("val_{}_random", set.name), set.random_mae);
+        }
+        if let (Some(dir), n) = (&synth_val, synth_every) {
+            if n > 0 {
+                let m = spacer_model::evaluate_anchor(net, &vae, dir, n)?;
+                metrics.insert("synth_pair_accuracy".to_string(), m.pair_accuracy);
+                metrics.insert("synth_spearman".to_string(), m.spearman);
+                metrics.insert("synth_mae".to_string(), m.mae);
+            }
+        }
+        let score = match select_by {
+            SelectBy::WorstRatio => s.worst_ratio(&reference),
+            SelectBy::Mean => s.objective(),
+        };
+        Ok(spacer_model::Validation { score, metrics })
     };
     let report = if cfg.steps == 0 {
         let net = AnchorNet::init(cfg.anchor.clone())?;
-        let v = validate(&net)?;
+        let v = validate(&net)?.score;
         std::fs::create_dir_all(&out)?;
         net.save(&out.join(spacer_model::ANCHOR_BEST_DIR))?;
         spacer_model::AnchorTrainReport {

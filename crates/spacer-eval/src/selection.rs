@@ -76,6 +76,9 @@ pub struct SetScore {
     pub fixed_mae: f64,
     /// Mean total MAE over the random-ordering cases.
     pub random_mae: f64,
+    /// Share of the context's pairs, over every case, whose preferred class has the lower mean
+    /// predicted cost over its pixels.
+    pub pair_accuracy: f64,
     /// Cases scored.
     pub cases: usize,
 }
@@ -88,6 +91,18 @@ pub struct SelectionScore {
 }
 
 impl SelectionScore {
+    /// The share of the context's pairs ordered right, over every set's pairs (each set
+    /// weighted equally).
+    pub fn pair_accuracy(&self) -> f64 {
+        let v: Vec<f64> = self
+            .sets
+            .iter()
+            .map(|s| s.pair_accuracy)
+            .filter(|a| a.is_finite())
+            .collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    }
+
     /// The selection objective: the mean over sets of the mean of the fixed-ordering and the
     /// random-ordering MAE (lower is better).
     pub fn objective(&self) -> f64 {
@@ -137,13 +152,14 @@ impl SelectionScore {
                 _ => String::new(),
             };
             out.push_str(&format!(
-                "{}: {} cases, own orderings {:.4}{}, random orderings {:.4}{}\n",
+                "{}: {} cases, own orderings {:.4}{}, random orderings {:.4}{}, pair accuracy {:.3}\n",
                 s.name,
                 s.cases,
                 s.fixed_mae,
                 ratio(s.fixed_mae, r.map(|r| r.fixed_mae)),
                 s.random_mae,
                 ratio(s.random_mae, r.map(|r| r.random_mae)),
+                s.pair_accuracy,
             ));
         }
         out
@@ -232,6 +248,7 @@ impl SelectionData {
         let mut out = Vec::with_capacity(self.sets.len());
         for set in &self.sets {
             let (mut fixed, mut random) = (Vec::new(), Vec::new());
+            let (mut right, mut pairs) = (0usize, 0usize);
             for case in &set.cases {
                 let (img, latents) = &set.images[case.image];
                 let pred =
@@ -242,6 +259,20 @@ impl SelectionData {
                     })?;
                 let norm = normalise_to_gt(&pred, &case.gt);
                 let m = mae(&norm, &case.gt, &img.labels).total;
+                let class_mean = class_means(&pred, &img.labels);
+                for p in case.context.iter() {
+                    let (Some(a), Some(b)) = (p.preferred_terrain, p.other_terrain) else {
+                        continue;
+                    };
+                    let (Some(ma), Some(mb)) = (
+                        class_mean.get(a as usize).copied().flatten(),
+                        class_mean.get(b as usize).copied().flatten(),
+                    ) else {
+                        continue;
+                    };
+                    pairs += 1;
+                    right += usize::from(ma < mb);
+                }
                 if case.random {
                     random.push(m);
                 } else {
@@ -259,11 +290,29 @@ impl SelectionData {
                 name: set.name.clone(),
                 fixed_mae: mean(&fixed),
                 random_mae: mean(&random),
+                pair_accuracy: if pairs == 0 {
+                    f64::NAN
+                } else {
+                    right as f64 / pairs as f64
+                },
                 cases: set.cases.len(),
             });
         }
         Ok(SelectionScore { sets: out })
     }
+}
+
+/// The mean of `values` over the pixels of each class id (`None` for a class without pixels).
+fn class_means(values: &[f32], labels: &image::GrayImage) -> Vec<Option<f64>> {
+    let mut sum = [0f64; 256];
+    let mut count = [0u64; 256];
+    for (v, l) in values.iter().zip(labels.pixels()) {
+        sum[l.0[0] as usize] += f64::from(*v);
+        count[l.0[0] as usize] += 1;
+    }
+    (0..256)
+        .map(|c| (count[c] > 0).then(|| sum[c] / count[c] as f64))
+        .collect()
 }
 
 #[cfg(test)]
@@ -278,6 +327,7 @@ mod tests {
                     name: name.into(),
                     fixed_mae,
                     random_mae,
+                    pair_accuracy: 1.0,
                     cases: 1,
                 })
                 .collect(),

@@ -28,8 +28,8 @@ mod weights;
 pub use anchor::{
     build_anchor_samples, evaluate_anchor, train_anchor, AnchorConfig, AnchorLogRecord, AnchorNet,
     AnchorSample, AnchorTrainConfig, AnchorTrainReport, Degrade, FeatureConfig, FeatureLayout,
-    PixelFeatures, ANCHOR_BEST_DIR, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_LAST_DIR,
-    ANCHOR_TRAIN_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+    PixelFeatures, Validation, ANCHOR_BEST_DIR, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION,
+    ANCHOR_LAST_DIR, ANCHOR_TRAIN_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
 pub use autoencoder::{TaesdVariant, TinyAutoencoder, LATENT_SCALE};
 pub use error::{Error, Result};

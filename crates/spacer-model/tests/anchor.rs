@@ -117,12 +117,13 @@ fn anchored_training_lowers_the_loss_and_resumes_bit_identical() {
     let samples =
         spacer_model::build_anchor_samples(&vae, &bank, &cfg, |_| {}).expect("training scenes");
     assert!(samples.len() >= 3, "{} usable scenes", samples.len());
-    // A stand-in validation: the squared distance of the metric from the identity, so that
-    // the kept checkpoint is determined by the weights alone.
-    let mut validate = |net: &AnchorNet| -> spacer_model::Result<f64> {
-        Ok(f64::from(
-            net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?,
-        ))
+    // A stand-in validation: the metric's squared norm, so that the kept checkpoint is
+    // determined by the weights alone; one further figure rides along into the log.
+    let mut validate = |net: &AnchorNet| -> spacer_model::Result<spacer_model::Validation> {
+        let norm = f64::from(net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?);
+        let mut v = spacer_model::Validation::from(norm);
+        v.metrics.insert("norm".into(), norm);
+        Ok(v)
     };
     let whole = tempfile::tempdir().expect("tmp");
     let report =

@@ -13,6 +13,6 @@ pub use net::{
 };
 pub use train::{
     build_anchor_samples, evaluate_anchor, train_anchor, AnchorLogRecord, AnchorSample,
-    AnchorTrainConfig, AnchorTrainReport, Degrade, ANCHOR_BEST_DIR, ANCHOR_LAST_DIR,
+    AnchorTrainConfig, AnchorTrainReport, Degrade, Validation, ANCHOR_BEST_DIR, ANCHOR_LAST_DIR,
     ANCHOR_TRAIN_CONFIG_VERSION,
 };

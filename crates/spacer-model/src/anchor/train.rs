@@ -324,6 +324,25 @@ fn scene_loss(
     Ok((total, ce, cost_err))
 }
 
+/// What a validation of a network found: the score the checkpoint is chosen by (lower is
+/// better) and any further figures to log beside it.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Validation {
+    /// The selection score.
+    pub score: f64,
+    /// Further figures by name (logged, not used for the choice).
+    pub metrics: std::collections::BTreeMap<String, f64>,
+}
+
+impl From<f64> for Validation {
+    fn from(score: f64) -> Self {
+        Self {
+            score,
+            metrics: Default::default(),
+        }
+    }
+}
+
 /// One line of `log.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AnchorLogRecord {
@@ -337,6 +356,9 @@ pub struct AnchorLogRecord {
     pub cost_err: f64,
     /// The validation score at this step (lower is better), where one was taken.
     pub val: Option<f64>,
+    /// The validation's further figures at this step.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub metrics: std::collections::BTreeMap<String, f64>,
 }
 
 /// `state.json` of a training run: the step, the best validation so far and its step.
@@ -372,7 +394,7 @@ pub fn train_anchor(
     samples: &[AnchorSample],
     cfg: &AnchorTrainConfig,
     out: &Path,
-    validate: &mut dyn FnMut(&AnchorNet) -> Result<f64>,
+    validate: &mut dyn FnMut(&AnchorNet) -> Result<Validation>,
 ) -> Result<AnchorTrainReport> {
     cfg.validate()?;
     if samples.is_empty() {
@@ -433,7 +455,7 @@ pub fn train_anchor(
     let snapshot =
         |var: &candle_core::Var| AnchorNet::from_parts(cfg.anchor.clone(), var.as_tensor().copy()?);
     if state.step == 0 {
-        let v = validate(&net)?;
+        let Validation { score: v, metrics } = validate(&net)?;
         state.best_val = Some(v);
         state.best_step = Some(0);
         best = net.clone();
@@ -444,6 +466,7 @@ pub fn train_anchor(
             ce: f64::NAN,
             cost_err: f64::NAN,
             val: Some(v),
+            metrics,
         };
         append_log(&log_path, &rec)?;
         log.push(rec);
@@ -483,7 +506,7 @@ pub fn train_anchor(
         sums.3 += 1;
         if state.step % cfg.val_every == 0 || state.step == cfg.steps {
             let current = snapshot(&var)?;
-            let v = validate(&current)?;
+            let Validation { score: v, metrics } = validate(&current)?;
             if state.best_val.is_none_or(|b| v < b) {
                 state.best_val = Some(v);
                 state.best_step = Some(state.step);
@@ -497,6 +520,7 @@ pub fn train_anchor(
                 ce: sums.1 / n,
                 cost_err: sums.2 / n,
                 val: Some(v),
+                metrics,
             };
             tracing::info!(
                 step = rec.step,
