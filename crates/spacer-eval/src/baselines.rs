@@ -2,16 +2,16 @@
 //! mean RGB is nearest to its own colour; no encoder, no training.
 
 use image::RgbImage;
-use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
+use spacer_prefs::{BradleyTerry, Patch, PreferenceContext};
 
 use crate::error::{Error, Result};
 
 /// The nearest-colour costmap of `image` under `context`, at the image's size, row-major.
 ///
-/// 1. The context's terrains get costs from spacer-prefs' context-level inverse
-///    ([`infer_costs`], least squares), min/max mapped to [0, 1], exactly as
-///    [`spacer_model::nearest_patch_costmap`] does: a side without a terrain id is its own
-///    terrain (identical patches share one).
+/// 1. The context's terrains get costs from spacer-prefs' context-level inverse, min/max
+///    mapped to [0, 1], by the same function as [`spacer_model::nearest_patch_costmap`]
+///    ([`spacer_model::patch_costs`]): a side without a terrain id is its own terrain
+///    (identical patches share one).
 /// 2. Each distinct patch is described by its mean RGB in [0, 1]: over the pixels of a
 ///    rectangle, or over the whole image of a file patch.
 /// 3. Each pixel takes the cost of the patch of smallest squared Euclidean RGB distance (ties
@@ -28,30 +28,12 @@ pub fn nearest_colour_costmap(
     context
         .validate(Some(image.dimensions()))
         .map_err(|e| fail(e.to_string()))?;
-    let nodes = Nodes::of(context);
-    let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())
-        .map_err(|e| fail(e.to_string()))?;
-    let min = estimate.costs.iter().copied().fold(f64::INFINITY, f64::min);
-    let max = estimate
-        .costs
-        .iter()
-        .copied()
-        .fold(f64::NEG_INFINITY, f64::max);
-    let unit = |terrain: u32| -> f32 {
-        let Some(i) = estimate.terrains.iter().position(|&t| t == terrain) else {
-            return 0.5;
-        };
-        if max - min > 1e-12 {
-            ((estimate.costs[i] - min) / (max - min)) as f32
-        } else {
-            0.5
-        }
-    };
-    let mut means = Vec::with_capacity(nodes.patches.len());
-    for patch in &nodes.patches {
+    let costs = spacer_model::patch_costs(context, bt).map_err(|e| fail(e.to_string()))?;
+    let mut means = Vec::with_capacity(costs.patches.len());
+    for patch in &costs.patches {
         means.push(patch_mean_rgb(image, patch)?);
     }
-    let patch_cost: Vec<f32> = nodes.patch_terrain.iter().map(|&t| unit(t)).collect();
+    let patch_cost = costs.costs;
     Ok(image
         .pixels()
         .map(|p| {
@@ -111,51 +93,6 @@ fn mean_rgb(image: &RgbImage, xs: std::ops::Range<u32>, ys: std::ops::Range<u32>
         }
     }
     sum.map(|s| (s / n.max(1) as f64) as f32)
-}
-
-/// The distinct patches of a context, the terrain of each, and the pairs with both terrain
-/// ids set (a side without an id is its own terrain, numbered above every given id).
-struct Nodes {
-    patches: Vec<Patch>,
-    patch_terrain: Vec<u32>,
-    terrain_pairs: Vec<spacer_prefs::ScaledPreference>,
-}
-
-impl Nodes {
-    fn of(context: &PreferenceContext) -> Self {
-        let mut next_free = context
-            .iter()
-            .flat_map(|p| [p.preferred_terrain, p.other_terrain])
-            .flatten()
-            .max()
-            .map_or(0, |m| m.saturating_add(1));
-        let mut nodes = Nodes {
-            patches: Vec::new(),
-            patch_terrain: Vec::new(),
-            terrain_pairs: Vec::with_capacity(context.len()),
-        };
-        let mut terrain_of = |nodes: &mut Nodes, patch: &Patch, given: Option<u32>| -> u32 {
-            if let Some(i) = nodes.patches.iter().position(|p| p == patch) {
-                if given.is_none() || given == Some(nodes.patch_terrain[i]) {
-                    return nodes.patch_terrain[i];
-                }
-            }
-            let t = given.unwrap_or_else(|| {
-                let t = next_free;
-                next_free = next_free.saturating_add(1);
-                t
-            });
-            nodes.patches.push(patch.clone());
-            nodes.patch_terrain.push(t);
-            t
-        };
-        for pair in context.iter() {
-            let a = terrain_of(&mut nodes, &pair.preferred, pair.preferred_terrain);
-            let b = terrain_of(&mut nodes, &pair.other, pair.other_terrain);
-            nodes.terrain_pairs.push(pair.clone().with_terrains(a, b));
-        }
-        nodes
-    }
 }
 
 #[cfg(test)]

@@ -68,7 +68,8 @@ pub use metrics::{
 };
 pub use model::SpacerNet;
 pub use nearest_patch::{
-    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents, upsample_latent_grid,
+    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents, patch_costs,
+    upsample_latent_grid, PatchCosts,
 };
 pub use optim::{AdamW, AdamWParams, GradAccumulator};
 pub use params::ParamStore;

@@ -58,20 +58,16 @@ pub fn nearest_patch_costmap_from_latents(
     context.validate(Some(image_size))?;
     let (width, height) = image_size;
     let grid = LatentGrid::covering(latents, image_size)?;
-    let nodes = ContextNodes::of(context);
-    let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
-    let unit = unit_costs(&estimate.terrains, &estimate.costs);
+    let PatchCosts {
+        patches,
+        costs: patch_cost,
+    } = patch_costs(context, bt)?;
 
     // Mean latent of each patch, L2-normalised.
-    let mut descriptors = Vec::with_capacity(nodes.patches.len());
-    for patch in &nodes.patches {
+    let mut descriptors = Vec::with_capacity(patches.len());
+    for patch in &patches {
         descriptors.push(normalised(grid.patch_mean(Some(vae), patch)?));
     }
-    let patch_cost: Vec<f32> = nodes
-        .patch_terrain
-        .iter()
-        .map(|t| unit.get(t).copied().unwrap_or(0.5))
-        .collect();
 
     // Nearest patch per cell.
     let mut cell_cost = vec![0f32; grid.w * grid.h];
@@ -91,6 +87,34 @@ pub fn nearest_patch_costmap_from_latents(
         width,
         height,
         costs: upsample_latent_grid(&cell_cost, grid.w, grid.h, width as usize, height as usize),
+    })
+}
+
+/// The distinct patches of a context and the [0, 1] cost of each one's terrain: the
+/// context-level inverse ([`spacer_prefs::infer_costs`], least squares) of its pairs, min/max
+/// mapped to [0, 1] (0.5 everywhere when every cost is equal). A side without a terrain id is
+/// its own terrain; identical patches share one. What the training-free costmaps start from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PatchCosts {
+    /// The distinct patches, in order of first appearance.
+    pub patches: Vec<Patch>,
+    /// The cost of each patch's terrain.
+    pub costs: Vec<f32>,
+}
+
+/// The [`PatchCosts`] of a context under `bt`.
+pub fn patch_costs(context: &PreferenceContext, bt: &BradleyTerry) -> Result<PatchCosts> {
+    let nodes = ContextNodes::of(context);
+    let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
+    let unit = unit_costs(&estimate.terrains, &estimate.costs);
+    let costs = nodes
+        .patch_terrain
+        .iter()
+        .map(|t| unit.get(t).copied().unwrap_or(0.5))
+        .collect();
+    Ok(PatchCosts {
+        patches: nodes.patches,
+        costs,
     })
 }
 
