@@ -5,7 +5,9 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use anyhow::{bail, Context, Result};
-use spacer_model::{BenchConfig, TaesdVariant, TinyAutoencoder, VaeWeights};
+use spacer_nn::{TaesdVariant, TinyAutoencoder, VaeWeights};
+
+use crate::bench_train_step::BenchConfig;
 
 /// Arguments of this task.
 #[derive(clap::Args)]
@@ -56,7 +58,7 @@ fn rayon_threads() -> usize {
 }
 
 fn train_step(a: TrainStepArgs) -> Result<()> {
-    spacer_model::init_threads(None).context("thread pool")?;
+    spacer_nn::init_threads(None).context("thread pool")?;
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
         "cargo xtask bench train-step: batch {}, {}x{} images, {} threads, load average {}",
@@ -77,7 +79,7 @@ fn train_step(a: TrainStepArgs) -> Result<()> {
         reps: a.reps,
         stock: !a.skip_stock,
     };
-    let mut rows = spacer_model::bench_train_step(&vae, &cfg)?;
+    let mut rows = crate::bench_train_step::bench_train_step(&vae, &cfg)?;
     if !a.skip_torch {
         match torch_times(&a, &weights) {
             Ok(t) => {
@@ -90,7 +92,7 @@ fn train_step(a: TrainStepArgs) -> Result<()> {
         }
     }
     println!();
-    print!("{}", spacer_model::format_bench_table(&rows));
+    print!("{}", crate::bench_train_step::format_bench_table(&rows));
     Ok(())
 }
 

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use spacer_model::{sha256_file, TaesdVariant, TinyAutoencoder, VaeWeights};
+use spacer_nn::{sha256_file, TaesdVariant, TinyAutoencoder, VaeWeights};
 
 /// Arguments of this task.
 #[derive(clap::Args)]

@@ -1,7 +1,7 @@
 //! `cargo xtask plan`: plans one path over a costmap file and writes `path.json` (cells, cost,
 //! length, search statistics) and optionally an overlay PNG.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use spacer_plan::{CostGrid, LatticeMode, PlanOutcome, Planner, PlannerConfig};
@@ -115,7 +115,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             doc["found"] = false.into();
         }
     }
-    write_atomic(&args.out, &serde_json::to_string_pretty(&doc)?)?;
+    spacer_io::write_atomic(&args.out, serde_json::to_string_pretty(&doc)?.as_bytes())?;
     let PlanOutcome::Found(p) = outcome else {
         anyhow::bail!(
             "no path from {:?} to {:?} (expanded {} states); {} records the search",
@@ -139,14 +139,5 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("writing overlay {}", render.display()))?;
         tracing::info!("wrote overlay {}", render.display());
     }
-    Ok(())
-}
-
-fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming onto {}", path.display()))?;
     Ok(())
 }

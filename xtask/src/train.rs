@@ -56,8 +56,8 @@ pub(crate) struct Args {
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
-    spacer_model::init_threads(args.threads).context("setting up the worker threads")?;
-    let weights = spacer_model::VaeWeights::resolve(args.vae.as_deref())
+    spacer_nn::init_threads(args.threads).context("setting up the worker threads")?;
+    let weights = spacer_nn::VaeWeights::resolve(args.vae.as_deref())
         .context("resolving the taef2 autoencoder weights")?;
     let vae = spacer_model::load_taef2(&weights).context("loading the taef2 autoencoder")?;
 
@@ -76,7 +76,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         });
         let started = std::time::Instant::now();
         let refine = args.refine.then(|| args.refine_settings.config());
-        let ev = spacer_model::evaluate_checkpoint(
+        let ev = spacer_train::evaluate_checkpoint(
             &checkpoint,
             &val,
             args.eval_scenes,
@@ -161,7 +161,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             let dataset = spacer_synth::Dataset::open(&val)
                 .with_context(|| format!("opening {}", val.display()))?;
             let started = std::time::Instant::now();
-            let m = spacer_model::evaluate_views(&spacer, &dataset, args.eval_scenes, views)
+            let m = spacer_train::evaluate_views(&spacer, &dataset, args.eval_scenes, views)
                 .context("evaluating the test-time views")?;
             println!(
                 "mean of {} test-time views ({:.1} s): accuracy {:.4}, Spearman {:.4}, MAE {:.4}, \
@@ -188,7 +188,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("reading the training config {}", p.display()))?,
         None => spacer_model::TrainConfig::default(),
     };
-    let job = spacer_model::TrainJob {
+    let job = spacer_train::TrainJob {
         data,
         val: args.val,
         config,
@@ -198,7 +198,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         stop_at: args.stop_at,
         progress: true,
     };
-    let report = spacer_model::train_on_datasets(&job, &vae).context("training")?;
+    let report = spacer_train::train_on_datasets(&job, &vae).context("training")?;
     println!(
         "trained {} steps, {} parameters, lambda {:.4}, {:.2} s/step",
         report.steps, report.n_params, report.lambda, report.secs_per_step

@@ -5,8 +5,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use spacer_eval::{SelectionConfig, SelectionData, SelectionScore};
-use spacer_model::{AnchorNet, AnchorTrainConfig, TinyAutoencoder};
+use spacer_model::AnchorNet;
+use spacer_nn::TinyAutoencoder;
 use spacer_prefs::BradleyTerry;
+use spacer_train::AnchorTrainConfig;
 
 /// Arguments of this task.
 #[derive(clap::Args)]
@@ -14,7 +16,7 @@ pub(crate) struct Args {
     /// Output folder: train_config.json, log.jsonl, best/ and last/ (resumes from last/).
     #[arg(long, default_value = "data/runs/anchor")]
     out: PathBuf,
-    /// Training config (JSON, `spacer_model::AnchorTrainConfig`); the flags below override it.
+    /// Training config (JSON, `spacer_train::AnchorTrainConfig`); the flags below override it.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Folder of training texture photos (default: $SPACER_TEXTURES/train, then
@@ -207,7 +209,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         .val_dir
         .clone()
         .unwrap_or_else(|| root.join("../shared/val"));
-    let weights = spacer_model::VaeWeights::resolve(args.vae.as_deref())
+    let weights = spacer_nn::VaeWeights::resolve(args.vae.as_deref())
         .context("resolving the taef2 autoencoder weights")?;
     let vae = spacer_model::load_taef2(&weights).context("loading the taef2 autoencoder")?;
     let bt = BradleyTerry::default();
@@ -245,7 +247,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("loading the training textures in {}", textures.display()))?;
         let started = std::time::Instant::now();
         let bar = indicatif::ProgressBar::new(cfg.scenes as u64);
-        let samples = spacer_model::build_anchor_samples(&vae, &bank, &cfg, |_| bar.inc(1))
+        let samples = spacer_train::build_anchor_samples(&vae, &bank, &cfg, |_| bar.inc(1))
             .context("building the training scenes")?;
         bar.finish_and_clear();
         println!(
@@ -259,9 +261,9 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     let select_by = args.select_by;
     let synth_every = args.synth_every;
     let synth_val = args.synth_val.clone();
-    let mut validate = |net: &AnchorNet| -> spacer_model::Result<spacer_model::Validation> {
+    let mut validate = |net: &AnchorNet| -> spacer_train::Result<spacer_train::Validation> {
         let s = score(&selection, &vae, net, &bt)
-            .map_err(|e| spacer_model::Error::Input(format!("validation: {e:#}")))?;
+            .map_err(|e| spacer_train::Error::Input(format!("validation: {e:#}")))?;
         let mut metrics = std::collections::BTreeMap::new();
         metrics.insert("val_mae".to_string(), s.objective());
         metrics.insert("val_worst_ratio".to_string(), s.worst_ratio(&reference));
@@ -272,7 +274,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         }
         if let (Some(dir), n) = (&synth_val, synth_every) {
             if n > 0 {
-                let m = spacer_model::evaluate_anchor(net, &vae, dir, n)?;
+                let m = spacer_train::evaluate_anchor(net, &vae, dir, n)?;
                 metrics.insert("synth_pair_accuracy".to_string(), m.pair_accuracy);
                 metrics.insert("synth_spearman".to_string(), m.spearman);
                 metrics.insert("synth_mae".to_string(), m.mae);
@@ -282,14 +284,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             SelectBy::WorstRatio => s.worst_ratio(&reference),
             SelectBy::Mean => s.objective(),
         };
-        Ok(spacer_model::Validation { score, metrics })
+        Ok(spacer_train::Validation { score, metrics })
     };
     let report = if cfg.steps == 0 {
         let net = AnchorNet::init(cfg.anchor.clone())?;
         let v = validate(&net)?.score;
         std::fs::create_dir_all(&out)?;
-        net.save(&out.join(spacer_model::ANCHOR_BEST_DIR))?;
-        spacer_model::AnchorTrainReport {
+        net.save(&out.join(spacer_train::ANCHOR_BEST_DIR))?;
+        spacer_train::AnchorTrainReport {
             best: net,
             best_val: Some(v),
             best_step: 0,
@@ -297,7 +299,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         }
     } else {
         let started = std::time::Instant::now();
-        let r = spacer_model::train_anchor(&samples, &cfg, &out, &mut validate)
+        let r = spacer_train::train_anchor(&samples, &cfg, &out, &mut validate)
             .context("training the anchored metric")?;
         println!(
             "training: {} steps in {:.0} s",
@@ -328,7 +330,7 @@ fn synth_report(args: &Args, net: &AnchorNet, vae: &TinyAutoencoder) -> anyhow::
         return Ok(());
     };
     let started = std::time::Instant::now();
-    let m = spacer_model::evaluate_anchor(net, vae, dir, args.synth_scenes)
+    let m = spacer_train::evaluate_anchor(net, vae, dir, args.synth_scenes)
         .with_context(|| format!("scoring on the synthetic scenes in {}", dir.display()))?;
     println!(
         "synthetic ({} scenes of {}, {:.0} s): pair accuracy {:.3}, Spearman {:.3}, MAE {:.4}",

@@ -6,6 +6,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum Error {
+    /// A file could not be written atomically.
+    #[error(transparent)]
+    Write(#[from] spacer_io::Error),
     /// Reading or writing a file failed.
     #[error("cannot {action} {path}: {source}")]
     Io {
@@ -56,7 +59,7 @@ pub enum Error {
     #[error(transparent)]
     Weights {
         /// The underlying error (missing, corrupt, not downloadable or unreadable files).
-        source: spacer_model::Error,
+        source: spacer_nn::Error,
     },
     /// The costmap method could not run.
     #[error("costmap ({method}): {message}")]

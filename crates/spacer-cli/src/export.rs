@@ -1,7 +1,6 @@
 //! Costmap exports for robot stacks: 16-bit PNG, float32 `.npy`, ROS `map_server` PGM + YAML,
 //! and Nav2 `costmap_2d` cost values. The value mappings are documented in `docs/CLI.md`.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use crate::{CostRaster, Error, Result};
@@ -179,32 +178,12 @@ pub fn occupancy_percent(raster: &CostRaster, cfg: &ExportConfig) -> Vec<Option<
         .collect()
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same directory, then a rename.
+/// Writes `bytes` to `path` atomically ([`spacer_io::write_atomic`]), creating its folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    std::fs::create_dir_all(&dir).map_err(|e| Error::io("create directory", &dir, e))?;
-    let file_name = path.file_name().ok_or_else(|| {
-        Error::invalid("output", format!("{} is not a file path", path.display()))
-    })?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        file_name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io("create", &tmp, e))?;
-        f.write_all(bytes)
-            .map_err(|e| Error::io("write", &tmp, e))?;
-        f.sync_all().map_err(|e| Error::io("sync", &tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io("rename into", path, e))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io("create directory", dir, e))?;
     }
-    result
+    Ok(spacer_io::write_atomic(path, bytes)?)
 }
 
 /// Encodes a PNG from raw grayscale samples (8 or 16 bits).

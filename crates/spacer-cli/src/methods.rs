@@ -86,12 +86,12 @@ pub struct EngineOptions {
 }
 
 /// The frozen autoencoder's weights for the `--vae` folder `vae_dir`, loaded.
-fn load_autoencoder(vae_dir: Option<&Path>) -> Result<spacer_model::TinyAutoencoder> {
+fn load_autoencoder(vae_dir: Option<&Path>) -> Result<spacer_nn::TinyAutoencoder> {
     let weights =
-        spacer_model::VaeWeights::resolve(vae_dir).map_err(|source| Error::Weights { source })?;
-    spacer_model::TinyAutoencoder::load(
+        spacer_nn::VaeWeights::resolve(vae_dir).map_err(|source| Error::Weights { source })?;
+    spacer_nn::TinyAutoencoder::load(
         &weights,
-        spacer_model::TaesdVariant::Taef2,
+        spacer_nn::TaesdVariant::Taef2,
         &candle_core::Device::Cpu,
     )
     .map_err(|source| Error::Weights { source })
@@ -106,7 +106,7 @@ fn costmap_error(method: &'static str, e: impl std::fmt::Display) -> Error {
 
 /// The training-free nearest-patch costmap of spacer-model.
 pub struct NearestPatchMethod {
-    vae: spacer_model::TinyAutoencoder,
+    vae: spacer_nn::TinyAutoencoder,
     bt: BradleyTerry,
 }
 
@@ -142,7 +142,7 @@ impl CostmapMethod for NearestPatchMethod {
 /// SPACER's context-anchored costmap ([`spacer_model::AnchorNet`]).
 pub struct AnchorMethod {
     net: spacer_model::AnchorNet,
-    vae: spacer_model::TinyAutoencoder,
+    vae: spacer_nn::TinyAutoencoder,
     bt: BradleyTerry,
 }
 
@@ -151,10 +151,10 @@ impl AnchorMethod {
     pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
         let net = spacer_model::AnchorNet::load(dir).map_err(|e| costmap_error("spacer", e))?;
         let weights =
-            spacer_model::VaeWeights::resolve(vae_dir).map_err(|e| costmap_error("spacer", e))?;
-        let vae = spacer_model::TinyAutoencoder::load(
+            spacer_nn::VaeWeights::resolve(vae_dir).map_err(|e| costmap_error("spacer", e))?;
+        let vae = spacer_nn::TinyAutoencoder::load(
             &weights,
-            spacer_model::TaesdVariant::Taef2,
+            spacer_nn::TaesdVariant::Taef2,
             &candle_core::Device::Cpu,
         )
         .map_err(|e| costmap_error("spacer", e))?;
@@ -199,11 +199,11 @@ pub struct SpacerMethod {
 impl SpacerMethod {
     /// Loads the checkpoint in `dir` and the frozen autoencoder (no refinement).
     pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
-        let weights = spacer_model::VaeWeights::resolve(vae_dir)
-            .map_err(|source| Error::Weights { source })?;
+        let weights =
+            spacer_nn::VaeWeights::resolve(vae_dir).map_err(|source| Error::Weights { source })?;
         let model = spacer_model::Spacer::load(dir, &weights).map_err(|e| {
-            if e.is_autoencoder_weights() {
-                Error::Weights { source: e }
+            if let spacer_model::Error::Nn(source) = e {
+                Error::Weights { source }
             } else {
                 costmap_error(
                     "spacer",

@@ -209,7 +209,7 @@ impl From<Error> for HttpError {
             Error::Prefs { .. } | Error::Invalid { .. } => 400,
             Error::Costmap { .. } | Error::Plan { .. } => 422,
             // The server's own installation lacks something: not the request's fault.
-            Error::Weights { .. } => 500,
+            Error::Weights { .. } | Error::Write(_) => 500,
         };
         Self::new(status, e.to_string())
     }

@@ -233,25 +233,12 @@ impl Grid {
     }
 }
 
-/// Writes a PNG atomically (a temporary file in the same directory, then a rename).
+/// Writes a PNG atomically ([`spacer_io::save_png_atomic`]), creating the folder first.
 pub fn save_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let tmp = tempfile::Builder::new()
-        .prefix(".tmp-fig")
-        .suffix(".png")
-        .tempfile_in(dir)
-        .map_err(|e| Error::io(dir, e))?;
-    img.save_with_format(tmp.path(), image::ImageFormat::Png)
-        .map_err(|source| Error::Image {
-            path: path.to_path_buf(),
-            source,
-        })?;
-    tmp.persist(path).map_err(|e| Error::io(path, e.error))?;
-    Ok(())
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    Ok(spacer_io::save_png_atomic(img, path)?)
 }
 
 #[cfg(test)]

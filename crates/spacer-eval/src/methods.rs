@@ -6,7 +6,8 @@ use std::time::Instant;
 use candle_core::Tensor;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-use spacer_model::{AnchorNet, Spacer, TinyAutoencoder};
+use spacer_model::{AnchorNet, Spacer};
+use spacer_nn::TinyAutoencoder;
 use spacer_prefs::BradleyTerry;
 
 use crate::clicks::SimulatedContext;

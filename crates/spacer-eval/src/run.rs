@@ -10,7 +10,8 @@ use image::RgbImage;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use spacer_model::{Spacer, TaesdVariant, TinyAutoencoder, VaeWeights};
+use spacer_model::Spacer;
+use spacer_nn::{TaesdVariant, TinyAutoencoder, VaeWeights};
 use spacer_prefs::BradleyTerry;
 
 use crate::clicks::{simulate_operator, ClickConfig, ClickSites, ContextLength, SimulatedContext};

@@ -10,7 +10,7 @@
 //! probable kind (the paper's "weighted" and "argmax" cost assignments).
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{Conv2dConfig, Optimizer, VarBuilder, VarMap};
@@ -18,7 +18,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use spacer_model::TinyAutoencoder;
+use spacer_nn::TinyAutoencoder;
 
 use crate::clicks::Click;
 use crate::error::{Error, Result};
@@ -496,17 +496,10 @@ fn standardise(latents: &Tensor, mean: &Tensor, std: &Tensor) -> candle_core::Re
         .contiguous()
 }
 
-/// Writes bytes atomically (temporary file in the same directory, then rename).
+/// Writes bytes atomically ([`spacer_io::write_atomic`]), creating the folder first.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("."));
-    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    let mut tmp = tempfile::NamedTempFile::new_in(&dir).map_err(|e| Error::io(&dir, e))?;
-    tmp.write_all(bytes).map_err(|e| Error::io(path, e))?;
-    tmp.persist(path).map_err(|e| Error::io(path, e.error))?;
-    Ok(())
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    Ok(spacer_io::write_atomic(path, bytes)?)
 }

@@ -9,7 +9,7 @@ use candle_core::Tensor;
 use image::RgbImage;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use spacer_model::TinyAutoencoder;
+use spacer_nn::TinyAutoencoder;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
 use crate::clicks::{simulate_operator, ClickConfig, ClickSites, ContextLength};

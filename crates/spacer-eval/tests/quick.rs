@@ -208,7 +208,7 @@ fn a_selection_runs_only_its_questions_and_methods() {
 fn selection_scores_methods_on_fixed_and_random_orderings() {
     let root = workspace_root();
     let vae = spacer_model::load_taef2(
-        &spacer_model::VaeWeights::resolve(None).expect("the repository's autoencoder weights"),
+        &spacer_nn::VaeWeights::resolve(None).expect("the repository's autoencoder weights"),
     )
     .expect("taef2 loads");
     let data = spacer_eval::SelectionData::load(

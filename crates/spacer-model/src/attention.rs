@@ -4,7 +4,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::config::MATCH_SCALE_INIT;
-use crate::nn::{silu, GroupNorm};
+use spacer_nn::{silu, GroupNorm};
 
 /// Context tokens with their additive key mask.
 #[derive(Debug, Clone)]

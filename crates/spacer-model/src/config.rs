@@ -359,7 +359,7 @@ pub struct TrainConfig {
     /// `"f32"` (default) or `"bf16"` (AMX or AVX-512 BF16 products with f32 accumulation where
     /// the CPU has them; docs/KERNELS.md, "bf16"). The trainable layers stay f32.
     #[serde(default)]
-    pub frozen_precision: crate::FrozenPrecision,
+    pub frozen_precision: spacer_nn::FrozenPrecision,
     /// Weight of an auxiliary term that is not in the paper (0, the default, trains the paper's
     /// loss exactly): the mean Huber distance between the UNet's output latents and the frozen
     /// encoder's latents of the target costmap drawn as a grey image. It keeps the decoder's
@@ -466,7 +466,7 @@ impl Default for TrainConfig {
             log_every: default_log_every(),
             out_init_scale: default_out_init_scale(),
             init_from: None,
-            frozen_precision: crate::FrozenPrecision::F32,
+            frozen_precision: spacer_nn::FrozenPrecision::F32,
             latent_weight: 0.0,
             normalised_weight: 0.0,
         }

@@ -1,4 +1,4 @@
-//! The crate's error type: one enum for model building, training, checkpoints and inference.
+//! The crate's error type: building the networks, reading checkpoints, inference.
 
 use std::path::PathBuf;
 
@@ -38,69 +38,15 @@ pub enum Error {
         /// What is wrong and what to do.
         reason: String,
     },
-    /// The frozen autoencoder's weight files are in none of the places searched.
-    #[error(
-        "the {stem} autoencoder weights are missing: put {stem}_encoder.pth and \
-         {stem}_decoder.pth (from https://github.com/madebyollin/taesd) in {} or set \
-         SPACER_VAE_DIR to a folder holding them (a clone of the repository has them in \
-         data/models/taef2)",
-        dir.display()
-    )]
-    WeightsMissing {
-        /// The folder they were expected in.
-        dir: PathBuf,
-        /// The variant's file stem (`taef2`).
-        stem: &'static str,
-    },
-    /// A weights file does not have the checksum of the upstream file.
-    #[error(
-        "the autoencoder weights file {} is truncated or corrupt: its sha256 is {found}, \
-         expected {expected}; replace it with the upstream file (delete it and run \
-         `cargo xtask fetch-weights`)",
-        path.display()
-    )]
-    WeightsCorrupt {
-        /// The file.
-        path: PathBuf,
-        /// sha256 of the upstream file, lowercase hex.
-        expected: String,
-        /// sha256 of the file found, lowercase hex.
-        found: String,
-    },
-    /// The weights could not be downloaded.
-    #[error(
-        "could not download the autoencoder weights from {url} ({source}); put \
-         {stem}_encoder.pth and {stem}_decoder.pth in {} or set SPACER_VAE_DIR",
-        dir.display()
-    )]
-    WeightsDownload {
-        /// The address tried first.
-        url: String,
-        /// The folder the files were to go to.
-        dir: PathBuf,
-        /// The variant's file stem (`taef2`).
-        stem: &'static str,
-        /// Why the download failed.
-        #[source]
-        source: Box<dyn std::error::Error + Send + Sync>,
-    },
-    /// A weights file cannot be read, or its tensors do not fit the autoencoder.
-    #[error("cannot load the autoencoder weights {}: {reason} ({source})", path.display())]
-    WeightsLoad {
-        /// The file (or its folder, when the pair does not fit).
-        path: PathBuf,
-        /// What was wrong and what to do.
-        reason: String,
-        /// The underlying error (boxed: it is large, and this error is rare).
-        #[source]
-        source: Box<candle_core::Error>,
-    },
+    /// The frozen autoencoder or a kernel failed (its weights missing, corrupt or unreadable).
+    #[error(transparent)]
+    Nn(#[from] spacer_nn::Error),
+    /// A file could not be written atomically.
+    #[error(transparent)]
+    Write(#[from] spacer_io::Error),
     /// An input (image, context, dataset sample) cannot be used.
     #[error("invalid input: {0}")]
     Input(String),
-    /// The synthetic dataset could not be read.
-    #[error("dataset: {0}")]
-    Dataset(String),
     /// A preference context is invalid.
     #[error("preference context: {0}")]
     Prefs(#[from] spacer_prefs::Error),
@@ -121,13 +67,7 @@ impl Error {
     /// Whether this is about the frozen autoencoder's weights (missing, corrupt, not
     /// downloadable, unreadable) rather than a SPACER checkpoint or an input.
     pub fn is_autoencoder_weights(&self) -> bool {
-        matches!(
-            self,
-            Self::WeightsMissing { .. }
-                | Self::WeightsCorrupt { .. }
-                | Self::WeightsDownload { .. }
-                | Self::WeightsLoad { .. }
-        )
+        matches!(self, Self::Nn(e) if e.is_autoencoder_weights())
     }
 
     /// An I/O error on `path`.

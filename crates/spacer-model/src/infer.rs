@@ -7,14 +7,14 @@ use candle_nn::VarBuilder;
 use image::RgbImage;
 use spacer_prefs::PreferenceContext;
 
-use crate::autoencoder::{TaesdVariant, TinyAutoencoder};
 use crate::checkpoint::{read_config, read_weights, CheckpointConfig};
 use crate::config::HeadKind;
 use crate::context_encoder::ContextBatch;
-use crate::latent_cache::{encode_images, image_to_tensor, patch_image};
+use crate::imaging::{encode_images, image_to_tensor, patch_image};
 use crate::model::SpacerNet;
-use crate::weights::VaeWeights;
 use crate::{Error, Result};
+use spacer_nn::VaeWeights;
+use spacer_nn::{TaesdVariant, TinyAutoencoder};
 
 /// A costmap: `width * height` costs, row-major.
 #[derive(Debug, Clone, PartialEq)]
@@ -377,5 +377,9 @@ pub fn resize_costmap(c: &Costmap, width: u32, height: u32) -> Result<Costmap> {
 
 /// Loads the frozen taef2 autoencoder on the CPU.
 pub fn load_taef2(weights: &VaeWeights) -> Result<TinyAutoencoder> {
-    TinyAutoencoder::load(weights, TaesdVariant::Taef2, &Device::Cpu)
+    Ok(TinyAutoencoder::load(
+        weights,
+        TaesdVariant::Taef2,
+        &Device::Cpu,
+    )?)
 }

@@ -3,10 +3,10 @@
 use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::autoencoder::TinyAutoencoder;
 use crate::config::{HeadKind, ModelConfig};
 use crate::context_encoder::{ContextBatch, ContextEncoder};
 use crate::unet::{LatentUnet, LightHead};
+use spacer_nn::TinyAutoencoder;
 
 /// The trainable network: `U[F_I(I), F_Xi(Xi)]` and, for the light head, the head.
 #[derive(Debug, Clone)]

@@ -23,9 +23,9 @@ use spacer_prefs::{
     infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext, ScaledPreference,
 };
 
-use crate::autoencoder::TinyAutoencoder;
 use crate::error::{Error, Result};
 use crate::Costmap;
+use spacer_nn::TinyAutoencoder;
 
 /// The stride of the frozen encoder: one latent cell per 8x8 pixels.
 pub(crate) const LATENT_STRIDE: usize = 8;

@@ -38,10 +38,10 @@ use candle_core::Tensor;
 use image::RgbImage;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
-use crate::autoencoder::TinyAutoencoder;
 use crate::error::{Error, Result};
 use crate::nearest_patch::{normalised, ContextNodes, LatentGrid, LATENT_STRIDE};
 use crate::{upsample_latent_grid, Costmap};
+use spacer_nn::TinyAutoencoder;
 
 /// Settings of [`refine_costmap`].
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 use crate::attention::{ContextTokens, CrossAttention, SelfAttention};
 use crate::config::ModelConfig;
-use crate::nn::{silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
+use spacer_nn::{silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
 
 fn conv3(vb: VarBuilder, i: usize, o: usize, stride: usize) -> Result<Conv2d> {
     Conv2d::new(

@@ -9,10 +9,8 @@
 
 use image::RgbImage;
 use spacer_prefs::PreferenceContext;
-use spacer_synth::Dataset;
 
 use crate::infer::{Costmap, Spacer};
-use crate::metrics::{EvalMetrics, MetricAccumulator};
 use crate::{Error, Result};
 
 /// One element of the dihedral group of the square, as a pixel mapping.
@@ -145,24 +143,6 @@ impl Spacer {
             costs: sum.into_iter().map(|s| (s / k) as f32).collect(),
         })
     }
-}
-
-/// Scores [`Spacer::costmap_views`] on the first `n` scenes of a synthetic dataset, read from
-/// its images (not from a latent cache), with the same metrics as the validation pass.
-pub fn evaluate_views(
-    spacer: &Spacer,
-    dataset: &Dataset,
-    n: usize,
-    views: &[View],
-) -> Result<EvalMetrics> {
-    let mut acc = MetricAccumulator::default();
-    for i in 0..n.min(dataset.len()) {
-        let s = dataset.get(i).map_err(|e| Error::Dataset(e.to_string()))?;
-        let c = spacer.costmap_views(&s.image, &s.context, views)?;
-        let rec = crate::latent_cache::scene_record(i, &s, 0);
-        acc.add_scene(&c.costs, &rec.costmap, &rec.labels, &rec.metric_pairs());
-    }
-    Ok(acc.finish())
 }
 
 #[cfg(test)]

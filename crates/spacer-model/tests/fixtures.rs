@@ -1,9 +1,9 @@
 //! Shared fixtures of the model tests: shared-material paths (or the committed copies), the frozen autoencoder, tiny synthetic datasets and tiny configs.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use spacer_model::{HeadKind, ModelConfig, TinyAutoencoder, TrainConfig, VaeWeights};
-use spacer_synth::{SynthConfig, TextureBank, WriteOptions};
+use spacer_model::{HeadKind, ModelConfig};
+use spacer_nn::{TinyAutoencoder, VaeWeights};
 
 /// The workspace root.
 pub(crate) fn workspace_root() -> PathBuf {
@@ -34,7 +34,7 @@ pub(crate) fn shared_or_fixture(var: &str, shared: &str, fixture: &str) -> PathB
 
 /// The taef2 folder: `SPACER_VAE_DIR`, the shared copy, else the repository's.
 pub(crate) fn vae_dir() -> PathBuf {
-    shared_or_fixture("SPACER_VAE_DIR", "models/taef2", spacer_model::REPO_VAE_DIR)
+    shared_or_fixture("SPACER_VAE_DIR", "models/taef2", spacer_nn::REPO_VAE_DIR)
 }
 
 /// The texture photos (`train/`, `test/`): `SPACER_TEXTURES`, the shared bank, else the
@@ -59,27 +59,6 @@ pub(crate) fn vae() -> TinyAutoencoder {
     spacer_model::load_taef2(&vae_weights()).expect("taef2 loads")
 }
 
-/// Writes a small synthetic dataset of `count` scenes of `size` pixels from the test textures.
-pub(crate) fn tiny_dataset(dir: &Path, count: usize, size: u32, seed: u64) {
-    let bank = TextureBank::from_dir(&textures_dir().join("test"), 2 * size).expect("texture bank");
-    let cfg = SynthConfig {
-        size_px: size,
-        k_min: 2,
-        k_max: 3,
-        max_context_pairs: 3,
-        patch_size_px: 16,
-        ..SynthConfig::default()
-    };
-    let opts = WriteOptions {
-        out: dir.to_path_buf(),
-        count,
-        seed,
-        texture_source: textures_dir().join("test").display().to_string(),
-        contact_sheet_samples: 0,
-    };
-    spacer_synth::write_dataset(&bank, &cfg, &opts, &|| {}).expect("dataset written");
-}
-
 /// A tiny network (two levels of 32 channels) for fast tests.
 pub(crate) fn tiny_model(head: HeadKind) -> ModelConfig {
     ModelConfig {
@@ -93,24 +72,5 @@ pub(crate) fn tiny_model(head: HeadKind) -> ModelConfig {
         head,
         light_head_channels: 16,
         ..ModelConfig::default()
-    }
-}
-
-/// A tiny training config.
-pub(crate) fn tiny_train(head: HeadKind, steps: u64) -> TrainConfig {
-    TrainConfig {
-        model: tiny_model(head),
-        seed: 11,
-        steps,
-        batch_size: 2,
-        grad_accum: 2,
-        lr: 1e-3,
-        warmup_steps: 1,
-        decode_crop: Some(2),
-        val_scenes: 2,
-        val_every: 2,
-        checkpoint_every: 1,
-        log_every: 1,
-        ..TrainConfig::default()
     }
 }

@@ -7,6 +7,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum Error {
+    /// A file could not be written atomically.
+    #[error(transparent)]
+    Write(#[from] spacer_io::Error),
     /// The grid has no cells.
     #[error("cost grid is empty ({width}x{height}); a costmap needs at least one cell")]
     EmptyGrid {

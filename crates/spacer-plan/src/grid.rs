@@ -452,22 +452,10 @@ fn extension(path: &Path) -> String {
         .unwrap_or_default()
 }
 
-/// Writes a file through a temporary file in the same directory and a rename.
+/// Writes a file atomically with `write` ([`spacer_io::write_atomic_with`]).
 pub(crate) fn write_atomic(
     path: &Path,
     write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
 ) -> Result<()> {
-    let io_err = |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let mut tmp = tempfile::NamedTempFile::new_in(&dir).map_err(io_err)?;
-    write(tmp.as_file_mut()).map_err(io_err)?;
-    tmp.as_file().sync_all().map_err(io_err)?;
-    tmp.persist(path).map_err(|e| io_err(e.error))?;
-    Ok(())
+    Ok(spacer_io::write_atomic_with(path, write)?)
 }

@@ -1,12 +1,10 @@
 //! Overlay images: a planned path drawn on the operator's image or on a grey rendering of the
 //! costmap.
 
-use std::io::Write;
 use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
-use crate::grid::write_atomic;
 use crate::{CostGrid, Error, Result};
 
 const PATH_COLOUR: Rgb<u8> = Rgb([255, 40, 40]);
@@ -100,18 +98,9 @@ fn disc(img: &mut RgbImage, cx: f64, cy: f64, r: f64, colour: Rgb<u8>) {
     }
 }
 
-/// Saves an RGB image as PNG atomically (temporary file + rename).
+/// Saves an RGB image as PNG atomically ([`spacer_io::save_png_atomic`]).
 pub fn save_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
-    let mut encoded = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut encoded),
-        image::ImageFormat::Png,
-    )
-    .map_err(|source| Error::Image {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    write_atomic(path, |f| f.write_all(&encoded))
+    Ok(spacer_io::save_png_atomic(img, path)?)
 }
 
 /// Renders `path` over the image at `image` (or over the costmap when `None`) and saves the

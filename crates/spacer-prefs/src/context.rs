@@ -1,6 +1,5 @@
 //! Scaled preferences, the preference context, its validation and its versioned JSON format.
 
-use std::io::Write;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -256,7 +255,7 @@ impl PreferenceContext {
     pub fn save_atomic(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         let text = self.to_json_string()?;
-        write_atomic(path, text.as_bytes())
+        Ok(spacer_io::write_atomic(path, text.as_bytes())?)
     }
 }
 
@@ -267,41 +266,6 @@ impl<'a> IntoIterator for &'a PreferenceContext {
     fn into_iter(self) -> Self::IntoIter {
         self.pairs.iter()
     }
-}
-
-/// Writes `bytes` to a temporary file beside `path`, syncs it, and renames it over `path`.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let io_error = |action: &'static str, source: std::io::Error| Error::Io {
-        action,
-        path: path.to_owned(),
-        source,
-    };
-    let dir = match path.parent() {
-        Some(parent) if !parent.as_os_str().is_empty() => parent,
-        _ => Path::new("."),
-    };
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| {
-            io_error(
-                "cannot write preference context to",
-                std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name"),
-            )
-        })?
-        .to_string_lossy()
-        .into_owned();
-    let tmp_path = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
-    let write = || -> std::io::Result<()> {
-        let mut file = std::fs::File::create(&tmp_path)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        std::fs::rename(&tmp_path, path)
-    };
-    write().map_err(|source| {
-        // Best effort: do not leave the temporary file behind.
-        let _ = std::fs::remove_file(&tmp_path);
-        io_error("cannot write preference context to", source)
-    })
 }
 
 /// The JSON kind of a value, for error messages.

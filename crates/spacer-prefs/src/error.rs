@@ -6,6 +6,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum Error {
+    /// A file could not be written atomically.
+    #[error(transparent)]
+    Write(#[from] spacer_io::Error),
     /// The text is not JSON, or its top level is not the expected object.
     #[error("preference context is not valid json: {source}")]
     Json {

@@ -6,6 +6,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum Error {
+    /// A file could not be written atomically.
+    #[error(transparent)]
+    Write(#[from] spacer_io::Error),
     /// A file or folder could not be read or written.
     #[error("{action} {}: {source}", path.display())]
     Io {

@@ -1,6 +1,5 @@
 //! Atomic file writes and PNG encoding/decoding helpers.
 
-use std::io::Write;
 use std::path::Path;
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -8,30 +7,9 @@ use image::{DynamicImage, ImageBuffer, Luma, RgbImage};
 
 use crate::{Error, Result};
 
-/// Writes `bytes` to a temporary file in `path`'s folder, then renames it over `path`, so that
-/// a reader (or a resumed run) never sees a half-written file.
+/// Writes `bytes` to `path` atomically ([`spacer_io::write_atomic`]).
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let io = |action: &'static str| {
-        move |source: std::io::Error| Error::Io {
-            action,
-            path: path.to_owned(),
-            source,
-        }
-    };
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".synth-")
-        .suffix(".tmp")
-        .tempfile_in(dir)
-        .map_err(io("cannot create a temporary file for"))?;
-    tmp.write_all(bytes).map_err(io("cannot write"))?;
-    tmp.persist(path)
-        .map_err(|e| e.error)
-        .map_err(io("cannot move the finished file to"))?;
-    Ok(())
+    Ok(spacer_io::write_atomic(path, bytes)?)
 }
 
 fn encode_png(image: DynamicImage, path: &Path) -> Result<Vec<u8>> {

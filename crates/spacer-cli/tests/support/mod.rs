@@ -16,10 +16,10 @@ pub(crate) fn workspace_root() -> PathBuf {
 
 /// The frozen autoencoder folder: `SPACER_VAE_DIR`, else the repository's copy.
 pub(crate) fn vae_dir() -> PathBuf {
-    std::env::var_os(spacer_model::VAE_DIR_ENV)
+    std::env::var_os(spacer_nn::VAE_DIR_ENV)
         .filter(|v| !v.is_empty())
         .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join(spacer_model::REPO_VAE_DIR))
+        .unwrap_or_else(|| workspace_root().join(spacer_nn::REPO_VAE_DIR))
 }
 
 /// The shipped example folder.

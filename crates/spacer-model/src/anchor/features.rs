@@ -6,9 +6,9 @@ use candle_core::Tensor;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::autoencoder::TinyAutoencoder;
 use crate::nearest_patch::encode_image;
 use crate::nearest_patch::{LatentGrid, LATENT_STRIDE};
+use spacer_nn::TinyAutoencoder;
 
 /// Image pixels per latent cell at the image's own scale.
 pub(crate) const OWN_STRIDE_PX: f32 = LATENT_STRIDE as f32;

@@ -16,11 +16,11 @@ use serde::{Deserialize, Serialize};
 use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
 
 use super::features::{box_mean, describe, FeatureConfig, FeatureLayout, PixelFeatures};
-use crate::autoencoder::TinyAutoencoder;
 use crate::checkpoint::read_json;
-use crate::latent_cache::{save_safetensors_atomic, write_atomic};
+use crate::checkpoint::save_safetensors_atomic;
 use crate::nearest_patch::{encode_image, read_rgb, unit_costs, ContextNodes, LatentGrid};
 use crate::{Costmap, Error, Result};
+use spacer_nn::TinyAutoencoder;
 
 /// Version of [`AnchorConfig`].
 pub const ANCHOR_CONFIG_VERSION: u32 = 1;
@@ -217,7 +217,7 @@ impl AnchorNet {
             source,
         })?;
         bytes.push(b'\n');
-        write_atomic(&path, &bytes)
+        Ok(spacer_io::write_atomic(&path, &bytes)?)
     }
 
     /// The config.

@@ -1,6 +1,7 @@
 //! Training: exact resume after an interruption, checkpoints and logs, loss decrease on a tiny set.
 
-use spacer_model::{HeadKind, TrainJob};
+use spacer_model::HeadKind;
+use spacer_train::TrainJob;
 
 use crate::fixtures::{tiny_dataset, tiny_train, vae};
 
@@ -31,9 +32,9 @@ fn resume_gives_the_same_losses_as_an_uninterrupted_run() {
     let vae = vae();
 
     let straight =
-        spacer_model::train_on_datasets(&job(&data, &tmp.path().join("a"), 4, None, false), &vae)
+        spacer_train::train_on_datasets(&job(&data, &tmp.path().join("a"), 4, None, false), &vae)
             .expect("uninterrupted run");
-    let first = spacer_model::train_on_datasets(
+    let first = spacer_train::train_on_datasets(
         &job(&data, &tmp.path().join("b"), 4, Some(2), false),
         &vae,
     )
@@ -41,11 +42,11 @@ fn resume_gives_the_same_losses_as_an_uninterrupted_run() {
     assert_eq!(first.steps, 2);
     assert!(first.final_checkpoint.is_none());
     let resumed =
-        spacer_model::train_on_datasets(&job(&data, &tmp.path().join("b"), 4, None, true), &vae)
+        spacer_train::train_on_datasets(&job(&data, &tmp.path().join("b"), 4, None, true), &vae)
             .expect("resumed run");
     assert_eq!(resumed.steps, 4);
 
-    let losses = |r: &spacer_model::TrainReport| -> Vec<(String, u64, f64)> {
+    let losses = |r: &spacer_train::TrainReport| -> Vec<(String, u64, f64)> {
         r.log
             .iter()
             .map(|l| (l.kind.clone(), l.step, l.loss))
@@ -89,7 +90,7 @@ fn a_tiny_light_model_learns() {
         stop_at: None,
         progress: false,
     };
-    let report = spacer_model::train_on_datasets(&job, &vae).expect("training");
+    let report = spacer_train::train_on_datasets(&job, &vae).expect("training");
     let train: Vec<f64> = report
         .log
         .iter()
@@ -115,7 +116,7 @@ fn the_latent_cache_keeps_each_patch_with_its_scene_and_terrain() {
     let vae = vae();
     let dev = candle_core::Device::Cpu;
     let ds = spacer_synth::Dataset::open(&data).expect("dataset");
-    let set = spacer_model::load_or_build(&ds, None, 16, &vae, &tmp.path().join("cache"), &dev)
+    let set = spacer_train::load_or_build(&ds, None, 16, &vae, &tmp.path().join("cache"), &dev)
         .expect("latents");
     assert_eq!(set.scenes.len(), 4);
     let max_diff = |a: &candle_core::Tensor, b: &candle_core::Tensor| -> f32 {
@@ -185,7 +186,7 @@ fn a_warm_start_begins_from_the_checkpoint_weights_and_lambda() {
     tiny_dataset(&data, 6, 32, 5);
     let vae = vae();
     let a =
-        spacer_model::train_on_datasets(&job(&data, &tmp.path().join("a"), 3, None, false), &vae)
+        spacer_train::train_on_datasets(&job(&data, &tmp.path().join("a"), 3, None, false), &vae)
             .expect("source run");
     let source = a.final_checkpoint.expect("source final checkpoint");
 
@@ -194,7 +195,7 @@ fn a_warm_start_begins_from_the_checkpoint_weights_and_lambda() {
     warm.config.seed = 12;
     warm.config.lr = 1e-12;
     warm.config.init_from = Some(source.clone());
-    let b = spacer_model::train_on_datasets(&warm, &vae).expect("warm start");
+    let b = spacer_train::train_on_datasets(&warm, &vae).expect("warm start");
     assert_eq!(b.lambda, a.lambda, "lambda is inherited");
     let read = |dir: &std::path::Path| {
         candle_core::safetensors::load(dir.join("model.safetensors"), &candle_core::Device::Cpu)
@@ -224,7 +225,7 @@ fn a_warm_start_begins_from_the_checkpoint_weights_and_lambda() {
     let mut other = job(&data, &tmp.path().join("c"), 1, None, false);
     other.config.model.heads = 1;
     other.config.init_from = Some(source);
-    let err = spacer_model::train_on_datasets(&other, &vae).expect_err("mismatched config");
+    let err = spacer_train::train_on_datasets(&other, &vae).expect_err("mismatched config");
     assert!(err.to_string().contains("model config differs"), "{err}");
 }
 
@@ -237,14 +238,14 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     let dev = candle_core::Device::Cpu;
     let ds = spacer_synth::Dataset::open(&data).expect("dataset");
     let cache = tmp.path().join("cache");
-    let mut set = spacer_model::load_or_build(&ds, None, 16, &vae, &cache, &dev).expect("latents");
+    let mut set = spacer_train::load_or_build(&ds, None, 16, &vae, &cache, &dev).expect("latents");
 
     // The targets are the encoder's latents of each target costmap drawn grey, and they are
     // cached: a second call reads the same values back from the file.
-    spacer_model::attach_target_latents(&mut set, &vae, Some(&cache)).expect("target latents");
+    spacer_train::attach_target_latents(&mut set, &vae, Some(&cache)).expect("target latents");
     let z = set.target_latents.clone().expect("filled");
     let rec = &set.scenes[2];
-    let grey = spacer_model::costmap_as_grey(&rec.costmap, rec.size);
+    let grey = spacer_train::costmap_as_grey(&rec.costmap, rec.size);
     let want = spacer_model::encode_images(&vae, &[grey], 1, &dev).expect("encode");
     let diff = (want.squeeze(0).expect("squeeze") - z.get(2).expect("scene 2"))
         .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
@@ -252,7 +253,7 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     assert!(diff < 1e-5, "target latent of scene 2 is off by {diff}");
     let mut again = set.clone();
     again.target_latents = None;
-    spacer_model::attach_target_latents(&mut again, &vae, Some(&cache)).expect("cache hit");
+    spacer_train::attach_target_latents(&mut again, &vae, Some(&cache)).expect("cache hit");
     let same = (again.target_latents.expect("filled") - &z)
         .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
         .expect("difference");
@@ -261,14 +262,14 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     // The decoder's floor scores the decoded targets: far better than a flat costmap, not
     // perfect (the decoder blurs and overshoots at region borders), and the same whether the
     // targets were attached or are made on the spot.
-    let floor = spacer_model::decoder_floor(&set, &vae, 4).expect("floor");
+    let floor = spacer_train::decoder_floor(&set, &vae, 4).expect("floor");
     assert_eq!(floor.scenes, 4);
     assert!(floor.mae > 0.0 && floor.mae < floor.mae_flat, "{floor:?}");
     assert!(floor.pair_accuracy > 0.9, "{floor:?}");
     let mut bare = set.clone();
     bare.target_latents = None;
     assert_eq!(
-        spacer_model::decoder_floor(&bare, &vae, 4).expect("floor"),
+        spacer_train::decoder_floor(&bare, &vae, 4).expect("floor"),
         floor
     );
 
@@ -276,22 +277,22 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     // gaps) and beats a flat costmap; through the decoder it is scored against the truth, and
     // the decoder's blur costs it, as it costs the true costmap.
     let (oracle, decoded) =
-        spacer_model::context_oracle_floor(&set, Some(&vae), 4).expect("oracle");
+        spacer_train::context_oracle_floor(&set, Some(&vae), 4).expect("oracle");
     assert_eq!((oracle.scenes, oracle.pairs), (4, floor.pairs));
     assert_eq!(oracle.pair_accuracy, 1.0, "{oracle:?}");
     assert!(oracle.mae < oracle.mae_flat, "{oracle:?}");
     let decoded = decoded.expect("decoder head");
     assert!(decoded.mae > oracle.mae, "{decoded:?} vs {oracle:?}");
-    assert!(spacer_model::context_oracle_floor(&set, None, 4)
+    assert!(spacer_train::context_oracle_floor(&set, None, 4)
         .expect("oracle")
         .1
         .is_none());
 
     // The term is an addition to the paper's loss: total(w) - total(0) = w * latent.
     let cfg = tiny_train(HeadKind::Decoder, 1);
-    let (_, net) = spacer_model::init_network(&cfg, Some(&vae), &dev).expect("network");
+    let (_, net) = spacer_train::init_network(&cfg, Some(&vae), &dev).expect("network");
     let bt = spacer_prefs::BradleyTerry::new(set.beta).expect("beta");
-    let loss_cfg = |w: f64| spacer_model::LossConfig {
+    let loss_cfg = |w: f64| spacer_train::LossConfig {
         mode: cfg.loss,
         lambda: 1.0,
         delta: cfg.huber_delta,
@@ -301,10 +302,10 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     };
     let ids = [0usize, 1, 2, 3];
     let (_, paper) =
-        spacer_model::batch_loss(&net, Some(&vae), &set, &ids, None, &loss_cfg(0.0)).expect("w=0");
+        spacer_train::batch_loss(&net, Some(&vae), &set, &ids, None, &loss_cfg(0.0)).expect("w=0");
     assert!(paper.latent.is_none(), "weight 0 is the paper's loss alone");
     let (_, with) =
-        spacer_model::batch_loss(&net, Some(&vae), &set, &ids, None, &loss_cfg(0.5)).expect("w>0");
+        spacer_train::batch_loss(&net, Some(&vae), &set, &ids, None, &loss_cfg(0.5)).expect("w>0");
     let scalar = |t: &candle_core::Tensor| t.to_scalar::<f32>().expect("scalar");
     let lz = scalar(with.latent.as_ref().expect("latent term"));
     assert!(lz > 0.0, "an untrained network is not at its targets");
@@ -318,7 +319,7 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     let mut j = job(&data, &tmp.path().join("run"), 12, None, false);
     j.config.latent_weight = 1.0;
     j.config.lr = 3e-3;
-    let report = spacer_model::train_on_datasets(&j, &vae).expect("train");
+    let report = spacer_train::train_on_datasets(&j, &vae).expect("train");
     let lat: Vec<f64> = report
         .log
         .iter()
@@ -332,12 +333,12 @@ fn the_latent_term_pulls_the_output_towards_the_encoded_target_costmap() {
     );
 
     // Without targets, training refuses rather than silently dropping the term.
-    let err = spacer_model::train(
+    let err = spacer_train::train(
         &j.config,
-        &spacer_model::load_or_build(&ds, None, 16, &vae, &cache, &dev).expect("latents"),
+        &spacer_train::load_or_build(&ds, None, 16, &vae, &cache, &dev).expect("latents"),
         None,
         Some(&vae),
-        &spacer_model::TrainOptions {
+        &spacer_train::TrainOptions {
             out_dir: tmp.path().join("refused"),
             resume: false,
             stop_at: None,
@@ -371,7 +372,7 @@ fn the_normalised_term_is_logged_and_falls() {
         stop_at: None,
         progress: false,
     };
-    let report = spacer_model::train_on_datasets(&job, &vae).expect("training");
+    let report = spacer_train::train_on_datasets(&job, &vae).expect("training");
     let terms: Vec<f64> = report
         .log
         .iter()

@@ -1,6 +1,5 @@
 //! The training loop: deterministic batches from `(seed, step)`, AdamW with warmup and cosine decay, gradient accumulation, random latent crops for the frozen decoder, JSONL log, validation and atomic, exactly resumable checkpoints.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -8,66 +7,33 @@ use candle_core::{DType, Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 use spacer_prefs::BradleyTerry;
 
-use crate::autoencoder::TinyAutoencoder;
-use crate::checkpoint::{
-    read_config, read_json, read_train_state, read_weights, write_checkpoint, CheckpointConfig,
-    CheckpointContents, TrainState, CHECKPOINT_VERSION, STATE_FILE,
-};
-use crate::config::{HeadKind, TrainConfig};
-use crate::context_encoder::ContextBatch;
-use crate::latent_cache::{write_atomic, LatentSet, SceneRecord};
+use crate::checkpoint::{read_train_state, write_checkpoint, CheckpointContents, TrainState};
+use crate::latent_cache::LatentSet;
+use crate::log::{append_jsonl, read_jsonl, write_jsonl, LogRecord};
 use crate::loss::{spacer_loss, LossConfig, LossParts, SceneTarget};
-use crate::metrics::{EvalMetrics, MetricAccumulator};
-use crate::model::SpacerNet;
 use crate::optim::{AdamW, AdamWParams, GradAccumulator};
-use crate::params::ParamStore;
-use crate::refine::RefineConfig;
 use crate::{Error, Result};
+use spacer_model::ContextBatch;
+use spacer_model::ParamStore;
+use spacer_model::RefineConfig;
+use spacer_model::SpacerNet;
+use spacer_model::{
+    read_config, read_json, read_weights, CheckpointConfig, CHECKPOINT_VERSION, STATE_FILE,
+};
+use spacer_model::{EvalMetrics, MetricAccumulator};
+use spacer_model::{HeadKind, TrainConfig};
+use spacer_nn::TinyAutoencoder;
 
 /// The JSONL log file of a run.
 pub const LOG_FILE: &str = "log.jsonl";
 /// The loss-curve plot of a run.
 pub const CURVE_FILE: &str = "loss_curve.png";
 /// Scenes decoded at once during validation.
-const EVAL_BATCH: usize = 8;
+pub(crate) const EVAL_BATCH: usize = 8;
 /// Micro-batches used to calibrate lambda at initialisation.
 const CALIBRATION_BATCHES: usize = 4;
-
-/// One line of `log.jsonl`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LogRecord {
-    /// `"train"` or `"val"`.
-    pub kind: String,
-    /// Optimiser steps done when the record was written.
-    pub step: u64,
-    /// Learning rate of the step (train records).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub lr: Option<f64>,
-    /// `L1 + lambda L2` (or the single term in use).
-    pub loss: f64,
-    /// Preference term.
-    pub l1: f64,
-    /// Reconstruction term.
-    pub l2: f64,
-    /// The auxiliary latent term, unweighted (train records of runs with `latent_weight > 0`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub latent: Option<f64>,
-    /// The auxiliary normalised-MAE term, unweighted (train records of runs with
-    /// `normalised_weight > 0`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub normalised: Option<f64>,
-    /// Global gradient norm before clipping (train records).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub grad_norm: Option<f64>,
-    /// Seconds the step (or the validation pass) took.
-    pub secs: f64,
-    /// Validation metrics (val records).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub metrics: Option<EvalMetrics>,
-}
 
 /// How a training call runs.
 #[derive(Debug, Clone)]
@@ -276,8 +242,8 @@ pub fn evaluate(
 }
 
 /// [`evaluate`], and with `refine` also the metrics of the same costmaps after
-/// [`crate::refine_costmap`] (from the cached image latents and each scene's context).
-fn evaluate_inner(
+/// [`spacer_model::refine_costmap`] (from the cached image latents and each scene's context).
+pub(crate) fn evaluate_inner(
     net: &SpacerNet,
     vae: Option<&TinyAutoencoder>,
     set: &LatentSet,
@@ -312,7 +278,7 @@ fn evaluate_inner(
             let pairs = rec.metric_pairs();
             acc.add_scene(&pred, &rec.costmap, &rec.labels, &pairs);
             if let (Some(cfg), Some(bt)) = (refine, &bt) {
-                let costmap = crate::Costmap {
+                let costmap = spacer_model::Costmap {
                     width: rec.size.0,
                     height: rec.size.1,
                     costs: pred,
@@ -320,11 +286,8 @@ fn evaluate_inner(
                 let latents = set.image_latents.get(i)?.unsqueeze(0)?;
                 let out = match (cfg.colour, images) {
                     (Some(_), Some(ds)) => {
-                        let image = ds
-                            .get(rec.index)
-                            .map_err(|e| Error::Dataset(e.to_string()))?
-                            .image;
-                        crate::refine_costmap_guided(
+                        let image = ds.get(rec.index)?.image;
+                        spacer_model::refine_costmap_guided(
                             vae,
                             &image,
                             &latents,
@@ -334,7 +297,14 @@ fn evaluate_inner(
                             cfg,
                         )?
                     }
-                    _ => crate::refine_costmap(vae, &latents, &costmap, &rec.context, bt, cfg)?,
+                    _ => spacer_model::refine_costmap(
+                        vae,
+                        &latents,
+                        &costmap,
+                        &rec.context,
+                        bt,
+                        cfg,
+                    )?,
                 };
                 refined.add_scene(&out.costs, &rec.costmap, &rec.labels, &pairs);
             }
@@ -350,7 +320,7 @@ fn evaluate_inner(
     ))
 }
 
-fn loss_config(cfg: &TrainConfig, beta: f32, lambda: f64) -> Result<LossConfig> {
+pub(crate) fn loss_config(cfg: &TrainConfig, beta: f32, lambda: f64) -> Result<LossConfig> {
     Ok(LossConfig {
         mode: cfg.loss,
         lambda,
@@ -444,9 +414,7 @@ pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
             continue;
         };
         let path = entry.path();
-        if path.join(crate::checkpoint::STATE_FILE).is_file()
-            && best.as_ref().is_none_or(|(s, _)| step > *s)
-        {
+        if path.join(STATE_FILE).is_file() && best.as_ref().is_none_or(|(s, _)| step > *s) {
             best = Some((step, path));
         }
     }
@@ -473,48 +441,6 @@ fn prune_checkpoints(out: &Path, keep: usize) {
             tracing::warn!(path = %p.display(), "cannot prune old checkpoint: {e}");
         }
     }
-}
-
-fn read_log(path: &Path) -> Result<Vec<LogRecord>> {
-    if !path.is_file() {
-        return Ok(Vec::new());
-    }
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            serde_json::from_str(l).map_err(|source| Error::Json {
-                path: path.to_path_buf(),
-                source,
-            })
-        })
-        .collect()
-}
-
-fn write_log(path: &Path, records: &[LogRecord]) -> Result<()> {
-    let mut bytes = Vec::new();
-    for r in records {
-        let line = serde_json::to_string(r).map_err(|source| Error::Json {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        bytes.extend_from_slice(line.as_bytes());
-        bytes.push(b'\n');
-    }
-    write_atomic(path, &bytes)
-}
-
-fn append_log(path: &Path, record: &LogRecord) -> Result<()> {
-    let line = serde_json::to_string(record).map_err(|source| Error::Json {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .map_err(|e| Error::io("open", path, e))?;
-    writeln!(f, "{line}").map_err(|e| Error::io("append to", path, e))
 }
 
 /// Builds the network of `cfg` with seeded initial weights.
@@ -549,7 +475,7 @@ pub fn init_network(
 fn warm_start(
     store: &ParamStore,
     dir: &Path,
-    model: &crate::ModelConfig,
+    model: &spacer_model::ModelConfig,
     device: &Device,
 ) -> Result<Option<f64>> {
     let source = read_config(dir)?;
@@ -605,7 +531,7 @@ pub fn train(
     opts: &TrainOptions,
 ) -> Result<TrainReport> {
     // The frozen layers dispatch on the calling thread, so this covers the whole run.
-    crate::with_frozen_precision(cfg.frozen_precision, || {
+    spacer_nn::with_frozen_precision(cfg.frozen_precision, || {
         train_with_precision_set(cfg, train_set, val_set, vae, opts)
     })
 }
@@ -624,7 +550,7 @@ fn train_with_precision_set(
         ));
     }
     if train_set.scenes.is_empty() {
-        return Err(Error::Dataset("the training set is empty".into()));
+        return Err(Error::UnusableDataset("the training set is empty".into()));
     }
     if cfg.latent_weight > 0.0 && train_set.target_latents.is_none() {
         return Err(Error::Config(
@@ -665,9 +591,9 @@ fn train_with_precision_set(
                 });
             }
             opt.restore(&tensors, state.step)?;
-            let mut log = read_log(&log_path)?;
+            let mut log = read_jsonl::<LogRecord>(&log_path)?;
             log.retain(|r| r.step <= state.step);
-            write_log(&log_path, &log)?;
+            write_jsonl(&log_path, &log)?;
             tracing::info!(step = state.step, checkpoint = %dir.display(), "resuming");
             (state.step, state.lambda, log)
         }
@@ -680,7 +606,7 @@ fn train_with_precision_set(
                 (None, Some(l)) => l,
                 _ => calibrate_lambda(cfg, &net, vae, train_set)?,
             };
-            write_log(&log_path, &[])?;
+            write_jsonl::<LogRecord>(&log_path, &[])?;
             (0, lambda, Vec::new())
         }
     };
@@ -768,12 +694,12 @@ fn train_with_precision_set(
             metrics: None,
         };
         if !rec.loss.is_finite() {
-            return Err(Error::Input(format!(
-                "the loss became {} at step {step}; lower the learning rate",
-                rec.loss
-            )));
+            return Err(Error::Diverged {
+                step,
+                loss: rec.loss,
+            });
         }
-        append_log(&log_path, &rec)?;
+        append_jsonl(&log_path, &rec)?;
         if step % cfg.log_every.max(1) == 0 {
             tracing::info!(
                 step,
@@ -816,7 +742,7 @@ fn train_with_precision_set(
                     spearman = metrics.spearman,
                     "validation"
                 );
-                append_log(&log_path, &rec)?;
+                append_jsonl(&log_path, &rec)?;
                 log.push(rec);
             }
         }
@@ -882,8 +808,8 @@ pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainR
         path: cfg_path.clone(),
         source,
     })?;
-    write_atomic(&cfg_path, &cfg_json)?;
-    let ds = spacer_synth::Dataset::open(&job.data).map_err(|e| Error::Dataset(e.to_string()))?;
+    spacer_io::write_atomic(&cfg_path, &cfg_json)?;
+    let ds = spacer_synth::Dataset::open(&job.data)?;
     let patch_px = job.config.model.patch_px;
     let n_train = job
         .config
@@ -909,8 +835,7 @@ pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainR
     );
     let val_set = match &job.val {
         Some(dir) => {
-            let vds =
-                spacer_synth::Dataset::open(dir).map_err(|e| Error::Dataset(e.to_string()))?;
+            let vds = spacer_synth::Dataset::open(dir)?;
             let t = Instant::now();
             let set = crate::latent_cache::load_or_build(
                 &vds,
@@ -937,176 +862,4 @@ pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainR
         data_key: key,
     };
     train(&job.config, &train_set, val_set.as_ref(), Some(vae), &opts)
-}
-
-/// What `--eval-only` measures: the checkpoint's metrics and, for the decoder head, the frozen
-/// decoder's own floor on the same scenes.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct CheckpointEval {
-    /// The checkpoint's metrics (whole costmaps, the paper's min/max normalisation).
-    pub metrics: EvalMetrics,
-    /// The same metrics for the true costmap drawn grey, encoded and decoded by the frozen
-    /// autoencoder ([`decoder_floor`]); `None` for the light head.
-    pub decoder_floor: Option<EvalMetrics>,
-    /// The context-only oracle's metrics ([`context_oracle_floor`]): the levels that the
-    /// context alone implies, painted exactly. `None` in files written before it existed.
-    #[serde(default)]
-    pub context_oracle: Option<EvalMetrics>,
-    /// The same oracle drawn grey, encoded and decoded by the frozen autoencoder; `None` for
-    /// the light head and in older files.
-    #[serde(default)]
-    pub context_oracle_decoded: Option<EvalMetrics>,
-    /// The checkpoint's metrics after the context refinement ([`crate::refine_costmap`]) with
-    /// the settings it was asked for; `None` when it was not asked for, and in older files.
-    #[serde(default)]
-    pub refined: Option<EvalMetrics>,
-    /// The nearest-patch baseline's metrics on the same scenes ([`nearest_patch_reference`]):
-    /// the context's levels painted by latent similarity, without the network. `None` in older
-    /// files.
-    #[serde(default)]
-    pub nearest_patch: Option<EvalMetrics>,
-}
-
-/// The metrics of a perfect UNet for the decoder head: every scene's target costmap drawn as a
-/// grey image, encoded by the frozen encoder and decoded again (mean of the three channels), then
-/// scored like a prediction. No model whose costmap comes out of this decoder can be expected to
-/// beat it by much: what it loses is the decoder's own blur and overshoot at region borders,
-/// which the min/max normalisation turns into a range error.
-pub fn decoder_floor(set: &LatentSet, vae: &TinyAutoencoder, n: usize) -> Result<EvalMetrics> {
-    let n = n.min(set.scenes.len());
-    let z = match &set.target_latents {
-        Some(z) => z.narrow(0, 0, n)?,
-        None => crate::latent_cache::encode_target_costmaps(
-            &set.scenes[..n],
-            vae,
-            set.image_latents.device(),
-        )?,
-    };
-    score_decoded(&set.scenes[..n], &z, vae)
-}
-
-/// Scores the decoded costmaps of latents `z` (one per scene of `scenes`, in order) against
-/// those scenes' truth.
-fn score_decoded(scenes: &[SceneRecord], z: &Tensor, vae: &TinyAutoencoder) -> Result<EvalMetrics> {
-    let mut acc = MetricAccumulator::default();
-    for start in (0..scenes.len()).step_by(EVAL_BATCH) {
-        let len = EVAL_BATCH.min(scenes.len() - start);
-        let decoded = vae.decode(&z.narrow(0, start, len)?)?;
-        let preds = decoded
-            .to_dtype(DType::F32)?
-            .mean(3)?
-            .flatten_from(1)?
-            .to_vec2::<f32>()?;
-        for (b, pred) in preds.iter().enumerate() {
-            let rec = &scenes[start + b];
-            acc.add_scene(pred, &rec.costmap, &rec.labels, &rec.metric_pairs());
-        }
-    }
-    Ok(acc.finish())
-}
-
-/// The context-only oracle ([`crate::context_oracle`]) on the first `n` scenes of `set`: each
-/// scene's costmap as the costs its context alone implies, scored like a prediction, painted
-/// exactly and, with `vae`, also drawn grey, encoded and decoded by the frozen autoencoder
-/// (what a perfect UNet that knows only the context could output through the decoder).
-pub fn context_oracle_floor(
-    set: &LatentSet,
-    vae: Option<&TinyAutoencoder>,
-    n: usize,
-) -> Result<(EvalMetrics, Option<EvalMetrics>)> {
-    let n = n.min(set.scenes.len());
-    let mut acc = MetricAccumulator::default();
-    let mut oracle = Vec::with_capacity(n);
-    for rec in &set.scenes[..n] {
-        let pairs = rec.metric_pairs();
-        let costs = crate::metrics::context_oracle(&rec.labels, &pairs, set.beta)?;
-        acc.add_scene(&costs, &rec.costmap, &rec.labels, &pairs);
-        oracle.push(SceneRecord {
-            costmap: costs,
-            ..rec.clone()
-        });
-    }
-    let decoded = match vae {
-        Some(vae) => {
-            let z = crate::latent_cache::encode_target_costmaps(
-                &oracle,
-                vae,
-                set.image_latents.device(),
-            )?;
-            // Scored against the truth, not against the oracle's own costmap.
-            Some(score_decoded(&set.scenes[..n], &z, vae)?)
-        }
-        None => None,
-    };
-    Ok((acc.finish(), decoded))
-}
-
-/// The nearest-patch baseline ([`crate::nearest_patch_costmap_from_latents`]) scored like a
-/// prediction on the first `n` scenes: the reference for what the context and the frozen
-/// latents give without the network.
-pub fn nearest_patch_reference(
-    set: &LatentSet,
-    vae: &TinyAutoencoder,
-    n: usize,
-) -> Result<EvalMetrics> {
-    let n = n.min(set.scenes.len());
-    let bt = BradleyTerry::new(set.beta)?;
-    let mut acc = MetricAccumulator::default();
-    for (i, rec) in set.scenes[..n].iter().enumerate() {
-        let latents = set.image_latents.get(i)?.unsqueeze(0)?;
-        let costmap =
-            crate::nearest_patch_costmap_from_latents(vae, &latents, rec.size, &rec.context, &bt)?;
-        acc.add_scene(
-            &costmap.costs,
-            &rec.costmap,
-            &rec.labels,
-            &rec.metric_pairs(),
-        );
-    }
-    Ok(acc.finish())
-}
-
-/// Evaluates a checkpoint on the first `n` scenes of a dataset folder (whole costmaps, the
-/// paper's min/max normalisation), and the frozen decoder's floor on the same scenes; with
-/// `refine`, also its costmaps after the context refinement.
-pub fn evaluate_checkpoint(
-    checkpoint: &Path,
-    data: &Path,
-    n: usize,
-    cache: &Path,
-    vae: &TinyAutoencoder,
-    refine: Option<&RefineConfig>,
-) -> Result<CheckpointEval> {
-    let device = Device::Cpu;
-    let ck = crate::checkpoint::read_config(checkpoint)?;
-    let weights = crate::checkpoint::read_weights(checkpoint, &device)?;
-    let vb = candle_nn::VarBuilder::from_tensors(weights, DType::F32, &device);
-    let net = SpacerNet::new(vb, &ck.model)?;
-    let ds = spacer_synth::Dataset::open(data).map_err(|e| Error::Dataset(e.to_string()))?;
-    let mut set =
-        crate::latent_cache::load_or_build(&ds, Some(n), ck.model.patch_px, vae, cache, &device)?;
-    let loss_cfg = loss_config(&ck.train, ck.beta, ck.train.lambda.unwrap_or(1.0))?;
-    let decoder = match ck.model.head {
-        HeadKind::Decoder => Some(vae),
-        HeadKind::Light => None,
-    };
-    let (_, _, _, metrics, refined) =
-        evaluate_inner(&net, decoder, &set, n, &loss_cfg, refine, Some(&ds))?;
-    let decoder_floor = match decoder {
-        Some(vae) => {
-            crate::latent_cache::attach_target_latents(&mut set, vae, Some(cache))?;
-            Some(decoder_floor(&set, vae, n)?)
-        }
-        None => None,
-    };
-    let (context_oracle, context_oracle_decoded) = context_oracle_floor(&set, decoder, n)?;
-    let nearest_patch = Some(nearest_patch_reference(&set, vae, n)?);
-    Ok(CheckpointEval {
-        metrics,
-        decoder_floor,
-        context_oracle: Some(context_oracle),
-        context_oracle_decoded,
-        refined,
-        nearest_patch,
-    })
 }

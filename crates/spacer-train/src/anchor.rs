@@ -4,23 +4,20 @@
 //! fitted by AdamW on a per-pixel cross-entropy plus the expected-cost error, with a
 //! caller-supplied validation (real labelled images) choosing the checkpoint kept.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch};
+use spacer_prefs::BradleyTerry;
 use spacer_synth::{generate_scene, SynthConfig, TextureBank};
 
-use super::features::describe;
-use super::net::{patch_logits, AnchorConfig, AnchorNet, TerrainGroups};
-use crate::autoencoder::TinyAutoencoder;
-use crate::checkpoint::read_json;
-use crate::latent_cache::write_atomic;
-use crate::nearest_patch::{encode_image, unit_costs, ContextNodes, LatentGrid};
+use spacer_io::write_atomic;
+use spacer_model::{read_json, AnchorConfig, AnchorNet, AnchorSample, EvalMetrics};
+use spacer_nn::TinyAutoencoder;
+
 use crate::optim::{AdamW, AdamWParams};
 use crate::{Error, Result};
 
@@ -169,21 +166,6 @@ impl AnchorTrainConfig {
     }
 }
 
-/// One training scene reduced to what the metric sees.
-#[derive(Debug, Clone)]
-pub struct AnchorSample {
-    /// Sampled pixels' features, `pixels x dim`, row-major.
-    feats: Vec<f32>,
-    /// Each sampled pixel's terrain, as an index into the groups' terrains.
-    labels: Vec<u32>,
-    /// The context patches' mean features, `patches x dim`.
-    protos: Vec<f32>,
-    /// The patches grouped by terrain.
-    groups: TerrainGroups,
-    /// The [0, 1] cost of each terrain of the groups.
-    costs: Vec<f32>,
-}
-
 /// The training scenes of a config, reduced to [`AnchorSample`]s (scenes whose context leaves
 /// too few pixels are skipped). Deterministic in the config.
 pub fn build_anchor_samples(
@@ -196,68 +178,28 @@ pub fn build_anchor_samples(
     let bt = BradleyTerry::new(cfg.synth.beta)?;
     let mut out = Vec::with_capacity(cfg.scenes);
     for i in 0..cfg.scenes {
-        let scene = generate_scene(bank, &cfg.synth, cfg.seed, i as u64)
-            .map_err(|e| Error::Dataset(e.to_string()))?;
+        let scene = generate_scene(bank, &cfg.synth, cfg.seed, i as u64)?;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_a1c4);
         rng.set_stream(i as u64);
         let image = degrade(&scene.image, &cfg.degrade, &mut rng)?;
-        let latents = encode_image(vae, &image)?;
-        LatentGrid::covering(&latents, image.dimensions())?;
-        let (feats, _) = describe(vae, &image, &latents, &cfg.anchor.features, None)?;
-        let nodes = ContextNodes::of(&scene.context);
-        let estimate = infer_costs(&nodes.terrain_pairs, &bt, &InferenceConfig::default())?;
-        let unit = unit_costs(&estimate.terrains, &estimate.costs);
-        let groups = TerrainGroups::of(&nodes.patch_terrain);
-        let mut protos = Vec::new();
-        for patch in &nodes.patches {
-            let Patch::Rect {
-                x,
-                y,
-                width,
-                height,
-            } = patch
-            else {
-                return Err(Error::Dataset(
-                    "anchored training needs scene patches (patch_source \"scene\")".into(),
-                ));
-            };
-            protos.extend(feats.rect_mean(
-                *x as usize,
-                *y as usize,
-                *width as usize,
-                *height as usize,
-            ));
-        }
-        let costs: Vec<f32> = groups
-            .terrains
-            .iter()
-            .map(|t| unit.get(t).copied().unwrap_or(0.5))
-            .collect();
-        let labels = scene.labels.labels();
-        let eligible: Vec<(usize, u32)> = labels
-            .iter()
-            .enumerate()
-            .filter_map(|(p, &l)| groups.index_of(u32::from(l)).map(|k| (p, k as u32)))
-            .collect();
         on_scene(i);
-        if groups.terrains.len() < 2 || eligible.len() < cfg.pixels_per_scene / 4 {
-            continue;
-        }
-        let dim = feats.layout().dim();
-        let mut sample_feats = Vec::with_capacity(cfg.pixels_per_scene * dim);
-        let mut sample_labels = Vec::with_capacity(cfg.pixels_per_scene);
-        for _ in 0..cfg.pixels_per_scene {
-            let (p, k) = eligible[rng.gen_range(0..eligible.len())];
-            sample_feats.extend(feats.pixel(p));
-            sample_labels.push(k);
-        }
-        out.push(AnchorSample {
-            feats: sample_feats,
-            labels: sample_labels,
-            protos,
-            groups,
-            costs,
-        });
+        let labels: Vec<u32> = scene
+            .labels
+            .labels()
+            .iter()
+            .map(|&l| u32::from(l))
+            .collect();
+        let sample = AnchorSample::from_scene(
+            vae,
+            &image,
+            &scene.context,
+            &labels,
+            &bt,
+            &cfg.anchor.features,
+            cfg.pixels_per_scene,
+            &mut rng,
+        )?;
+        out.extend(sample);
     }
     Ok(out)
 }
@@ -295,33 +237,6 @@ fn degrade(image: &RgbImage, d: &Degrade, rng: &mut ChaCha8Rng) -> Result<RgbIma
             .to_rgb8();
     }
     Ok(img)
-}
-
-/// The loss of one scene: `(ce_weight * CE + cost_weight * |E[cost] - cost|, CE, cost error)`.
-fn scene_loss(
-    s: &AnchorSample,
-    metric: &Tensor,
-    dim: usize,
-    cfg: &AnchorTrainConfig,
-) -> Result<(Tensor, Tensor, Tensor)> {
-    let dev = Device::Cpu;
-    let n = s.labels.len();
-    let x = Tensor::from_slice(&s.feats, (n, dim), &dev)?;
-    let protos = Tensor::from_slice(&s.protos, (s.protos.len() / dim, dim), &dev)?;
-    let logits = s
-        .groups
-        .terrain_logits(&patch_logits(&x, &protos, metric)?)?;
-    let logp = candle_nn::ops::log_softmax(&logits, 1)?;
-    let labels = Tensor::from_slice(&s.labels, n, &dev)?;
-    let ce = logp.gather(&labels.unsqueeze(1)?, 1)?.mean_all()?.neg()?;
-    let k = s.costs.len();
-    let costs = Tensor::from_slice(&s.costs, (k, 1), &dev)?;
-    let expected = logp.exp()?.matmul(&costs)?.squeeze(1)?;
-    let truth: Vec<f32> = s.labels.iter().map(|&l| s.costs[l as usize]).collect();
-    let truth = Tensor::from_vec(truth, n, &dev)?;
-    let cost_err = (expected - truth)?.abs()?.mean_all()?;
-    let total = ((&ce * cfg.ce_weight)? + (&cost_err * cfg.cost_weight)?)?;
-    Ok((total, ce, cost_err))
 }
 
 /// What a validation of a network found: the score the checkpoint is chosen by (lower is
@@ -398,7 +313,11 @@ pub fn train_anchor(
 ) -> Result<AnchorTrainReport> {
     cfg.validate()?;
     if samples.is_empty() {
-        return Err(Error::Dataset("no usable training scenes".into()));
+        return Err(Error::Input(
+            "no usable training scenes: every scene's context named fewer than two terrains; \
+             raise the scene count or the context size"
+                .into(),
+        ));
     }
     std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
     let cfg_path = out.join("train_config.json");
@@ -412,6 +331,13 @@ pub fn train_anchor(
     let last = out.join(ANCHOR_LAST_DIR);
     let best_dir = out.join(ANCHOR_BEST_DIR);
     let dim = cfg.anchor.layout().dim();
+    if let Some(s) = samples.iter().find(|s| s.dim() != dim) {
+        return Err(Error::Config(format!(
+            "the training scenes have {}-value features but the config's layout has {dim}; \
+             build the samples with the same feature config",
+            s.dim()
+        )));
+    }
     let (net, mut state, opt_state) = match read_json::<AnchorTrainState>(&last.join("state.json"))
     {
         Ok(state) => {
@@ -468,7 +394,7 @@ pub fn train_anchor(
             val: Some(v),
             metrics,
         };
-        append_log(&log_path, &rec)?;
+        crate::log::append_jsonl(&log_path, &rec)?;
         log.push(rec);
     }
     while state.step < cfg.steps {
@@ -478,7 +404,7 @@ pub fn train_anchor(
         let (mut ce_sum, mut cost_sum) = (0f64, 0f64);
         for _ in 0..cfg.batch_scenes {
             let s = &samples[rng.gen_range(0..samples.len())];
-            let (l, ce, c) = scene_loss(s, var.as_tensor(), dim, cfg)?;
+            let (l, ce, c) = s.loss(var.as_tensor(), cfg.ce_weight, cfg.cost_weight)?;
             ce_sum += f64::from(ce.to_scalar::<f32>()?);
             cost_sum += f64::from(c.to_scalar::<f32>()?);
             total = Some(match total {
@@ -530,7 +456,7 @@ pub fn train_anchor(
                 val = v,
                 "anchored metric"
             );
-            append_log(&log_path, &rec)?;
+            crate::log::append_jsonl(&log_path, &rec)?;
             log.push(rec);
             sums = (0.0, 0.0, 0.0, 0);
             save_last(&last, &current, &opt, &state)?;
@@ -546,35 +472,19 @@ pub fn train_anchor(
 
 /// The latest network, optimiser and state, written to `<dir>.tmp` and renamed to `dir`.
 fn save_last(dir: &Path, net: &AnchorNet, opt: &AdamW, state: &AnchorTrainState) -> Result<()> {
-    let tmp = PathBuf::from(format!("{}.tmp", dir.display()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("remove", &tmp, e))?;
-    }
-    net.save(&tmp)?;
-    candle_core::safetensors::save(&opt.state_tensors(), tmp.join("optimizer.safetensors"))?;
-    let path = tmp.join("state.json");
-    let bytes = serde_json::to_vec_pretty(state).map_err(|source| Error::Json {
-        path: path.clone(),
-        source,
-    })?;
-    write_atomic(&path, &bytes)?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| Error::io("remove", dir, e))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(|e| Error::io("rename", &tmp, e))
-}
-
-fn append_log(path: &Path, rec: &AnchorLogRecord) -> Result<()> {
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .map_err(|e| Error::io("open", path, e))?;
-    let line = serde_json::to_string(rec).map_err(|source| Error::Json {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    writeln!(f, "{line}").map_err(|e| Error::io("write", path, e))
+    spacer_io::write_dir_atomic(dir, |tmp| -> Result<()> {
+        net.save(tmp)?;
+        spacer_model::save_safetensors_atomic(
+            &opt.state_tensors(),
+            &tmp.join("optimizer.safetensors"),
+        )?;
+        let path = tmp.join("state.json");
+        let bytes = serde_json::to_vec_pretty(state).map_err(|source| Error::Json {
+            path: path.clone(),
+            source,
+        })?;
+        Ok(write_atomic(&path, &bytes)?)
+    })
 }
 
 /// Scores a network on the first `n` scenes of a synthetic dataset folder (written by
@@ -586,12 +496,12 @@ pub fn evaluate_anchor(
     vae: &TinyAutoencoder,
     data: &Path,
     n: usize,
-) -> Result<crate::EvalMetrics> {
-    let ds = spacer_synth::Dataset::open(data).map_err(|e| Error::Dataset(e.to_string()))?;
+) -> Result<EvalMetrics> {
+    let ds = spacer_synth::Dataset::open(data)?;
     let bt = BradleyTerry::new(ds.manifest().config.beta)?;
-    let mut acc = crate::MetricAccumulator::default();
+    let mut acc = spacer_model::MetricAccumulator::default();
     for i in 0..n.min(ds.len()) {
-        let s = ds.get(i).map_err(|e| Error::Dataset(e.to_string()))?;
+        let s = ds.get(i)?;
         let costmap = net.costmap(vae, &s.image, &s.context, &bt)?;
         let labels: Vec<u32> = s.labels.iter().map(|&l| u32::from(l)).collect();
         let pairs: Vec<(u32, u32, f32)> = s

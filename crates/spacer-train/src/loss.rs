@@ -3,7 +3,7 @@
 use candle_core::{Device, Result, Tensor};
 use spacer_prefs::BradleyTerry;
 
-use crate::config::LossMode;
+use spacer_model::LossMode;
 
 /// One pair of a scene as the loss sees it: the two label ids and the strength.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -65,10 +65,10 @@ pub struct LossConfig {
     /// The Bradley-Terry model of the dataset (target gap `logit((alpha + 1) / 2) / beta`).
     pub bradley_terry: BradleyTerry,
     /// Weight of the auxiliary latent term (0: the paper's loss); see
-    /// [`crate::TrainConfig::latent_weight`].
+    /// [`spacer_model::TrainConfig::latent_weight`].
     pub latent_weight: f64,
     /// Weight of the auxiliary normalised-MAE term (0: the paper's loss); see
-    /// [`crate::TrainConfig::normalised_weight`].
+    /// [`spacer_model::TrainConfig::normalised_weight`].
     pub normalised_weight: f64,
 }
 
@@ -239,7 +239,7 @@ mod tests {
         let stray = vec![0.2f32, 0.2, 0.6, 1.0, 0.6, 0.2];
         let pred = candle_core::Var::from_vec(stray.clone(), (1, 2, 3), &dev)?;
         let n = normalised_mae(pred.as_tensor(), &target)?;
-        let want = crate::metrics::mae(&crate::metrics::normalize_min_max(&stray, &truth), &truth);
+        let want = spacer_model::mae(&spacer_model::normalize_min_max(&stray, &truth), &truth);
         assert!(
             (f64::from(n.to_scalar::<f32>()?) - want).abs() < 1e-4,
             "{n} vs {want}"

@@ -3,11 +3,11 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::backend::{ops_backend, OpsBackend};
-use super::conv::{weight_matrix, FrozenConv, TrainConv};
-use super::norm::GroupNormOp;
-use super::pointwise::{Activation, ActivationOp, Upsample2x};
-use super::stock;
+use crate::backend::{ops_backend, OpsBackend};
+use crate::conv::{weight_matrix, FrozenConv, TrainConv};
+use crate::norm::GroupNormOp;
+use crate::pointwise::{Activation, ActivationOp, Upsample2x};
+use crate::stock;
 
 /// Whether the fast kernels run now.
 fn fast() -> bool {
@@ -215,8 +215,8 @@ impl GroupNorm {
         };
         Ok((
             op,
-            super::cpu::to_vec(&self.weight)?,
-            super::cpu::to_vec(&self.bias)?,
+            crate::cpu::to_vec(&self.weight)?,
+            crate::cpu::to_vec(&self.bias)?,
         ))
     }
 }

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
-use crate::train::LogRecord;
+use crate::log::LogRecord;
 use crate::{Error, Result};
 
 const W: u32 = 900;

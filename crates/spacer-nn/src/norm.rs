@@ -3,7 +3,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::cpu::{storage_slice, tensor, with_slice};
+use crate::cpu::{storage_slice, tensor, with_slice};
 
 /// Group norm over NHWC `(n, h, w, c)`: arguments `(x, weight, bias)`.
 #[derive(Debug, Clone, Copy)]
@@ -182,7 +182,7 @@ impl CustomOp3 for GroupNormOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let c = gamma.dim(0)?;
-        let gamma_v = super::cpu::to_vec(gamma)?;
+        let gamma_v = crate::cpu::to_vec(gamma)?;
         let (dx, dgamma, dbeta) = with_slice(x, |xs| {
             with_slice(grad, |dy| self.backward_slice(xs, x.dims(), &gamma_v, dy))
         })???;

@@ -5,7 +5,7 @@ use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use spacer_model::{Error, TaesdVariant, TinyAutoencoder, VaeSearch, VaeWeights, REPO_VAE_DIR};
+use spacer_nn::{Error, TaesdVariant, TinyAutoencoder, VaeSearch, VaeWeights, REPO_VAE_DIR};
 
 use crate::fixtures::{textures_dir, vae_dir, workspace_root};
 
@@ -53,7 +53,7 @@ fn taef2_reconstructs_a_photo_above_22_db() {
 fn checksums_match_the_upstream_files() {
     let dir = vae_dir();
     for name in ["taef2_encoder.pth", "taef2_decoder.pth"] {
-        let sha = spacer_model::sha256_file(&dir.join(name)).expect("hash");
+        let sha = spacer_nn::sha256_file(&dir.join(name)).expect("hash");
         assert_eq!(sha.len(), 64);
     }
     // `from_dir` verifies the known checksums; a copy with one byte changed must be refused.
@@ -182,10 +182,10 @@ fn the_repository_copy_is_found_from_a_folder_below_it() {
     let copy = copy_weights(&tmp.path().join(REPO_VAE_DIR));
     let below = tmp.path().join("crates/some-crate/src");
     std::fs::create_dir_all(&below).expect("mkdir");
-    assert_eq!(spacer_model::repo_vae_dir(Some(&below)), Some(copy));
+    assert_eq!(spacer_nn::repo_vae_dir(Some(&below)), Some(copy));
     // Outside any clone, the workspace this crate was built in has one.
     let outside = tempfile::tempdir().expect("tempdir");
-    let built_in = spacer_model::repo_vae_dir(Some(outside.path())).expect("built-in copy");
+    let built_in = spacer_nn::repo_vae_dir(Some(outside.path())).expect("built-in copy");
     assert_eq!(
         canonical(&built_in),
         canonical(&workspace_root().join(REPO_VAE_DIR))
@@ -210,7 +210,7 @@ fn without_flag_or_environment_the_repository_copy_is_used() {
         .resolve(TaesdVariant::Taef2)
         .expect("repository copy");
     assert_eq!(canonical(found.encoder()), want);
-    if std::env::var_os(spacer_model::VAE_DIR_ENV).is_none() {
+    if std::env::var_os(spacer_nn::VAE_DIR_ENV).is_none() {
         let found = VaeWeights::resolve(None).expect("repository copy");
         assert_eq!(canonical(found.encoder()), want);
     }
@@ -223,7 +223,7 @@ fn a_truncated_file_is_reported_with_both_checksums() {
     let enc = dir.join("taef2_encoder.pth");
     let bytes = std::fs::read(&enc).expect("read");
     std::fs::write(&enc, &bytes[..bytes.len() / 2]).expect("truncate");
-    let found = spacer_model::sha256_file(&enc).expect("hash");
+    let found = spacer_nn::sha256_file(&enc).expect("hash");
     let err = VaeWeights::from_dir(&dir, TaesdVariant::Taef2).expect_err("truncated file");
     let msg = err.to_string();
     assert!(matches!(err, Error::WeightsCorrupt { .. }), "{msg}");

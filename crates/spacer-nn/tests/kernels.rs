@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use spacer_model::{
+use spacer_nn::{
     bf16_supported, relu, silu, upsample_nearest2x, with_frozen_precision, with_ops_backend,
     Conv2d, Conv2dConfig, FrozenPrecision, Grad, GroupNorm, OpsBackend, TaesdVariant,
     TinyAutoencoder, VaeWeights,
@@ -382,9 +382,9 @@ fn both_taef2_halves_run_fused_and_equal_their_layers() {
 
 #[test]
 fn flush_to_zero_flushes_denormals() {
-    spacer_model::set_flush_to_zero();
+    spacer_nn::set_flush_to_zero();
     if cfg!(target_arch = "x86_64") {
-        assert!(spacer_model::flush_to_zero_enabled());
+        assert!(spacer_nn::flush_to_zero_enabled());
         let tiny = std::hint::black_box(f32::MIN_POSITIVE);
         assert_eq!(
             std::hint::black_box(tiny * 0.5),

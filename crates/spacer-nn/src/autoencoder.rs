@@ -11,8 +11,8 @@ use std::path::Path;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{Conv2d, Conv2dConfig, FrozenNet, FrozenStep, Grad, GroupNorm};
-use crate::weights::VaeWeights;
+use crate::weights::{TaesdVariant, VaeWeights};
+use crate::{Conv2d, Conv2dConfig, FrozenNet, FrozenStep, Grad, GroupNorm};
 use crate::{Error, Result};
 
 /// Channel width of every hidden layer of the TAESD family.
@@ -23,61 +23,6 @@ const POOL_GROUPS: usize = 4;
 const GN_EPS: f64 = 1e-5;
 /// Total down-sampling factor between images and latents.
 pub const LATENT_SCALE: usize = 8;
-
-/// Which member of the TAESD family.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum TaesdVariant {
-    /// Stable Diffusion 1/2/XL latent space: 4 channels.
-    Taesd,
-    /// Stable Diffusion 3 latent space: 16 channels.
-    Taesd3,
-    /// FLUX.1 latent space: 16 channels.
-    Taef1,
-    /// FLUX.2 latent space: 32 channels, mid blocks with the group-norm branch.
-    Taef2,
-}
-
-impl TaesdVariant {
-    /// Latent channels of this variant.
-    pub fn latent_channels(self) -> usize {
-        match self {
-            Self::Taesd => 4,
-            Self::Taesd3 | Self::Taef1 => 16,
-            Self::Taef2 => 32,
-        }
-    }
-
-    /// Whether the blocks at latent resolution carry the group-norm "pool" branch.
-    pub fn midblock_group_norm(self) -> bool {
-        matches!(self, Self::Taef2)
-    }
-
-    /// File-name stem used upstream (`taef2` -> `taef2_encoder.pth`).
-    pub fn file_stem(self) -> &'static str {
-        match self {
-            Self::Taesd => "taesd",
-            Self::Taesd3 => "taesd3",
-            Self::Taef1 => "taef1",
-            Self::Taef2 => "taef2",
-        }
-    }
-}
-
-impl std::str::FromStr for TaesdVariant {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "taesd" => Ok(Self::Taesd),
-            "taesd3" => Ok(Self::Taesd3),
-            "taef1" => Ok(Self::Taef1),
-            "taef2" => Ok(Self::Taef2),
-            other => Err(Error::Config(format!(
-                "unknown autoencoder variant {other:?}; expected taesd, taesd3, taef1 or taef2"
-            ))),
-        }
-    }
-}
 
 /// `conv(i, o)` of taesd.py: 3x3, padding 1.
 fn conv3(

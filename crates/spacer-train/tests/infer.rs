@@ -1,8 +1,9 @@
 //! Inference: loading a checkpoint, any image size, rectangle and file patches, the context refinement, test-time views, the multi-scale tiling without seams.
 
 use image::RgbImage;
-use spacer_model::{Costmap, HeadKind, MultiscaleConfig, RefineConfig, Spacer, TrainJob, View};
+use spacer_model::{Costmap, HeadKind, MultiscaleConfig, RefineConfig, Spacer, View};
 use spacer_prefs::{Patch, PreferenceContext, ScaledPreference};
+use spacer_train::TrainJob;
 
 use crate::fixtures::{textures_dir, tiny_dataset, tiny_train, vae, vae_weights};
 
@@ -22,7 +23,7 @@ fn tiny_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
         stop_at: None,
         progress: false,
     };
-    let report = spacer_model::train_on_datasets(&job, &vae()).expect("tiny training");
+    let report = spacer_train::train_on_datasets(&job, &vae()).expect("tiny training");
     report.final_checkpoint.expect("final checkpoint")
 }
 

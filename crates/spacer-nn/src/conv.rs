@@ -12,11 +12,11 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::bf16::{
+use crate::bf16::{
     as_halves, as_halves_mut, bf16_supported, frozen_precision, gemm_bf16_words, left_layout,
     round_to_words, with_left_buffer, FrozenPrecision, PackedBf16,
 };
-use super::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
+use crate::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
 
 /// Output pixels per tile: keeps a 3x3x64 column tile (256 x 576 floats, 590 kB) in L2.
 const TILE: usize = 256;

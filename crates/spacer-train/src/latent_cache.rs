@@ -1,15 +1,17 @@
 //! Frozen-encoder latents of a synthetic dataset (scene images and context patches), computed once and cached on disk in safetensors, keyed by the dataset's checksum.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
 use sha2::{Digest, Sha256};
-use spacer_prefs::{Patch, PreferenceContext};
+use spacer_prefs::PreferenceContext;
 use spacer_synth::Dataset;
 
-use crate::autoencoder::TinyAutoencoder;
+use spacer_model::{encode_images, patch_image, save_safetensors_atomic};
+use spacer_nn::TinyAutoencoder;
+
 use crate::loss::LossPair;
 use crate::{Error, Result};
 
@@ -84,78 +86,6 @@ pub struct LatentSet {
     pub key: String,
 }
 
-/// An RGB image as a `(1, h, w, 3)` NHWC tensor in [0, 1].
-pub fn image_to_tensor(image: &RgbImage, device: &Device) -> candle_core::Result<Tensor> {
-    let (w, h) = image.dimensions();
-    let data: Vec<f32> = image
-        .as_raw()
-        .iter()
-        .map(|&v| f32::from(v) / 255.0)
-        .collect();
-    Tensor::from_vec(data, (1, h as usize, w as usize, 3), device)
-}
-
-/// The patch image of `patch`: a rectangle cropped from `image` or a file, resized to
-/// `side x side` (bilinear).
-pub fn patch_image(patch: &Patch, image: &RgbImage, side: u32) -> Result<RgbImage> {
-    let crop = match patch {
-        Patch::Rect {
-            x,
-            y,
-            width,
-            height,
-        } => {
-            let (iw, ih) = image.dimensions();
-            if *width == 0
-                || *height == 0
-                || x.saturating_add(*width) > iw
-                || y.saturating_add(*height) > ih
-            {
-                return Err(Error::Input(format!(
-                    "patch rectangle x={x} y={y} {width}x{height} lies outside the {iw}x{ih} image"
-                )));
-            }
-            image::imageops::crop_imm(image, *x, *y, *width, *height).to_image()
-        }
-        Patch::File { path } => image::open(path)
-            .map_err(|source| Error::Image {
-                path: path.clone(),
-                source,
-            })?
-            .to_rgb8(),
-    };
-    if crop.dimensions() == (side, side) {
-        Ok(crop)
-    } else {
-        Ok(image::imageops::resize(
-            &crop,
-            side,
-            side,
-            image::imageops::FilterType::Triangle,
-        ))
-    }
-}
-
-/// Encodes images (all the same size) with the frozen encoder, `chunk` at a time:
-/// `(n, h / 8, w / 8, c)`.
-pub fn encode_images(
-    vae: &TinyAutoencoder,
-    images: &[RgbImage],
-    chunk: usize,
-    device: &Device,
-) -> Result<Tensor> {
-    let mut out = Vec::new();
-    for part in images.chunks(chunk.max(1)) {
-        let ts = part
-            .iter()
-            .map(|im| image_to_tensor(im, device))
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let batch = Tensor::cat(&ts, 0)?;
-        out.push(vae.encode(&batch)?.detach());
-    }
-    Ok(Tensor::cat(&out, 0)?)
-}
-
 /// The cache key of a dataset: sha256 of its manifest, the scene limit, the patch side and the
 /// cache layout version.
 pub fn dataset_key(dataset: &Dataset, max_scenes: usize, patch_px: u32) -> Result<String> {
@@ -202,7 +132,7 @@ pub(crate) fn scene_record(
 fn check_context(index: usize, ctx: &PreferenceContext) -> Result<()> {
     for (j, p) in ctx.pairs.iter().enumerate() {
         if p.preferred_terrain.is_none() || p.other_terrain.is_none() {
-            return Err(Error::Dataset(format!(
+            return Err(Error::UnusableDataset(format!(
                 "sample {index} pair {j} has no terrain ids; training needs them for the loss"
             )));
         }
@@ -222,7 +152,7 @@ pub fn load_or_build(
 ) -> Result<LatentSet> {
     let n = max_scenes.map_or(dataset.len(), |m| m.min(dataset.len()));
     if n == 0 {
-        return Err(Error::Dataset(format!(
+        return Err(Error::UnusableDataset(format!(
             "dataset {} has no samples",
             dataset.dir().display()
         )));
@@ -234,7 +164,7 @@ pub fn load_or_build(
     // The supervision is read back from the dataset every time (cheap); latents are cached.
     let mut samples = Vec::with_capacity(n);
     for i in 0..n {
-        let s = dataset.get(i).map_err(|e| Error::Dataset(e.to_string()))?;
+        let s = dataset.get(i)?;
         check_context(i, &s.context)?;
         samples.push(s);
     }
@@ -368,7 +298,7 @@ pub fn attach_target_latents(
     tracing::info!(scenes = n, "encoding the target costmaps once");
     let z = encode_target_costmaps(&set.scenes, vae, &device)?;
     if z.dims() != set.image_latents.dims() {
-        return Err(Error::Dataset(format!(
+        return Err(Error::UnusableDataset(format!(
             "target latents {:?} do not match the image latents {:?}: scenes differ in size",
             z.dims(),
             set.image_latents.dims()
@@ -382,29 +312,4 @@ pub fn attach_target_latents(
     }
     set.target_latents = Some(z);
     Ok(())
-}
-
-/// Writes tensors to `path` through a temporary file in the same directory and a rename.
-pub(crate) fn save_safetensors_atomic(
-    tensors: &HashMap<String, Tensor>,
-    path: &Path,
-) -> Result<()> {
-    let tmp = tmp_path(path);
-    candle_core::safetensors::save(tensors, &tmp)?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io("rename", path, e))
-}
-
-/// Writes bytes to `path` atomically (temporary file + rename).
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io("write", &tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io("rename", path, e))
-}
-
-fn tmp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
 }

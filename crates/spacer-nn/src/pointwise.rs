@@ -3,7 +3,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::cpu::storage_slice;
+use crate::cpu::storage_slice;
 
 /// Elements per parallel chunk of the elementwise ops.
 const CHUNK: usize = 1 << 14;

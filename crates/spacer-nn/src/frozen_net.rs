@@ -19,13 +19,13 @@ use std::sync::{Arc, Mutex};
 use candle_core::{CpuStorage, CustomOp1, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::backend::{ops_backend, OpsBackend};
-use super::bf16::{frozen_precision, with_frozen_precision, FrozenPrecision};
-use super::conv::FrozenConv;
-use super::cpu::{storage_slice, tensor, with_slice};
-use super::layers::{relu, upsample_nearest2x, Conv2d, GroupNorm};
-use super::norm::GroupNormOp;
-use super::pointwise::{down2_sum_slice, relu_grad_in_place, relu_in_place, upsample2x_slice};
+use crate::backend::{ops_backend, OpsBackend};
+use crate::bf16::{frozen_precision, with_frozen_precision, FrozenPrecision};
+use crate::conv::FrozenConv;
+use crate::cpu::{storage_slice, tensor, with_slice};
+use crate::layers::{relu, upsample_nearest2x, Conv2d, GroupNorm};
+use crate::norm::GroupNormOp;
+use crate::pointwise::{down2_sum_slice, relu_grad_in_place, relu_in_place, upsample2x_slice};
 
 /// Elements per parallel chunk of the in-place adds and scales.
 const CHUNK: usize = 1 << 14;
@@ -381,9 +381,9 @@ mod tests {
     use candle_core::{DType, Device, Tensor, Var};
     use candle_nn::VarBuilder;
 
-    use super::super::backend::with_ops_backend;
-    use super::super::layers::{Conv2dConfig, Grad};
     use super::*;
+    use crate::backend::with_ops_backend;
+    use crate::layers::{Conv2dConfig, Grad};
 
     fn seeded(shape: &[usize], seed: u64, scale: f32) -> Tensor {
         let n: usize = shape.iter().product();

@@ -5,15 +5,15 @@ use std::time::Instant;
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 
-use super::{
+use spacer_nn::TinyAutoencoder;
+use spacer_nn::{
     bf16_supported, relu, silu, upsample_nearest2x, with_frozen_precision, with_ops_backend,
     Conv2d, Conv2dConfig, FrozenPrecision, Grad, GroupNorm, OpsBackend,
 };
-use crate::TinyAutoencoder;
 
 /// What to run.
 #[derive(Debug, Clone, Copy)]
-pub struct BenchConfig {
+pub(crate) struct BenchConfig {
     /// Batch size.
     pub batch: usize,
     /// Image side in pixels (latents are 1/8 of it); a multiple of 8.
@@ -26,7 +26,7 @@ pub struct BenchConfig {
 
 /// One workload's median times in milliseconds.
 #[derive(Debug, Clone, Default)]
-pub struct BenchRow {
+pub(crate) struct BenchRow {
     /// Workload name (the same names as `scripts/bench_torch.py`).
     pub name: String,
     /// Floating-point work in GFLOP, where counted (convolutions).
@@ -121,12 +121,16 @@ impl Module for LatentStack {
 }
 
 /// Times every workload under the fast backend (and the stock one if asked).
-pub fn bench_train_step(vae: &TinyAutoencoder, a: &BenchConfig) -> crate::Result<Vec<BenchRow>> {
+pub(crate) fn bench_train_step(
+    vae: &TinyAutoencoder,
+    a: &BenchConfig,
+) -> anyhow::Result<Vec<BenchRow>> {
     if !a.size.is_multiple_of(8) || a.size == 0 || a.batch == 0 {
-        return Err(crate::Error::Config(format!(
+        return Err(anyhow::anyhow!(
             "bench: size {} must be a positive multiple of 8 and batch {} positive",
-            a.size, a.batch
-        )));
+            a.size,
+            a.batch
+        ));
     }
     let (b, s, l) = (a.batch, a.size, a.size / 8);
 
@@ -288,7 +292,7 @@ pub fn bench_train_step(vae: &TinyAutoencoder, a: &BenchConfig) -> crate::Result
 }
 
 /// The Markdown table of the rows: times, conv GFLOP/s, fast / PyTorch f32 and stock / fast ratios.
-pub fn format_bench_table(rows: &[BenchRow]) -> String {
+pub(crate) fn format_bench_table(rows: &[BenchRow]) -> String {
     let ms = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
     let gf = |g: Option<f64>, t: Option<f64>| match (g, t) {
         (Some(g), Some(t)) => format!(" ({:.0} GFLOP/s)", g / (t / 1e3)),

@@ -3,7 +3,7 @@
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, Criterion};
-use spacer_model::{
+use spacer_nn::{
     with_ops_backend, Conv2d, Conv2dConfig, Grad, OpsBackend, TaesdVariant, TinyAutoencoder,
     VaeSearch,
 };
@@ -38,7 +38,7 @@ fn check_same(what: &str, f: impl Fn() -> Tensor) {
 }
 
 fn conv(c: &mut Criterion) {
-    spacer_model::init_threads(None).ok();
+    spacer_nn::init_threads(None).ok();
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let conv = Conv2d::new(vb, 64, 64, Conv2dConfig::same(3), Grad::Trainable).expect("conv");

@@ -1,0 +1,70 @@
+//! Training the context-anchored metric: the loss falls, and a resumed run is bit-identical.
+
+use spacer_model::AnchorNet;
+use spacer_synth::procedural_bank;
+use spacer_train::AnchorTrainConfig;
+
+use crate::fixtures::vae;
+
+fn tiny_config(steps: u64) -> AnchorTrainConfig {
+    let mut cfg = AnchorTrainConfig {
+        scenes: 6,
+        pixels_per_scene: 256,
+        steps,
+        batch_scenes: 2,
+        val_every: 5,
+        lr: 0.05,
+        ..AnchorTrainConfig::default()
+    };
+    cfg.synth.size_px = 64;
+    cfg.synth.patch_size_px = 16;
+    cfg.synth.k_max = 3;
+    cfg
+}
+
+#[test]
+fn anchored_training_lowers_the_loss_and_resumes_bit_identical() {
+    let vae = vae();
+    let bank = procedural_bank(128, 3).expect("procedural bank");
+    let cfg = tiny_config(20);
+    let samples =
+        spacer_train::build_anchor_samples(&vae, &bank, &cfg, |_| {}).expect("training scenes");
+    assert!(samples.len() >= 3, "{} usable scenes", samples.len());
+    // A stand-in validation: the metric's squared norm, so that the kept checkpoint is
+    // determined by the weights alone; one further figure rides along into the log.
+    let mut validate = |net: &AnchorNet| -> spacer_train::Result<spacer_train::Validation> {
+        let norm = f64::from(net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?);
+        let mut v = spacer_train::Validation::from(norm);
+        v.metrics.insert("norm".into(), norm);
+        Ok(v)
+    };
+    let whole = tempfile::tempdir().expect("tmp");
+    let report =
+        spacer_train::train_anchor(&samples, &cfg, whole.path(), &mut validate).expect("training");
+    let first = report
+        .log
+        .iter()
+        .find(|r| r.loss.is_finite())
+        .expect("a logged loss");
+    let last = report.log.last().expect("log");
+    assert!(
+        last.loss < first.loss,
+        "loss {:.4} at step {} -> {:.4} at step {}",
+        first.loss,
+        first.step,
+        last.loss,
+        last.step
+    );
+
+    let split = tempfile::tempdir().expect("tmp");
+    spacer_train::train_anchor(&samples, &tiny_config(10), split.path(), &mut validate)
+        .expect("first half");
+    spacer_train::train_anchor(&samples, &cfg, split.path(), &mut validate).expect("resumed");
+    let a = AnchorNet::load(&whole.path().join(spacer_train::ANCHOR_LAST_DIR)).expect("whole");
+    let b = AnchorNet::load(&split.path().join(spacer_train::ANCHOR_LAST_DIR)).expect("split");
+    assert_eq!(
+        a.metric().to_vec2::<f32>().expect("a"),
+        b.metric().to_vec2::<f32>().expect("b"),
+        "a resumed run ends where an uninterrupted one does"
+    );
+}
