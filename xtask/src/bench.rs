@@ -20,6 +20,9 @@ pub(crate) struct Args {
 enum What {
     /// Per-op, decoder and training-step times: candle stock vs fast vs PyTorch.
     TrainStep(TrainStepArgs),
+    /// Inference times and peak memory per image side: encoder (whole, tiled), the default
+    /// pipeline, nearest patch.
+    Infer(crate::bench_infer::InferArgs),
 }
 
 #[derive(clap::Args)]
@@ -47,6 +50,7 @@ struct TrainStepArgs {
 pub(crate) fn run(args: Args) -> Result<()> {
     match args.what {
         What::TrainStep(a) => train_step(a),
+        What::Infer(a) => crate::bench_infer::run(a),
     }
 }
 

@@ -2,6 +2,7 @@
 //! arguments and calls into the libraries, so that tests and benches run the same code.
 
 mod bench;
+mod bench_infer;
 mod bench_train_step;
 mod demo;
 mod eval;

@@ -2,25 +2,41 @@
 
 use serde::{Deserialize, Serialize};
 
-/// The paper's normalisation: maps the predicted costmap affinely so that its lowest and highest
-/// costs equal the ground truth's lowest and highest. A flat prediction maps to the ground
-/// truth's mean.
+/// The paper's normalisation, the one rule every score of the project uses: maps the
+/// prediction affinely so that its lowest and highest cost, over the pixels where both it and
+/// the ground truth are finite, equal the ground truth's lowest and highest there.
+///
+/// Pixels where the ground truth is undefined (`NaN`, ignored classes) go through the same map.
+/// A flat prediction carries no ordering: it becomes the middle of the ground truth's range.
+/// With no finite ground truth at all the prediction is returned unchanged.
+///
+/// # Panics
+/// When the two costmaps differ in length.
 pub fn normalize_min_max(pred: &[f32], truth: &[f32]) -> Vec<f32> {
-    let (pmin, pmax) = min_max(pred);
-    let (tmin, tmax) = min_max(truth);
-    if (pmax - pmin).is_nan() || pmax - pmin <= 1e-9 {
-        let mean = truth.iter().map(|&v| f64::from(v)).sum::<f64>() / truth.len().max(1) as f64;
-        return vec![mean as f32; pred.len()];
+    assert_eq!(pred.len(), truth.len(), "costmaps of different sizes");
+    let (mut pmin, mut pmax) = (f32::INFINITY, f32::NEG_INFINITY);
+    let (mut tmin, mut tmax) = (f32::INFINITY, f32::NEG_INFINITY);
+    for (&p, &t) in pred.iter().zip(truth) {
+        if p.is_finite() && t.is_finite() {
+            pmin = pmin.min(p);
+            pmax = pmax.max(p);
+            tmin = tmin.min(t);
+            tmax = tmax.max(t);
+        }
     }
-    let scale = (tmax - tmin) / (pmax - pmin);
-    pred.iter().map(|&p| tmin + (p - pmin) * scale).collect()
-}
-
-fn min_max(v: &[f32]) -> (f32, f32) {
-    v.iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &x| {
-            (lo.min(x), hi.max(x))
+    if !tmin.is_finite() {
+        return pred.to_vec();
+    }
+    let range = pmax - pmin;
+    pred.iter()
+        .map(|&p| {
+            if range > 1e-12 && p.is_finite() {
+                tmin + (p - pmin) / range * (tmax - tmin)
+            } else {
+                0.5 * (tmin + tmax)
+            }
         })
+        .collect()
 }
 
 /// Mean of `costs` over the pixels whose label is `label`; `None` when there are none.

@@ -323,7 +323,7 @@ pub fn encode_image(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
         }
     }
     let t = Tensor::from_vec(data, (1, ph, pw, 3), &Device::Cpu)?;
-    Ok(vae.encode(&t)?)
+    Ok(vae.encode_tiled(&t, spacer_nn::EncodeTiles::default())?)
 }
 
 /// Bilinear upsampling of a latent-cell grid `w x h` (values at cell centres, one cell per 8x8

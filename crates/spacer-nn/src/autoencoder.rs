@@ -15,6 +15,27 @@ use crate::weights::{TaesdVariant, VaeWeights};
 use crate::{Conv2d, Conv2dConfig, FrozenNet, FrozenStep, Grad, GroupNorm};
 use crate::{Error, Result};
 
+/// How [`TinyAutoencoder::encode_tiled`] cuts an image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EncodeTiles {
+    /// Side of a tile in latent cells (8 pixels each).
+    pub cells: usize,
+    /// Context encoded around each tile, in latent cells, on every side.
+    pub halo_cells: usize,
+}
+
+impl Default for EncodeTiles {
+    /// 128-cell (1,024-pixel) tiles with a 16-cell (128-pixel) halo: an image up to 1,024
+    /// pixels a side is encoded whole, a larger one with a working set of about one 1,280-pixel
+    /// tile (`docs/KERNELS.md`, "Tiled encoding").
+    fn default() -> Self {
+        Self {
+            cells: 128,
+            halo_cells: 16,
+        }
+    }
+}
+
 /// Channel width of every hidden layer of the TAESD family.
 const HIDDEN: usize = 64;
 /// Groups of the mid-block group norm (PyTorch `nn.GroupNorm(4, 4 * c)`).
@@ -258,6 +279,48 @@ impl TinyAutoencoder {
             )
         }
         self.encoder.forward(images)
+    }
+
+    /// [`Self::encode`] one tile at a time, so that memory is bounded by one tile's working set
+    /// instead of the whole image's.
+    ///
+    /// The latent grid is cut into tiles of `tile.cells` cells a side; each is encoded from its
+    /// pixels plus `tile.halo_cells` cells of context on every side (clipped at the image's
+    /// border), and only its own cells are kept. Inside the halo every convolution sees the
+    /// pixels the whole-image encoder sees; what differs is the group norm of taef2's mid
+    /// blocks, whose statistics are the tile's rather than the image's, and receptive fields
+    /// wider than the halo. An image that fits in one tile is encoded whole, bit-identical to
+    /// [`Self::encode`].
+    pub fn encode_tiled(&self, images: &Tensor, tile: EncodeTiles) -> candle_core::Result<Tensor> {
+        let (_, h, w, _) = images.dims4()?;
+        let (lh, lw) = (h / LATENT_SCALE, w / LATENT_SCALE);
+        let cells = tile.cells.max(1);
+        if lh <= cells && lw <= cells {
+            return self.encode(images);
+        }
+        let halo = tile.halo_cells;
+        let mut rows = Vec::new();
+        for y0 in (0..lh).step_by(cells) {
+            let y1 = (y0 + cells).min(lh);
+            let (a0, a1) = (y0.saturating_sub(halo), (y1 + halo).min(lh));
+            let mut row = Vec::new();
+            for x0 in (0..lw).step_by(cells) {
+                let x1 = (x0 + cells).min(lw);
+                let (b0, b1) = (x0.saturating_sub(halo), (x1 + halo).min(lw));
+                let crop = images
+                    .narrow(1, a0 * LATENT_SCALE, (a1 - a0) * LATENT_SCALE)?
+                    .narrow(2, b0 * LATENT_SCALE, (b1 - b0) * LATENT_SCALE)?
+                    .contiguous()?;
+                let z = self.encode(&crop)?;
+                row.push(
+                    z.narrow(1, y0 - a0, y1 - y0)?
+                        .narrow(2, x0 - b0, x1 - x0)?
+                        .contiguous()?,
+                );
+            }
+            rows.push(Tensor::cat(&row, 2)?);
+        }
+        Tensor::cat(&rows, 1)
     }
 
     /// Latents `(b, h, w, latent_channels)` -> images `(b, 8h, 8w, 3)`, about [0, 1] (not clamped,

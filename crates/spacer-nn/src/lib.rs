@@ -21,7 +21,7 @@ mod stock;
 mod threads;
 mod weights;
 
-pub use autoencoder::{TinyAutoencoder, LATENT_SCALE};
+pub use autoencoder::{EncodeTiles, TinyAutoencoder, LATENT_SCALE};
 pub use backend::{ops_backend, set_ops_backend, with_ops_backend, OpsBackend, STOCK_OPS_ENV};
 pub use bf16::{
     bf16_supported, frozen_precision, set_frozen_precision, with_frozen_precision, FrozenPrecision,

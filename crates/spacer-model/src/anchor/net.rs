@@ -51,6 +51,14 @@ pub struct AnchorConfig {
     pub init_chroma_scale: f32,
     /// Half-width of the box that smooths the final costmap (0: none).
     pub smooth_radius_px: u32,
+    /// Multiplies the assignment logits at inference (1: as trained; above 1 each pixel's
+    /// assignment concentrates on its nearest terrain).
+    #[serde(default = "default_sharpness")]
+    pub sharpness: f32,
+}
+
+fn default_sharpness() -> f32 {
+    1.0
 }
 
 fn default_chroma_scale() -> f32 {
@@ -66,6 +74,7 @@ impl Default for AnchorConfig {
             init_scales: [7.0, 10.0, 5.0],
             init_chroma_scale: default_chroma_scale(),
             smooth_radius_px: 0,
+            sharpness: default_sharpness(),
         }
     }
 }
@@ -77,6 +86,12 @@ impl AnchorConfig {
             return Err(Error::Config(format!(
                 "anchor config version {} is not supported (expected {ANCHOR_CONFIG_VERSION})",
                 self.version
+            )));
+        }
+        if !self.sharpness.is_finite() || self.sharpness <= 0.0 {
+            return Err(Error::Config(format!(
+                "anchor sharpness {} must be a positive number",
+                self.sharpness
             )));
         }
         if self.latent_dim == 0 {
@@ -293,7 +308,10 @@ impl AnchorNet {
             let y1 = (y0 + rows).min(fh);
             let x = Tensor::from_vec(feats.rows(y0, y1), ((y1 - y0) * fw, dim), &Device::Cpu)?;
             let e = x.matmul(&self.metric.t()?)?;
-            let logits = groups.terrain_logits(&embedded_logits(&e, &p)?)?;
+            let mut logits = groups.terrain_logits(&embedded_logits(&e, &p)?)?;
+            if self.config.sharpness != 1.0 {
+                logits = (logits * f64::from(self.config.sharpness))?;
+            }
             let prob = candle_nn::ops::softmax_last_dim(&logits)?;
             costs.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
         }
