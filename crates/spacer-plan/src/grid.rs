@@ -335,6 +335,17 @@ impl CostGrid {
         Ok(grid)
     }
 
+    /// The float32 `.npy` file [`CostGrid::save_npy`] writes, in memory.
+    pub fn npy_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        // Writing into a Vec fails only for a header above 65535 bytes, which two numbers
+        // cannot make.
+        if npy::write_npy_f32(&mut out, self.height, self.width, &self.costs).is_err() {
+            out.clear();
+        }
+        out
+    }
+
     /// Saves as float32 `.npy` (`+inf` for impassable cells), atomically.
     pub fn save_npy(&self, path: &Path) -> Result<()> {
         write_atomic(path, |f| {

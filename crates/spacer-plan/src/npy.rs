@@ -26,7 +26,12 @@ pub(crate) fn write_npy_f32(
     let header_len = dict.len() + padding + 1;
     let header_len_u16 = u16::try_from(header_len)
         .map_err(|_| std::io::Error::other("npy header longer than 65535 bytes"))?;
-    let mut buf = Vec::with_capacity(unpadded + padding + data.len() * 4);
+    let data_len = height
+        .checked_mul(width)
+        .filter(|&n| n == data.len())
+        .and_then(|n| n.checked_mul(4))
+        .ok_or_else(|| std::io::Error::other("npy shape does not match the data"))?;
+    let mut buf = Vec::with_capacity(unpadded + padding + data_len);
     buf.extend_from_slice(MAGIC);
     buf.extend_from_slice(&[1, 0]);
     buf.extend_from_slice(&header_len_u16.to_le_bytes());
@@ -48,7 +53,7 @@ pub(crate) fn read_npy_2d(bytes: &[u8]) -> Result<Array2, String> {
         return Err("missing the \\x93NUMPY magic bytes".into());
     }
     let major = bytes[6];
-    let (header_len, header_start) = match major {
+    let (header_len, header_start): (usize, usize) = match major {
         1 => (usize::from(u16::from_le_bytes([bytes[8], bytes[9]])), 10),
         2 | 3 => {
             if bytes.len() < 12 {
@@ -59,7 +64,9 @@ pub(crate) fn read_npy_2d(bytes: &[u8]) -> Result<Array2, String> {
         }
         v => return Err(format!("unsupported npy version {v}")),
     };
-    let data_start = header_start + header_len;
+    let data_start = header_start
+        .checked_add(header_len)
+        .ok_or("header length overflows")?;
     let Some(header_bytes) = bytes.get(header_start..data_start) else {
         return Err("truncated header".into());
     };
@@ -100,12 +107,16 @@ pub(crate) fn read_npy_2d(bytes: &[u8]) -> Result<Array2, String> {
             "array has shape {dims:?}; a costmap must be 2-D (height, width)"
         ));
     };
-    let n = height.checked_mul(width).ok_or("shape overflows")?;
-    let payload = &bytes[data_start..];
-    if payload.len() != n * width_bytes {
+    let n = height
+        .checked_mul(width)
+        .ok_or_else(|| format!("shape ({height}, {width}) overflows; the header is damaged"))?;
+    let expected = n
+        .checked_mul(width_bytes)
+        .ok_or_else(|| format!("shape ({height}, {width}) overflows; the header is damaged"))?;
+    let payload = bytes.get(data_start..).unwrap_or_default();
+    if payload.len() != expected {
         return Err(format!(
-            "expected {} data bytes for shape ({height}, {width}), found {}",
-            n * width_bytes,
+            "expected {expected} data bytes for shape ({height}, {width}), found {}",
             payload.len()
         ));
     }
@@ -123,10 +134,12 @@ pub(crate) fn read_npy_2d(bytes: &[u8]) -> Result<Array2, String> {
         })
         .collect();
     if fortran {
+        // `n` values arrived (checked above), so every index below is under `n`.
         let mut row_major = vec![0.0; n];
-        for x in 0..width {
-            for y in 0..height {
-                row_major[y * width + x] = values[x * height + y];
+        for (i, &v) in values.iter().enumerate() {
+            let (x, y) = (i / height, i % height);
+            if let Some(slot) = row_major.get_mut(y * width + x) {
+                *slot = v;
             }
         }
         values = row_major;
@@ -139,7 +152,7 @@ fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let pos = header
         .find(&format!("'{key}'"))
         .or_else(|| header.find(&format!("\"{key}\"")))?;
-    let rest = &header[pos + key.len() + 2..];
+    let rest = header.get(pos + key.len() + 2..)?;
     let rest = rest.trim_start().strip_prefix(':')?.trim_start();
     let mut depth = 0usize;
     for (i, ch) in rest.char_indices() {
@@ -186,6 +199,32 @@ mod tests {
         let err = read_npy_2d(&patched).expect_err("int dtype");
         assert!(err.contains("float32"), "{err}");
         assert!(read_npy_2d(b"not a npy file").is_err());
+    }
+
+    /// A header with the given shape text and no data.
+    fn with_shape(shape: &str, fortran: &str) -> Vec<u8> {
+        let dict = format!("{{'descr': '<f4', 'fortran_order': {fortran}, 'shape': {shape}, }}\n");
+        let mut buf = MAGIC.to_vec();
+        buf.extend_from_slice(&[1, 0]);
+        buf.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+        buf.extend_from_slice(dict.as_bytes());
+        buf
+    }
+
+    #[test]
+    fn an_overflowing_shape_is_an_error() {
+        for fortran in ["True", "False"] {
+            // height * width fits in usize, times 4 bytes does not.
+            let shape = format!("({}, 2)", usize::MAX / 4);
+            let err = read_npy_2d(&with_shape(&shape, fortran)).expect_err("overflow");
+            assert!(err.contains("overflows"), "{err}");
+            let shape = format!("({}, {})", usize::MAX, usize::MAX);
+            assert!(read_npy_2d(&with_shape(&shape, fortran)).is_err());
+        }
+        let mut huge_header = MAGIC.to_vec();
+        huge_header.extend_from_slice(&[2, 0]);
+        huge_header.extend_from_slice(&u32::MAX.to_le_bytes());
+        assert!(read_npy_2d(&huge_header).is_err());
     }
 
     #[test]

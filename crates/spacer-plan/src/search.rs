@@ -374,7 +374,8 @@ impl Planner {
                         let dy = p[1].1 as f64 - p[0].1 as f64;
                         dx.hypot(dy)
                     })
-                    .sum();
+                    // A fold from +0.0: `sum` of no moves (start = goal) is -0.0.
+                    .fold(0.0, |acc, d| acc + d);
                 stats.elapsed_s = t0.elapsed().as_secs_f64();
                 PlanOutcome::Found(PlannedPath {
                     cells,

@@ -1,12 +1,13 @@
-//! Laws checked on random maps with a deterministic proptest runner.
+//! Laws checked on random maps with a deterministic proptest runner, and the file readers
+//! fed arbitrary bytes.
 
 use proptest::prelude::*;
 use spacer_plan::{
-    compare_plans, hausdorff, plan, rasterize_path, ComparisonOutcome, Heuristic, LatticeMode,
-    PlanOutcome, PlannerConfig,
+    compare_plans, hausdorff, plan, rasterize_path, ComparisonOutcome, CostGrid, Heuristic,
+    LatticeMode, PlanOutcome, PlannerConfig,
 };
 
-use crate::strategies::{config, scenario, scenarios};
+use crate::strategies::{config, grid_header_like_text, npy_like_bytes, scenario, scenarios};
 
 fn cost_of(outcome: &PlanOutcome) -> Option<f64> {
     outcome.path().map(|p| p.cost)
@@ -84,5 +85,34 @@ proptest! {
             prop_assert_eq!(ab.directed_ab, ba.directed_ba);
             prop_assert_eq!(hausdorff(&ra, &ra).expect("non-empty").symmetric, 0.0);
         }
+    }
+}
+
+proptest! {
+    #![proptest_config(config(256))]
+
+    /// Every file reader returns a result, never a panic, whatever the bytes: `.npy` (with
+    /// hostile shapes that overflow), a JSON header and a 16-bit PNG.
+    #[test]
+    fn readers_never_panic_on_any_bytes(
+        npy in npy_like_bytes(),
+        header in grid_header_like_text(),
+        png in prop::collection::vec(any::<u8>(), 0..128),
+    ) {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let npy_path = dir.path().join("grid.npy");
+        std::fs::write(&npy_path, &npy).expect("write");
+        let loaded = std::panic::catch_unwind(|| CostGrid::load_npy(&npy_path).is_ok());
+        prop_assert!(loaded.is_ok(), "load_npy panicked");
+        let json_path = dir.path().join("grid.json");
+        std::fs::write(&json_path, &header).expect("write");
+        let loaded = std::panic::catch_unwind(|| CostGrid::load(&json_path).is_ok());
+        prop_assert!(loaded.is_ok(), "load (json) panicked on {}", header);
+        let png_path = dir.path().join("grid.png");
+        let mut signed = b"\x89PNG\r\n\x1a\n".to_vec();
+        signed.extend_from_slice(&png);
+        std::fs::write(&png_path, &signed).expect("write");
+        let loaded = std::panic::catch_unwind(|| CostGrid::load(&png_path).is_ok());
+        prop_assert!(loaded.is_ok(), "load (png) panicked");
     }
 }

@@ -216,3 +216,18 @@ fn se2_respects_the_heading_change_limit() {
     let out = plan(&g, (20, 20), (30, 20), &straight).expect("valid query");
     assert!(matches!(out, PlanOutcome::Found(_)));
 }
+
+#[test]
+fn start_equal_to_goal_is_a_path_of_length_zero() {
+    let grid = CostGrid::new(5, 5, vec![0.5; 25], 0.1).expect("grid");
+    let path = found(plan(&grid, (2, 3), (2, 3), &PlannerConfig::default()).expect("plans"));
+    assert_eq!(path.cells, vec![(2, 3)]);
+    // +0.0 exactly: `sum` of no moves gave -0.0, which JSON shows as `-0.0`.
+    assert_eq!(
+        path.length_m.to_bits(),
+        0.0f64.to_bits(),
+        "{}",
+        path.length_m
+    );
+    assert_eq!(path.cost.to_bits(), 0.0f64.to_bits(), "{}", path.cost);
+}
