@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use spacer_prefs::PreferenceContext;
 
-use crate::engine::{cell_to_pixel, load_image, pixel_to_cell, Engine, PlannedPath, Progress};
+use crate::engine::{cell_to_pixel, pixel_to_cell, Engine, PlannedPath, Progress};
 use crate::export::write_atomic;
+use crate::imageio::{load_context, load_image};
 use crate::render::{colorize, png_bytes_rgb, png_bytes_rgba, render_overlay, OverlayConfig};
 use crate::{build_example, CostRaster, Error, ExampleConfig, Result};
 
@@ -223,11 +224,16 @@ pub fn overlay_of(image: &image::RgbImage, run: &PlanRun) -> image::RgbImage {
     )
 }
 
-/// Writes the path JSON atomically.
-pub fn write_path_json(path: &Path, file: &PathFile) -> Result<()> {
+/// The path JSON's bytes, as [`write_path_json`] writes them.
+pub fn path_json_bytes(file: &PathFile) -> Result<Vec<u8>> {
     let text = serde_json::to_string_pretty(file)
         .map_err(|e| Error::invalid("path JSON", e.to_string()))?;
-    write_atomic(path, format!("{text}\n").as_bytes())
+    Ok(format!("{text}\n").into_bytes())
+}
+
+/// Writes the path JSON atomically.
+pub fn write_path_json(path: &Path, file: &PathFile) -> Result<()> {
+    write_atomic(path, &path_json_bytes(file)?)
 }
 
 /// What the demo wrote.
@@ -253,7 +259,7 @@ pub fn run_demo(engine: &Engine, manifest_path: &Path, out_dir: &Path) -> Result
     let base = manifest_path.parent().unwrap_or(Path::new("."));
     let image_path = base.join(&manifest.image);
     let image = load_image(&image_path)?;
-    let context = PreferenceContext::load(base.join(&manifest.prefs), Some(image.dimensions()))?;
+    let context = load_context(&base.join(&manifest.prefs), Some(image.dimensions()))?;
     let image_name = image_path.display().to_string();
     let req = PlanRequest {
         image_name: &image_name,

@@ -1,11 +1,11 @@
 //! The work behind every command: a costmap method (SPACER or the training-free nearest-patch
-//! costmap) and a planner, with image loading and size limits shared by the CLI and the server.
+//! costmap) and a planner, with the image size limits shared by the CLI and the server.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
-use spacer_prefs::PreferenceContext;
+use spacer_prefs::{BradleyTerry, PreferenceContext};
 
 use crate::{CostRaster, Error, Result};
 
@@ -53,6 +53,9 @@ impl Progress {
 pub trait CostmapMethod: Send + Sync {
     /// Short name (`spacer`, `nearest-patch`).
     fn name(&self) -> &'static str;
+    /// The Bradley-Terry model whose scale the costmaps are on: the figures shown with a
+    /// costmap (the strength each pair achieves) must use it.
+    fn bradley_terry(&self) -> BradleyTerry;
     /// The costmap of `image` under `context`, reporting progress.
     fn costmap(
         &self,
@@ -131,44 +134,6 @@ pub fn check_dimensions(width: u32, height: u32) -> Result<()> {
     Ok(())
 }
 
-/// Decodes an image from bytes (PNG or JPEG), checking its dimensions from the header before
-/// decoding the pixels, so that a tiny file claiming a huge image is refused cheaply.
-pub fn decode_image(bytes: &[u8], what: &str) -> Result<RgbImage> {
-    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| Error::io("read", what, e))?;
-    if reader.format().is_none() {
-        return Err(Error::invalid(
-            what,
-            "is not an image this tool reads; give a PNG or JPEG file",
-        ));
-    }
-    let (width, height) = reader.into_dimensions().map_err(|source| Error::Image {
-        what: format!("{what} does not decode as an image (PNG or JPEG)"),
-        source,
-    })?;
-    check_dimensions(width, height)?;
-    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| Error::io("read", what, e))?;
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_IMAGE_SIDE);
-    limits.max_image_height = Some(MAX_IMAGE_SIDE);
-    limits.max_alloc = Some(MAX_IMAGE_PIXELS * 8);
-    reader.limits(limits);
-    let image = reader.decode().map_err(|source| Error::Image {
-        what: format!("{what} does not decode as an image (PNG or JPEG)"),
-        source,
-    })?;
-    Ok(image.into_rgb8())
-}
-
-/// Reads and decodes an image file (see [`decode_image`]).
-pub fn load_image(path: &Path) -> Result<RgbImage> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io("read", path, e))?;
-    decode_image(&bytes, &path.display().to_string())
-}
-
 /// Image pixel `(x, y)` to the costmap cell that covers it.
 pub fn pixel_to_cell(px: (u32, u32), image_size: (u32, u32), raster: &CostRaster) -> (u32, u32) {
     let scale = |p: u32, img: u32, cells: u32| {
@@ -235,12 +200,6 @@ mod tests {
         assert!(check_dimensions(4096, 4096).is_ok());
         assert!(check_dimensions(4097, 10).is_err());
         assert!(check_dimensions(0, 10).is_err());
-    }
-
-    #[test]
-    fn garbage_does_not_decode() {
-        let err = decode_image(b"definitely not an image", "upload").expect_err("garbage");
-        assert!(err.to_string().contains("PNG or JPEG"), "{err}");
     }
 
     #[test]

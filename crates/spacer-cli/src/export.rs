@@ -78,7 +78,8 @@ impl Default for ExportConfig {
 }
 
 impl ExportConfig {
-    fn check(&self) -> Result<()> {
+    /// Checks the settings (resolution, origin, radius, lethal cost), before any work.
+    pub fn check(&self) -> Result<()> {
         if !(self.resolution_m.is_finite() && self.resolution_m > 0.0) {
             return Err(Error::invalid(
                 "--resolution",
@@ -338,10 +339,14 @@ fn encode_costmap(
     })
 }
 
-/// Writes the costmap to `path` in the format its extension names (see [`ExportFormat`]),
-/// atomically; returns every file written (a `.pgm` also writes a `.yaml` beside it unless
-/// `cfg.nav2`).
-pub fn write_costmap(path: &Path, raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<PathBuf>> {
+/// The files of the export to `path` (a `.pgm` also names a `.yaml` beside it unless
+/// `cfg.nav2`), in memory: `(target, bytes)`, the main file first; [`write_all_atomic`]
+/// writes them.
+pub fn costmap_files(
+    path: &Path,
+    raster: &CostRaster,
+    cfg: &ExportConfig,
+) -> Result<Vec<(PathBuf, Vec<u8>)>> {
     let format = ExportFormat::from_path(path)?;
     cfg.check()?;
     if format == ExportFormat::Npy
@@ -356,31 +361,103 @@ pub fn write_costmap(path: &Path, raster: &CostRaster, cfg: &ExportConfig) -> Re
             cfg.resolution_m,
         )
         .map_err(|e| Error::invalid("costmap", e.to_string()))?;
-        if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| Error::io("create directory", dir, e))?;
-        }
-        grid.save_npy(path)
-            .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
-        return Ok(vec![path.to_path_buf()]);
+        return Ok(vec![(path.to_path_buf(), grid.npy_bytes())]);
     }
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let mut written = Vec::new();
-    for (i, (ext, bytes)) in encode_costmap(format, &name, raster, cfg)?
+    let files = encode_costmap(format, &name, raster, cfg)?;
+    Ok(files
         .into_iter()
         .enumerate()
-    {
-        let target = if i == 0 {
-            path.to_path_buf()
-        } else {
-            path.with_extension(ext)
-        };
-        write_atomic(&target, &bytes)?;
-        written.push(target);
+        .map(|(i, (ext, bytes))| {
+            let target = if i == 0 {
+                path.to_path_buf()
+            } else {
+                path.with_extension(ext)
+            };
+            (target, bytes)
+        })
+        .collect())
+}
+
+/// Checks output paths before any work: each names a known format ([`ExportFormat`]) and no
+/// two name the same file.
+pub fn check_outputs(paths: &[PathBuf]) -> Result<()> {
+    let mut seen = std::collections::BTreeSet::new();
+    for path in paths {
+        let format = ExportFormat::from_path(path)?;
+        let mut targets = vec![path.clone()];
+        if format == ExportFormat::Pgm {
+            targets.push(path.with_extension("yaml"));
+        }
+        for t in targets {
+            if !seen.insert(t.clone()) {
+                return Err(Error::invalid(
+                    "--out",
+                    format!("{} is written twice; give each output once", t.display()),
+                ));
+            }
+        }
     }
-    Ok(written)
+    Ok(())
+}
+
+/// Writes the costmap to `path` in the format its extension names (see [`ExportFormat`]),
+/// atomically; returns every file written (a `.pgm` also writes a `.yaml` beside it unless
+/// `cfg.nav2`).
+pub fn write_costmap(path: &Path, raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<PathBuf>> {
+    write_costmaps(std::slice::from_ref(&path.to_path_buf()), raster, cfg)
+}
+
+/// Writes the costmap to every path in `paths` (see [`write_costmap`]), all or nothing: every
+/// file is encoded and written to a temporary file beside its target first, and only when all
+/// of them succeeded are they renamed into place.
+pub fn write_costmaps(
+    paths: &[PathBuf],
+    raster: &CostRaster,
+    cfg: &ExportConfig,
+) -> Result<Vec<PathBuf>> {
+    check_outputs(paths)?;
+    let mut files = Vec::new();
+    for path in paths {
+        files.extend(costmap_files(path, raster, cfg)?);
+    }
+    write_all_atomic(&files)?;
+    Ok(files.into_iter().map(|(p, _)| p).collect())
+}
+
+/// Writes each `(path, bytes)` to a temporary file beside its path, then renames them all
+/// into place; when any write fails, every temporary file is removed and no target changes.
+pub fn write_all_atomic(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
+    let mut staged = Vec::with_capacity(files.len());
+    for (path, bytes) in files {
+        let dir = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if path.file_name().is_none() {
+            return Err(Error::invalid(
+                "output",
+                format!("{} is not a file path", path.display()),
+            ));
+        }
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io("create directory", &dir, e))?;
+        let mut tmp = tempfile::Builder::new()
+            .prefix(".spacer-out-")
+            .tempfile_in(&dir)
+            .map_err(|e| Error::io("create a temporary file in", &dir, e))?;
+        tmp.write_all(bytes)
+            .and_then(|()| tmp.as_file().sync_all())
+            .map_err(|e| Error::io("write", tmp.path(), e))?;
+        staged.push((tmp, path));
+    }
+    for (tmp, path) in staged {
+        tmp.persist(path)
+            .map_err(|e| Error::io("rename into", path, e.error))?;
+    }
+    Ok(())
 }
 
 /// One export file in memory, for a download: `file_name` is `NAME.png`, `NAME.npy`, `NAME.pgm`

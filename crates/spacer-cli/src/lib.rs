@@ -9,6 +9,7 @@ mod engine;
 mod error;
 mod example;
 mod export;
+mod imageio;
 mod methods;
 mod planner;
 mod raster;
@@ -16,26 +17,30 @@ mod render;
 mod server;
 
 pub use demo::{
-    default_example_manifest, load_manifest, overlay_of, plan_on_image, run_demo, write_example,
-    write_path_json, DemoOutputs, ExampleManifest, PathFile, PlanRequest, PlanRun,
+    default_example_manifest, load_manifest, overlay_of, path_json_bytes, plan_on_image, run_demo,
+    write_example, write_path_json, DemoOutputs, ExampleManifest, PathFile, PlanRequest, PlanRun,
 };
 pub use elicit::{ElicitConfig, Elicitation, Pick};
 pub use engine::{
-    cell_to_pixel, check_dimensions, decode_image, default_anchor_candidates,
-    default_checkpoint_candidates, find_default_anchor, find_default_checkpoint, load_image,
-    pixel_to_cell, CostmapMethod, Engine, PathPlanner, PlannedPath, Progress, MAX_IMAGE_PIXELS,
-    MAX_IMAGE_SIDE,
+    cell_to_pixel, check_dimensions, default_anchor_candidates, default_checkpoint_candidates,
+    find_default_anchor, find_default_checkpoint, pixel_to_cell, CostmapMethod, Engine,
+    PathPlanner, PlannedPath, Progress, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
 };
 pub use error::{Error, Result};
 pub use example::{build_example, Example, ExampleConfig, ExampleTerrain};
 pub use export::{
-    map_server_yaml, nav2_costs, npy_f32_bytes, npy_u8_bytes, occupancy_percent, pgm_bytes,
-    png16_bytes, write_atomic, write_costmap, write_costmap_bytes, ExportConfig, ExportFormat,
-    NAV2_FREE, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_MAX_GRADED, NAV2_UNKNOWN,
+    check_outputs, costmap_files, map_server_yaml, nav2_costs, npy_f32_bytes, npy_u8_bytes,
+    occupancy_percent, pgm_bytes, png16_bytes, write_all_atomic, write_atomic, write_costmap,
+    write_costmap_bytes, write_costmaps, ExportConfig, ExportFormat, NAV2_FREE, NAV2_INSCRIBED,
+    NAV2_LETHAL, NAV2_MAX_GRADED, NAV2_UNKNOWN,
+};
+pub use imageio::{
+    check_jpeg_structure, decode_image, load_context, load_image, read_file_limited,
+    MAX_IMAGE_FILE_BYTES, MAX_PREFS_FILE_BYTES,
 };
 pub use methods::{
-    build_engine, AnchorMethod, EngineOptions, MethodChoice, NearestPatchMethod, RefineFlags,
-    SpacerMethod, MULTISCALE_ABOVE_PX,
+    anchor_beta, build_engine, parse_anchor_beta, AnchorMethod, EngineOptions, MethodChoice,
+    NearestPatchMethod, RefineFlags, SpacerMethod, ANCHOR_TRAIN_CONFIG, MULTISCALE_ABOVE_PX,
 };
 pub use planner::{cost_grid, LatticePlanner, DEFAULT_COST_PER_M};
 pub use raster::CostRaster;
@@ -43,4 +48,7 @@ pub use render::{
     blend_costmap, colorize, cost_color, draw_polyline, fill_disc, png_bytes_rgb, png_bytes_rgba,
     render_overlay, OverlayConfig,
 };
-pub use server::{start_server, ServeConfig, ServerHandle, MAX_JSON_BYTES, MAX_UPLOAD_BYTES};
+pub use server::{
+    start_server, ServeConfig, ServeLimits, ServerHandle, StoreLimits, MAX_JSON_BYTES,
+    MAX_UPLOAD_BYTES,
+};

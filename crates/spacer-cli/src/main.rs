@@ -8,10 +8,10 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
 use spacer_cli::{
-    build_engine, load_image, overlay_of, plan_on_image, png_bytes_rgb, start_server, write_atomic,
-    write_costmap, write_example, write_path_json, ElicitConfig, Elicitation, Engine,
-    EngineOptions, ExampleConfig, ExportConfig, LatticePlanner, MethodChoice, PlanRequest,
-    Progress, ServeConfig,
+    build_engine, check_outputs, costmap_files, load_context, load_image, overlay_of,
+    path_json_bytes, plan_on_image, png_bytes_rgb, start_server, write_all_atomic, write_atomic,
+    write_costmaps, write_example, ElicitConfig, Elicitation, Engine, EngineOptions, ExampleConfig,
+    ExportConfig, LatticePlanner, MethodChoice, PlanRequest, Progress, ServeConfig,
 };
 use spacer_prefs::PreferenceContext;
 
@@ -81,10 +81,21 @@ struct EngineArgs {
 }
 
 impl EngineArgs {
-    fn engine(&self) -> anyhow::Result<Engine> {
+    fn planner(&self) -> LatticePlanner {
         let mut planner = LatticePlanner::default();
         planner.cfg.n_headings = self.headings;
         planner.cfg.cost_per_m = self.cost_per_m;
+        planner
+    }
+
+    /// Checks the planner's flags, so that a bad one fails before any model loads.
+    fn check(&self) -> anyhow::Result<()> {
+        self.planner().check()?;
+        Ok(())
+    }
+
+    fn engine(&self) -> anyhow::Result<Engine> {
+        let planner = self.planner();
         let (engine, notices) = build_engine(&EngineOptions {
             method: self.method,
             checkpoint: self.checkpoint.clone(),
@@ -178,6 +189,10 @@ struct ServeArgs {
     /// Metres per image pixel.
     #[arg(long, default_value_t = 0.1)]
     resolution: f64,
+    /// A host name the page may be reached by besides this machine's loopback names (NAME or
+    /// NAME:PORT; repeatable), for use with --bind 0.0.0.0.
+    #[arg(long = "allow-host", value_name = "NAME")]
+    allow_host: Vec<String>,
 }
 
 #[derive(Args)]
@@ -247,14 +262,32 @@ fn parse_origin(text: &str) -> anyhow::Result<[f64; 3]> {
 }
 
 fn load_inputs(input: &InputArgs) -> anyhow::Result<(image::RgbImage, PreferenceContext)> {
+    if !(input.resolution.is_finite() && input.resolution > 0.0) {
+        bail!(
+            "--resolution {}: give a positive number of metres per image pixel",
+            input.resolution
+        );
+    }
     let image = load_image(&input.image)?;
-    let context = PreferenceContext::load(&input.prefs, Some(image.dimensions()))
+    let context = load_context(&input.prefs, Some(image.dimensions()))
         .with_context(|| format!("loading {}", input.prefs.display()))?;
     Ok((image, context))
 }
 
+/// Checks that `path` ends in `.ext`, for `flag`, before any work.
+fn check_extension(path: &std::path::Path, ext: &str, flag: &str) -> anyhow::Result<()> {
+    let ok = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case(ext));
+    if !ok {
+        bail!("{flag} {}: give a .{ext} file", path.display());
+    }
+    Ok(())
+}
+
 fn costmap(args: CostmapArgs) -> anyhow::Result<()> {
-    let (image, context) = load_inputs(&args.input)?;
+    // Every argument is checked before the inputs are read or a model is loaded.
     let cfg = ExportConfig {
         resolution_m: args.input.resolution,
         origin: parse_origin(&args.origin)?,
@@ -262,29 +295,43 @@ fn costmap(args: CostmapArgs) -> anyhow::Result<()> {
         lethal_cost: args.lethal_above,
         inscribed_radius_m: args.inscribed_radius,
     };
+    cfg.check()?;
+    check_outputs(&args.out)?;
+    if let Some(render) = &args.render {
+        check_extension(render, "png", "--render")?;
+    }
+    args.engine.check()?;
+    let (image, context) = load_inputs(&args.input)?;
     let engine = args.engine.engine()?;
     let raster = engine.method.costmap(&image, &context, &Progress::new())?;
     let cfg = ExportConfig {
         resolution_m: cfg.resolution_m * f64::from(image.width()) / f64::from(raster.width),
         ..cfg
     };
-    for out in &args.out {
-        for written in write_costmap(out, &raster, &cfg)? {
-            println!("wrote {}", written.display());
-        }
-    }
+    let mut written = write_costmaps(&args.out, &raster, &cfg)?;
     if let Some(render) = &args.render {
         let overlay = spacer_cli::render_overlay(&image, &raster, None, None, &Default::default());
-        write_atomic(render, &png_bytes_rgb(&overlay)?)?;
-        println!("wrote {}", render.display());
+        write_all_atomic(&[(render.clone(), png_bytes_rgb(&overlay)?)])?;
+        written.push(render.clone());
+    }
+    for path in written {
+        println!("wrote {}", path.display());
     }
     Ok(())
 }
 
 fn plan(args: PlanArgs) -> anyhow::Result<()> {
-    let (image, context) = load_inputs(&args.input)?;
     let start = parse_point(&args.start, "start")?;
     let goal = parse_point(&args.goal, "goal")?;
+    check_extension(&args.out, "json", "--out")?;
+    if let Some(render) = &args.render {
+        check_extension(render, "png", "--render")?;
+    }
+    if let Some(out) = &args.costmap_out {
+        check_outputs(std::slice::from_ref(out))?;
+    }
+    args.engine.check()?;
+    let (image, context) = load_inputs(&args.input)?;
     let engine = args.engine.engine()?;
     let image_name = args.input.image.display().to_string();
     let req = PlanRequest {
@@ -296,17 +343,10 @@ fn plan(args: PlanArgs) -> anyhow::Result<()> {
         resolution_m: args.input.resolution,
     };
     let run = plan_on_image(&engine, &req, &Progress::new())?;
-    write_path_json(&args.out, &run.file)?;
-    println!(
-        "wrote {} ({} waypoints, {:.1} m, cost {:.3})",
-        args.out.display(),
-        run.file.waypoints_px.len(),
-        run.file.length_m,
-        run.file.cost
-    );
+    // Every output is made first, then all are written or none.
+    let mut files = vec![(args.out.clone(), path_json_bytes(&run.file)?)];
     if let Some(render) = &args.render {
-        write_atomic(render, &png_bytes_rgb(&overlay_of(&image, &run))?)?;
-        println!("wrote {}", render.display());
+        files.push((render.clone(), png_bytes_rgb(&overlay_of(&image, &run))?));
     }
     if let Some(out) = &args.costmap_out {
         let cfg = ExportConfig {
@@ -314,14 +354,36 @@ fn plan(args: PlanArgs) -> anyhow::Result<()> {
                 / f64::from(run.raster.width),
             ..ExportConfig::default()
         };
-        for written in write_costmap(out, &run.raster, &cfg)? {
-            println!("wrote {}", written.display());
-        }
+        files.extend(costmap_files(out, &run.raster, &cfg)?);
+    }
+    write_all_atomic(&files)?;
+    println!(
+        "wrote {} ({} waypoints, {:.1} m, cost {:.3})",
+        args.out.display(),
+        run.file.waypoints_px.len(),
+        run.file.length_m,
+        run.file.cost
+    );
+    for (path, _) in &files[1..] {
+        println!("wrote {}", path.display());
     }
     Ok(())
 }
 
 fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    if !(args.resolution.is_finite() && args.resolution > 0.0) {
+        bail!(
+            "--resolution {}: give a positive number of metres per image pixel",
+            args.resolution
+        );
+    }
+    if !args.root.is_dir() {
+        bail!(
+            "--root {}: no such folder; give the folder of images the page may open",
+            args.root.display()
+        );
+    }
+    args.engine.check()?;
     let engine = args.engine.engine()?;
     let handle = start_server(
         ServeConfig {
@@ -329,6 +391,8 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             port: args.port,
             root: args.root.clone(),
             cell_size_m: args.resolution,
+            allow_hosts: args.allow_host.clone(),
+            stop_on_ctrl_c: true,
             ..ServeConfig::default()
         },
         engine,
@@ -343,9 +407,20 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
 }
 
 fn elicit(args: ElicitArgs) -> anyhow::Result<()> {
-    let (image, ordered) = load_inputs(&args.input)?;
     let start = parse_point(&args.start, "start")?;
     let goal = parse_point(&args.goal, "goal")?;
+    check_extension(&args.out, "json", "--out")?;
+    if !(2..=5).contains(&args.candidates) {
+        bail!(
+            "--candidates {}: give 2 to 5 paths per round",
+            args.candidates
+        );
+    }
+    if args.rounds == 0 {
+        bail!("--rounds 0: give at least one round per pair");
+    }
+    args.engine.check()?;
+    let (image, ordered) = load_inputs(&args.input)?;
     let engine = args.engine.engine()?;
     let mut elicitation = Elicitation::new(
         ordered,

@@ -125,6 +125,10 @@ impl CostmapMethod for NearestPatchMethod {
         "nearest-patch"
     }
 
+    fn bradley_terry(&self) -> BradleyTerry {
+        self.bt
+    }
+
     fn costmap(
         &self,
         image: &RgbImage,
@@ -147,9 +151,20 @@ pub struct AnchorMethod {
 }
 
 impl AnchorMethod {
-    /// Loads the anchored checkpoint in `dir` and the frozen encoder.
+    /// Loads the anchored checkpoint in `dir`, the Bradley-Terry scale it was trained at
+    /// ([`anchor_beta`]) and the frozen encoder.
     pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
         let net = spacer_model::AnchorNet::load(dir).map_err(|e| costmap_error("spacer", e))?;
+        let bt = match anchor_beta(dir)? {
+            Some(beta) => BradleyTerry::new(beta).map_err(|e| costmap_error("spacer", e))?,
+            None => {
+                tracing::warn!(
+                    "no {ANCHOR_TRAIN_CONFIG} beside {}; the pairs' achieved strengths use the paper's beta",
+                    dir.display()
+                );
+                BradleyTerry::default()
+            }
+        };
         let weights =
             spacer_model::VaeWeights::resolve(vae_dir).map_err(|e| costmap_error("spacer", e))?;
         let vae = spacer_model::TinyAutoencoder::load(
@@ -158,17 +173,17 @@ impl AnchorMethod {
             &candle_core::Device::Cpu,
         )
         .map_err(|e| costmap_error("spacer", e))?;
-        Ok(Self {
-            net,
-            vae,
-            bt: BradleyTerry::default(),
-        })
+        Ok(Self { net, vae, bt })
     }
 }
 
 impl CostmapMethod for AnchorMethod {
     fn name(&self) -> &'static str {
         "spacer"
+    }
+
+    fn bradley_terry(&self) -> BradleyTerry {
+        self.bt
     }
 
     fn costmap(
@@ -184,6 +199,55 @@ impl CostmapMethod for AnchorMethod {
             .map_err(|e| costmap_error("spacer", e))?;
         progress.set(0.95, "spacer: done");
         raster_from(costmap, "spacer")
+    }
+}
+
+/// The training run's config beside an anchored checkpoint (in its folder or the one above).
+pub const ANCHOR_TRAIN_CONFIG: &str = "train_config.json";
+
+/// The Bradley-Terry scale an anchored checkpoint in `dir` was trained at: `synth.beta` of
+/// the [`ANCHOR_TRAIN_CONFIG`] in `dir` or its parent folder, or `None` when there is none.
+pub fn anchor_beta(dir: &Path) -> Result<Option<f32>> {
+    let candidates = [Some(dir), dir.parent()];
+    let Some(path) = candidates
+        .into_iter()
+        .flatten()
+        .map(|d| d.join(ANCHOR_TRAIN_CONFIG))
+        .find(|p| p.is_file())
+    else {
+        return Ok(None);
+    };
+    let bytes = crate::read_file_limited(&path, 1024 * 1024, "the training config")?;
+    parse_anchor_beta(&bytes).map(Some).map_err(|reason| {
+        costmap_error(
+            "spacer",
+            format!(
+                "{}: {reason}; the checkpoint folder is damaged, train or copy it again",
+                path.display()
+            ),
+        )
+    })
+}
+
+/// `synth.beta` of a training config's bytes; errors are plain descriptions.
+pub fn parse_anchor_beta(bytes: &[u8]) -> std::result::Result<f32, String> {
+    #[derive(serde::Deserialize)]
+    struct Synth {
+        beta: f32,
+    }
+    #[derive(serde::Deserialize)]
+    struct TrainConfig {
+        synth: Synth,
+    }
+    let cfg: TrainConfig =
+        serde_json::from_slice(bytes).map_err(|e| format!("not a training config ({e})"))?;
+    let beta = cfg.synth.beta;
+    if beta.is_finite() && beta > 0.0 {
+        Ok(beta)
+    } else {
+        Err(format!(
+            "synth.beta is {beta}; it must be a positive number"
+        ))
     }
 }
 
@@ -226,6 +290,10 @@ impl SpacerMethod {
 }
 
 impl CostmapMethod for SpacerMethod {
+    fn bradley_terry(&self) -> BradleyTerry {
+        BradleyTerry::new(self.model.config().beta).unwrap_or_default()
+    }
+
     fn name(&self) -> &'static str {
         if self.refine.is_some() {
             "spacer-paper-refined"
@@ -281,26 +349,51 @@ fn raster_from(costmap: spacer_model::Costmap, method: &'static str) -> Result<C
         .map_err(|e| costmap_error(method, e))
 }
 
+/// The folder given by `flag`, else by the environment variable `env` (when set and not
+/// empty), which must exist: a mistyped path is an error, never a fall-back to the default.
+fn chosen_dir(
+    flag: Option<&Path>,
+    flag_name: &str,
+    env: &str,
+    what: &str,
+    holds: &str,
+) -> Result<Option<PathBuf>> {
+    let from_env = std::env::var_os(env).filter(|v| !v.is_empty());
+    let (dir, source) = match (flag, from_env) {
+        (Some(dir), _) => (dir.to_path_buf(), flag_name.to_owned()),
+        (None, Some(value)) => (PathBuf::from(value), format!("${env}")),
+        (None, None) => return Ok(None),
+    };
+    if !dir.is_dir() {
+        return Err(costmap_error(
+            "spacer",
+            format!(
+                "{what} {} (from {source}) does not exist; pass the folder holding {holds}",
+                dir.display()
+            ),
+        ));
+    }
+    Ok(Some(dir))
+}
+
 /// Builds the engine the options ask for. Returns it with notices for the person (which method
 /// was picked and why).
 pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
     let mut notices = Vec::new();
-    if let Some(dir) = &opts.checkpoint {
-        if !dir.is_dir() {
-            return Err(costmap_error(
-                "spacer",
-                format!("the checkpoint folder {} does not exist; pass the folder holding config.json and model.safetensors", dir.display()),
-            ));
-        }
-    }
-    if let Some(dir) = &opts.anchor {
-        if !dir.is_dir() {
-            return Err(costmap_error(
-                "spacer",
-                format!("the anchored checkpoint folder {} does not exist; pass the folder holding anchor.json and anchor.safetensors", dir.display()),
-            ));
-        }
-    }
+    let checkpoint = chosen_dir(
+        opts.checkpoint.as_deref(),
+        "--checkpoint",
+        "SPACER_CHECKPOINT",
+        "the checkpoint folder",
+        "config.json and model.safetensors",
+    )?;
+    let anchor = chosen_dir(
+        opts.anchor.as_deref(),
+        "--anchor",
+        "SPACER_ANCHOR",
+        "the anchored checkpoint folder",
+        "anchor.json and anchor.safetensors",
+    )?;
     let method = opts.method.unwrap_or(MethodChoice::Spacer);
     if opts.refine.is_some() && method != MethodChoice::SpacerPaper {
         return Err(costmap_error(
@@ -311,7 +404,7 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
     let method: Arc<dyn CostmapMethod> = match method {
         MethodChoice::NearestPatch => Arc::new(NearestPatchMethod::load(opts.vae_dir.as_deref())?),
         MethodChoice::SpacerPaper => {
-            let Some(dir) = opts.checkpoint.clone().or_else(find_default_checkpoint) else {
+            let Some(dir) = checkpoint.or_else(find_default_checkpoint) else {
                 return Err(costmap_error(
                     "spacer-paper",
                     "no checkpoint of the paper's network found (looked at --checkpoint, SPACER_CHECKPOINT and data/checkpoints/spacer-default); pass --checkpoint DIR",
@@ -324,7 +417,7 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
             Arc::new(spacer_method(&dir, opts)?)
         }
         MethodChoice::Spacer => {
-            let Some(dir) = opts.anchor.clone().or_else(find_default_anchor) else {
+            let Some(dir) = anchor.or_else(find_default_anchor) else {
                 return Err(costmap_error(
                     "spacer",
                     "no anchored checkpoint found (looked at --anchor, SPACER_ANCHOR and data/checkpoints/spacer-anchored); pass --anchor DIR, or --method nearest-patch for the training-free costmap",

@@ -27,6 +27,16 @@ impl Default for LatticePlanner {
     }
 }
 
+impl LatticePlanner {
+    /// Checks the settings (headings, step, cost per metre) without planning, so that a bad
+    /// flag fails before any costmap is made.
+    pub fn check(&self) -> Result<()> {
+        spacer_plan::Planner::new(&self.cfg)
+            .map(|_| ())
+            .map_err(|e| Error::invalid("--headings / --cost-per-m", e.to_string()))
+    }
+}
+
 /// The spacer-plan grid of a raster: unknown (non-finite) cells are impassable, negative costs
 /// are clamped to 0.
 pub fn cost_grid(raster: &CostRaster, cell_size_m: f64) -> Result<CostGrid> {
