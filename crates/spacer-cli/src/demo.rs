@@ -186,8 +186,13 @@ pub fn plan_on_image(
             ]
         })
         .collect();
-    // Image y points down, the map frame's y up: headings flip sign.
-    let headings_rad = path.headings_rad.iter().map(|&a| -f64::from(a)).collect();
+    // Image y points down, the map frame's y up: headings flip sign (`0.0 - a`, not `-a`, so
+    // that a heading of 0 stays +0.0 rather than -0.0).
+    let headings_rad = path
+        .headings_rad
+        .iter()
+        .map(|&a| 0.0 - f64::from(a))
+        .collect();
     let file = PathFile {
         version: 1,
         image: image_name.to_owned(),

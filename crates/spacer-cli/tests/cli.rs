@@ -412,3 +412,202 @@ fn a_weights_failure_reads_as_a_weights_failure() {
     );
     assert!(!corrupt.contains("checkpoint"), "{corrupt}");
 }
+
+fn stderr_of(output: &std::process::Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// Runs `spacer` with `args` on the example's image and prefs (unless `args` names its own).
+fn run_on_example(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    spacer().args(args).output().expect("run spacer")
+}
+
+fn os(s: &str) -> &std::ffi::OsStr {
+    std::ffi::OsStr::new(s)
+}
+
+/// Failure 6 on the command line: a truncated JPEG is an error, not a grey-padded image.
+#[test]
+fn a_truncated_jpeg_is_an_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let image = image::open(example_dir().join("terrain.png"))
+        .expect("terrain")
+        .into_rgb8();
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 85)
+        .encode_image(&image)
+        .expect("encode");
+    let half = dir.path().join("half.jpg");
+    std::fs::write(&half, &jpeg[..jpeg.len() / 2]).expect("write");
+    let prefs = example_dir().join("prefs.json");
+    let out = dir.path().join("c.png");
+    let output = run_on_example(&[
+        os("costmap"),
+        os("--method"),
+        os("nearest-patch"),
+        os("--image"),
+        half.as_os_str(),
+        os("--prefs"),
+        prefs.as_os_str(),
+        os("--out"),
+        out.as_os_str(),
+    ]);
+    assert!(!output.status.success());
+    assert!(
+        stderr_of(&output).contains("damaged JPEG"),
+        "{}",
+        stderr_of(&output)
+    );
+    assert!(!out.exists());
+}
+
+/// Inputs are read with size limits, and every argument is checked before any model loads
+/// (a missing autoencoder folder would otherwise be the error).
+#[test]
+fn arguments_are_checked_before_any_work() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let image = example_dir().join("terrain.png");
+    let prefs = example_dir().join("prefs.json");
+    let no_vae = dir.path().join("no-such-vae");
+    let base = |extra: &[&std::ffi::OsStr], image: &std::path::Path, prefs: &std::path::Path| {
+        let mut args = vec![
+            os("costmap"),
+            os("--method"),
+            os("nearest-patch"),
+            os("--vae-dir"),
+        ];
+        args.push(no_vae.as_os_str());
+        args.extend([
+            os("--image"),
+            image.as_os_str(),
+            os("--prefs"),
+            prefs.as_os_str(),
+        ]);
+        args.extend_from_slice(extra);
+        run_on_example(&args)
+    };
+    let good_out = dir.path().join("c.png");
+    let tiff = dir.path().join("c.tiff");
+    let output = base(
+        &[
+            os("--out"),
+            good_out.as_os_str(),
+            os("--out"),
+            tiff.as_os_str(),
+        ],
+        &image,
+        &prefs,
+    );
+    assert!(!output.status.success());
+    assert!(
+        stderr_of(&output).contains("--out"),
+        "{}",
+        stderr_of(&output)
+    );
+    let output = base(
+        &[os("--out"), good_out.as_os_str(), os("--headings"), os("2")],
+        &image,
+        &prefs,
+    );
+    assert!(
+        stderr_of(&output).contains("headings"),
+        "{}",
+        stderr_of(&output)
+    );
+    let output = base(
+        &[
+            os("--out"),
+            good_out.as_os_str(),
+            os("--render"),
+            tiff.as_os_str(),
+        ],
+        &image,
+        &prefs,
+    );
+    assert!(
+        stderr_of(&output).contains("--render"),
+        "{}",
+        stderr_of(&output)
+    );
+    let zero = std::path::Path::new("/dev/zero");
+    let output = base(&[os("--out"), good_out.as_os_str()], &image, zero);
+    assert!(
+        stderr_of(&output).contains("limit"),
+        "{}",
+        stderr_of(&output)
+    );
+    let output = base(&[os("--out"), good_out.as_os_str()], zero, &prefs);
+    assert!(
+        stderr_of(&output).contains("limit"),
+        "{}",
+        stderr_of(&output)
+    );
+    assert!(!good_out.exists());
+    // A checkpoint folder named explicitly must exist.
+    let output = spacer()
+        .env("SPACER_CHECKPOINT", dir.path().join("mistyped"))
+        .args(["costmap", "--method", "spacer-paper", "--image"])
+        .arg(&image)
+        .arg("--prefs")
+        .arg(&prefs)
+        .arg("--out")
+        .arg(&good_out)
+        .output()
+        .expect("run spacer");
+    assert!(!output.status.success());
+    let err = stderr_of(&output);
+    assert!(
+        err.contains("SPACER_CHECKPOINT") && err.contains("does not exist"),
+        "{err}"
+    );
+}
+
+/// Several outputs are written all or nothing, and a path from start to start has length 0.
+#[test]
+fn outputs_all_or_nothing_and_a_zero_length_path() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let image = example_dir().join("terrain.png");
+    let prefs = example_dir().join("prefs.json");
+    let blocker = dir.path().join("blocker");
+    std::fs::write(&blocker, b"a file, not a folder").expect("write");
+    let first = dir.path().join("first.png");
+    let second = blocker.join("second.pgm");
+    let output = run_on_example(&[
+        os("costmap"),
+        os("--method"),
+        os("nearest-patch"),
+        os("--image"),
+        image.as_os_str(),
+        os("--prefs"),
+        prefs.as_os_str(),
+        os("--out"),
+        first.as_os_str(),
+        os("--out"),
+        second.as_os_str(),
+    ]);
+    assert!(!output.status.success(), "{}", stderr_of(&output));
+    assert!(
+        !first.exists(),
+        "the first output was written although the second failed"
+    );
+    let path_json = dir.path().join("path.json");
+    let output = run_on_example(&[
+        os("plan"),
+        os("--method"),
+        os("nearest-patch"),
+        os("--image"),
+        image.as_os_str(),
+        os("--prefs"),
+        prefs.as_os_str(),
+        os("--start"),
+        os("40,40"),
+        os("--goal"),
+        os("40,40"),
+        os("--out"),
+        path_json.as_os_str(),
+    ]);
+    assert!(output.status.success(), "{}", stderr_of(&output));
+    let text = std::fs::read_to_string(&path_json).expect("path.json");
+    assert!(text.contains("\"length_m\": 0.0"), "{text}");
+    assert!(!text.contains("-0.0"), "{text}");
+}

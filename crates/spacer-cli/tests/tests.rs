@@ -18,3 +18,9 @@ mod http_api;
 
 // The page in headless Chromium through chromedriver.
 mod browser;
+
+// Hostile clients: stalled uploads, huge heads, job floods, other sites, damaged images.
+mod hostile;
+
+// A server process under all of those at once, its peak memory bounded.
+mod soak;

@@ -51,19 +51,24 @@ pub(crate) struct TestServer {
 
 impl TestServer {
     pub(crate) fn start(max_upload_bytes: usize) -> Self {
+        Self::start_with(engine(), |cfg| cfg.max_upload_bytes = max_upload_bytes)
+    }
+
+    /// A server with `engine` and the settings `adjust` makes to the test defaults.
+    pub(crate) fn start_with(engine: Engine, adjust: impl FnOnce(&mut ServeConfig)) -> Self {
         let root = tempfile::tempdir().expect("tempdir");
         let demo = root.path().join("demo");
         std::fs::create_dir_all(&demo).expect("mkdir");
         for name in ["terrain.png", "prefs.json", "example.json"] {
             std::fs::copy(example_dir().join(name), demo.join(name)).expect("copy example");
         }
-        let cfg = ServeConfig {
+        let mut cfg = ServeConfig {
             port: 0,
             root: root.path().to_path_buf(),
-            max_upload_bytes,
             ..ServeConfig::default()
         };
-        let handle = spacer_cli::start_server(cfg, engine()).expect("server starts");
+        adjust(&mut cfg);
+        let handle = spacer_cli::start_server(cfg, engine).expect("server starts");
         Self {
             handle: Some(handle),
             _root: root,
@@ -76,6 +81,11 @@ impl TestServer {
 
     pub(crate) fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.addr())
+    }
+
+    /// The served folder.
+    pub(crate) fn root(&self) -> &Path {
+        self._root.path()
     }
 }
 
@@ -147,6 +157,41 @@ pub(crate) fn post_bytes(url: &str, content_type: &str, body: &[u8]) -> Reply {
     )
 }
 
+/// Sends `request` (head and body) verbatim and returns the status code (0 when the server
+/// closed the connection without an answer) and the body.
+pub(crate) fn raw_request(addr: SocketAddr, request: &[u8]) -> (u16, String) {
+    let mut stream = TcpStream::connect(addr).expect("connect");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .expect("timeout");
+    // The server may answer and close before it has read everything; that is fine.
+    let _ = stream.write_all(request);
+    let mut raw = Vec::new();
+    let _ = stream.read_to_end(&mut raw);
+    let text = String::from_utf8_lossy(&raw).into_owned();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_owned())
+        .unwrap_or_default();
+    (status, body)
+}
+
+/// A POST of `body` with extra header lines (each ending in `\r\n`), as raw bytes.
+pub(crate) fn raw_post(host: &str, path: &str, headers: &str, body: &[u8]) -> Vec<u8> {
+    let mut request = format!(
+        "POST {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\nContent-Length: {}\r\n{headers}\r\n",
+        body.len()
+    )
+    .into_bytes();
+    request.extend_from_slice(body);
+    request
+}
+
 /// Sends `request_line` verbatim (no URL normalisation) and returns the status code and body.
 pub(crate) fn raw_get(addr: SocketAddr, path: &str) -> (u16, String) {
     let mut stream = TcpStream::connect(addr).expect("connect");
@@ -201,4 +246,41 @@ pub(crate) fn example_context() -> Value {
 pub(crate) fn example_manifest() -> Value {
     let text = std::fs::read_to_string(example_dir().join("example.json")).expect("example.json");
     serde_json::from_str(&text).expect("example JSON")
+}
+
+/// A costmap method for server tests: a fixed left-to-right ramp of costs, made after
+/// `delay` (so that jobs queue up), on the Bradley-Terry scale `beta`.
+pub(crate) struct RampMethod {
+    pub(crate) beta: f32,
+    pub(crate) delay: Duration,
+}
+
+impl spacer_cli::CostmapMethod for RampMethod {
+    fn name(&self) -> &'static str {
+        "ramp"
+    }
+
+    fn bradley_terry(&self) -> spacer_prefs::BradleyTerry {
+        spacer_prefs::BradleyTerry::new(self.beta).expect("a valid beta")
+    }
+
+    fn costmap(
+        &self,
+        image: &image::RgbImage,
+        _context: &spacer_prefs::PreferenceContext,
+        _progress: &spacer_cli::Progress,
+    ) -> spacer_cli::Result<spacer_cli::CostRaster> {
+        std::thread::sleep(self.delay);
+        let (w, h) = image.dimensions();
+        let costs = (0..w * h).map(|i| (i % w) as f32 / w as f32).collect();
+        spacer_cli::CostRaster::new(w, h, costs)
+    }
+}
+
+/// An engine with a [`RampMethod`].
+pub(crate) fn ramp_engine(beta: f32, delay: Duration) -> Engine {
+    Engine {
+        method: Arc::new(RampMethod { beta, delay }),
+        planner: Arc::new(LatticePlanner::default()),
+    }
 }
