@@ -22,5 +22,8 @@ mod browser;
 // Hostile clients: stalled uploads, huge heads, job floods, other sites, damaged images.
 mod hostile;
 
+// Every reader of operator input fed arbitrary bytes (proptest).
+mod readers;
+
 // A server process under all of those at once, its peak memory bounded.
 mod soak;
