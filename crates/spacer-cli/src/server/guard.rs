@@ -68,7 +68,7 @@ impl AllowedHosts {
         } else {
             return false;
         };
-        self.hosts.iter().any(|h| *h == with_port)
+        self.hosts.contains(&with_port)
     }
 
     /// Whether a POST with this `Origin` header (if any) to `host` is same-origin: no

@@ -8,7 +8,8 @@ use std::collections::VecDeque;
 pub struct StoreLimits {
     /// Items at most.
     pub max_items: usize,
-    /// Bytes at most, by the items' own account ([`Weigh`]).
+    /// Bytes at most: an image's decoded pixels, a costmap's costs and PNG, an elicitation's
+    /// candidate overlays.
     pub max_bytes: usize,
 }
 

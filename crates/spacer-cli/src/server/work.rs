@@ -264,6 +264,13 @@ impl Round {
     }
 }
 
+/// One candidate of a round: its JSON, its overlay PNG and its path in image pixels.
+struct Candidate {
+    json: Value,
+    png: Vec<u8>,
+    path_px: Vec<(f32, f32)>,
+}
+
 /// One candidate of a round: its costmap, path and overlay.
 fn propose(
     app: &App,
@@ -271,7 +278,7 @@ fn propose(
     stored: &StoredImage,
     i: usize,
     progress: &Progress,
-) -> Result<(Value, Vec<u8>, Vec<(f32, f32)>)> {
+) -> Result<Candidate> {
     let n = round.contexts.len().max(1);
     let label = |what: &str| format!("candidate {} of {n}: {what}", i + 1);
     progress.set(i as f32 / n as f32, &label("costmap"));
@@ -292,7 +299,11 @@ fn propose(
     c["strength"] = json!(round.strengths.get(i));
     c["costmap_id"] = json!(costmap_id);
     c["costmap"] = summary;
-    Ok((c, png_bytes_rgb(&overlay)?, px))
+    Ok(Candidate {
+        json: c,
+        png: png_bytes_rgb(&overlay)?,
+        path_px: px,
+    })
 }
 
 /// Queues the job that computes the current round's candidates of elicitation `elicit_id`.
@@ -323,11 +334,11 @@ pub(super) fn spawn_proposal_job(
             let mut pngs = Vec::new();
             let mut paths = Vec::new();
             for i in 0..round.contexts.len() {
-                let (mut c, png, px) = propose(&app, &round, &stored, i, progress)?;
-                c["url"] = json!(format!("/api/elicit/{elicit_id}/candidates/{i}.png"));
-                candidates.push(c);
-                pngs.push(png);
-                paths.push(px);
+                let mut c = propose(&app, &round, &stored, i, progress)?;
+                c.json["url"] = json!(format!("/api/elicit/{elicit_id}/candidates/{i}.png"));
+                candidates.push(c.json);
+                pngs.push(c.png);
+                paths.push(c.path_px);
             }
             let all_same = paths.windows(2).all(|w| w[0] == w[1]);
             lock(&session).candidate_pngs = pngs;
