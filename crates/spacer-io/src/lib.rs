@@ -87,6 +87,31 @@ pub fn write_atomic_with(
     Ok(())
 }
 
+/// Writes several files together: each `(path, bytes)` first goes to a temporary file beside
+/// its path, and only when every one of them is written are they all renamed into place. A
+/// failed write leaves every destination as it was and no temporary file behind.
+pub fn write_all_atomic(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
+    let mut staged = Vec::with_capacity(files.len());
+    for (path, bytes) in files {
+        let mut tmp = tempfile::Builder::new()
+            .prefix(".spacer-")
+            .suffix(".tmp")
+            .tempfile_in(parent_dir(path))
+            .map_err(io_error("create a temporary file for", path))?;
+        tmp.as_file_mut()
+            .write_all(bytes)
+            .and_then(|()| tmp.as_file().sync_all())
+            .map_err(io_error("write", path))?;
+        staged.push((tmp, path));
+    }
+    for (tmp, path) in staged {
+        tmp.persist(path)
+            .map_err(|e| e.error)
+            .map_err(io_error("rename onto", path))?;
+    }
+    Ok(())
+}
+
 /// Saves an image buffer (RGB, grey, ...) as PNG at `path` atomically.
 pub fn save_png_atomic<P>(img: &image::ImageBuffer<P, Vec<P::Subpixel>>, path: &Path) -> Result<()>
 where
@@ -190,6 +215,20 @@ mod tests {
         assert!(failed.is_err());
         assert_eq!(std::fs::read(dir.join("w")).expect("read"), b"2");
         assert!(!sibling(&dir, ".old").exists());
+    }
+
+    #[test]
+    fn several_files_are_written_together_or_not_at_all() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        write_all_atomic(&[(a.clone(), b"1".to_vec()), (b.clone(), b"2".to_vec())])
+            .expect("both");
+        assert_eq!(std::fs::read(&b).expect("b"), b"2");
+        let missing = dir.path().join("no/such/folder/c");
+        let failed = write_all_atomic(&[(a.clone(), b"3".to_vec()), (missing, b"4".to_vec())]);
+        assert!(failed.is_err());
+        assert_eq!(std::fs::read(&a).expect("a"), b"1", "the first file was not replaced");
+        assert_eq!(std::fs::read_dir(dir.path()).expect("list").count(), 2);
     }
 
     #[test]
