@@ -5,37 +5,10 @@ use image::{Rgb, RgbImage, Rgba, RgbaImage};
 
 use crate::CostRaster;
 
-/// Control points of the colour map (cost 0 = dark blue, preferred; cost 1 = yellow-white,
-/// avoided), a perceptually ordered ramp in the spirit of matplotlib's "inferno".
-const RAMP: [(f32, [u8; 3]); 6] = [
-    (0.0, [12, 7, 60]),
-    (0.2, [72, 12, 110]),
-    (0.4, [140, 38, 105]),
-    (0.6, [212, 72, 66]),
-    (0.8, [248, 150, 20]),
-    (1.0, [252, 250, 164]),
-];
-
-/// Colour of an unknown (non-finite) cost.
-const UNKNOWN: [u8; 3] = [128, 128, 128];
-
-/// The ramp colour of `cost` (clamped to [0, 1]).
+/// The ramp colour of `cost` (clamped to [0, 1]): the project's one ramp,
+/// [`spacer_plan::cost_colour`].
 pub fn cost_color(cost: f32) -> [u8; 3] {
-    if !cost.is_finite() {
-        return UNKNOWN;
-    }
-    let c = cost.clamp(0.0, 1.0);
-    for pair in RAMP.windows(2) {
-        let ((c0, a), (c1, b)) = (pair[0], pair[1]);
-        if c <= c1 {
-            let t = (c - c0) / (c1 - c0);
-            let mix = |i: usize| {
-                (f32::from(a[i]) + t * (f32::from(b[i]) - f32::from(a[i]))).round() as u8
-            };
-            return [mix(0), mix(1), mix(2)];
-        }
-    }
-    RAMP[RAMP.len() - 1].1
+    spacer_plan::cost_colour(cost)
 }
 
 /// The costmap as an RGBA picture (opaque), one pixel per cell.
@@ -175,19 +148,6 @@ fn encode(raw: &[u8], w: u32, h: u32, color: image::ExtendedColorType) -> crate:
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn ramp_is_monotone_in_brightness() {
-        let lum =
-            |c: [u8; 3]| 0.3 * f32::from(c[0]) + 0.59 * f32::from(c[1]) + 0.11 * f32::from(c[2]);
-        let mut last = -1.0;
-        for i in 0..=20 {
-            let l = lum(cost_color(i as f32 / 20.0));
-            assert!(l > last, "step {i}");
-            last = l;
-        }
-        assert_eq!(cost_color(f32::NAN), UNKNOWN);
-    }
 
     #[test]
     fn overlay_draws_the_path() {

@@ -221,13 +221,16 @@ mod tests {
     fn several_files_are_written_together_or_not_at_all() {
         let dir = tempfile::tempdir().expect("tempdir");
         let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-        write_all_atomic(&[(a.clone(), b"1".to_vec()), (b.clone(), b"2".to_vec())])
-            .expect("both");
+        write_all_atomic(&[(a.clone(), b"1".to_vec()), (b.clone(), b"2".to_vec())]).expect("both");
         assert_eq!(std::fs::read(&b).expect("b"), b"2");
         let missing = dir.path().join("no/such/folder/c");
         let failed = write_all_atomic(&[(a.clone(), b"3".to_vec()), (missing, b"4".to_vec())]);
         assert!(failed.is_err());
-        assert_eq!(std::fs::read(&a).expect("a"), b"1", "the first file was not replaced");
+        assert_eq!(
+            std::fs::read(&a).expect("a"),
+            b"1",
+            "the first file was not replaced"
+        );
         assert_eq!(std::fs::read_dir(dir.path()).expect("list").count(), 2);
     }
 

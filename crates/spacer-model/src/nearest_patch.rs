@@ -305,25 +305,35 @@ fn file_mean(vae: &TinyAutoencoder, path: &Path) -> Result<Vec<f32>> {
 }
 
 /// Encodes an RGB image with the frozen encoder: `(1, ceil(h/8), ceil(w/8), c)`. Sizes that are
-/// not multiples of 8 are padded by repeating the last row and column.
+/// not multiples of 8 are padded by repeating the last row and column. An image above 1,024
+/// pixels a side is encoded in tiles built straight from the image
+/// ([`spacer_nn::EncodeTiles::default`]), so that neither it nor its activations are ever whole
+/// in memory.
 pub fn encode_image(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
     let (w, h) = (image.width() as usize, image.height() as usize);
     if w == 0 || h == 0 {
         return Err(Error::Input("cannot encode an empty image".into()));
     }
-    let (pw, ph) = (
-        w.div_ceil(LATENT_STRIDE) * LATENT_STRIDE,
-        h.div_ceil(LATENT_STRIDE) * LATENT_STRIDE,
-    );
-    let mut data = Vec::with_capacity(pw * ph * 3);
-    for y in 0..ph {
-        for x in 0..pw {
-            let p = image.get_pixel(x.min(w - 1) as u32, y.min(h - 1) as u32);
-            data.extend(p.0.iter().map(|&v| f32::from(v) / 255.0));
+    let (lw, lh) = (w.div_ceil(LATENT_STRIDE), h.div_ceil(LATENT_STRIDE));
+    // The pixels of latent rows y0..y1 and columns x0..x1, the last row and column repeated
+    // past the image's edge.
+    let pixels = |(y0, y1): (usize, usize), (x0, x1): (usize, usize)| {
+        let mut data =
+            Vec::with_capacity((y1 - y0) * (x1 - x0) * LATENT_STRIDE * LATENT_STRIDE * 3);
+        for y in y0 * LATENT_STRIDE..y1 * LATENT_STRIDE {
+            for x in x0 * LATENT_STRIDE..x1 * LATENT_STRIDE {
+                let p = image.get_pixel(x.min(w - 1) as u32, y.min(h - 1) as u32);
+                data.extend(p.0.iter().map(|&v| f32::from(v) / 255.0));
+            }
         }
+        let shape = (1, (y1 - y0) * LATENT_STRIDE, (x1 - x0) * LATENT_STRIDE, 3);
+        Tensor::from_vec(data, shape, &Device::Cpu)
+    };
+    let tiles = spacer_nn::EncodeTiles::default();
+    if lw <= tiles.whole_cells && lh <= tiles.whole_cells {
+        return Ok(vae.encode(&pixels((0, lh), (0, lw))?)?);
     }
-    let t = Tensor::from_vec(data, (1, ph, pw, 3), &Device::Cpu)?;
-    Ok(vae.encode_tiled(&t, spacer_nn::EncodeTiles::default())?)
+    Ok(vae.encode_tiles_from((lh, lw), tiles, pixels)?)
 }
 
 /// Bilinear upsampling of a latent-cell grid `w x h` (values at cell centres, one cell per 8x8

@@ -18,6 +18,8 @@ use crate::{Error, Result};
 /// How [`TinyAutoencoder::encode_tiled`] cuts an image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EncodeTiles {
+    /// The largest latent grid side encoded whole, without tiles.
+    pub whole_cells: usize,
     /// Side of a tile in latent cells (8 pixels each).
     pub cells: usize,
     /// Context encoded around each tile, in latent cells, on every side.
@@ -25,12 +27,13 @@ pub struct EncodeTiles {
 }
 
 impl Default for EncodeTiles {
-    /// 128-cell (1,024-pixel) tiles with a 16-cell (128-pixel) halo: an image up to 1,024
-    /// pixels a side is encoded whole, a larger one with a working set of about one 1,280-pixel
-    /// tile (`docs/KERNELS.md`, "Tiled encoding").
+    /// An image up to 1,024 pixels a side is encoded whole; a larger one in 112-cell (896
+    /// pixel) tiles with a 16-cell (128 pixel) halo, a working set of one 1,152-pixel tile
+    /// (`docs/KERNELS.md`, "Tiled encoding").
     fn default() -> Self {
         Self {
-            cells: 128,
+            whole_cells: 128,
+            cells: 112,
             halo_cells: 16,
         }
     }
@@ -284,20 +287,40 @@ impl TinyAutoencoder {
     /// [`Self::encode`] one tile at a time, so that memory is bounded by one tile's working set
     /// instead of the whole image's.
     ///
-    /// The latent grid is cut into tiles of `tile.cells` cells a side; each is encoded from its
-    /// pixels plus `tile.halo_cells` cells of context on every side (clipped at the image's
-    /// border), and only its own cells are kept. Inside the halo every convolution sees the
-    /// pixels the whole-image encoder sees; what differs is the group norm of taef2's mid
-    /// blocks, whose statistics are the tile's rather than the image's, and receptive fields
-    /// wider than the halo. An image that fits in one tile is encoded whole, bit-identical to
-    /// [`Self::encode`].
+    /// An image whose latent grid is at most `tile.whole_cells` a side is encoded whole,
+    /// bit-identical to [`Self::encode`]. A larger one is cut into tiles of `tile.cells` cells
+    /// a side; each is encoded from its pixels plus `tile.halo_cells` cells of context on every
+    /// side (clipped at the image's border), and only its own cells are kept. Inside the halo
+    /// every convolution sees the pixels the whole-image encoder sees; what differs is the
+    /// group norm of taef2's mid blocks, whose statistics are the tile's rather than the
+    /// image's, and receptive fields wider than the halo.
     pub fn encode_tiled(&self, images: &Tensor, tile: EncodeTiles) -> candle_core::Result<Tensor> {
         let (_, h, w, _) = images.dims4()?;
-        let (lh, lw) = (h / LATENT_SCALE, w / LATENT_SCALE);
-        let cells = tile.cells.max(1);
-        if lh <= cells && lw <= cells {
+        if h % LATENT_SCALE != 0 || w % LATENT_SCALE != 0 {
             return self.encode(images);
         }
+        let (lh, lw) = (h / LATENT_SCALE, w / LATENT_SCALE);
+        if lh <= tile.whole_cells && lw <= tile.whole_cells {
+            return self.encode(images);
+        }
+        self.encode_tiles_from((lh, lw), tile, |(y0, y1), (x0, x1)| {
+            images
+                .narrow(1, y0 * LATENT_SCALE, (y1 - y0) * LATENT_SCALE)?
+                .narrow(2, x0 * LATENT_SCALE, (x1 - x0) * LATENT_SCALE)?
+                .contiguous()
+        })
+    }
+
+    /// The tiled encoding of [`Self::encode_tiled`] for an image that is never whole in memory:
+    /// `pixels((y0, y1), (x0, x1))` returns the `(1, 8 (y1 - y0), 8 (x1 - x0), 3)` pixels of
+    /// latent rows `y0..y1` and columns `x0..x1` of a `(lh, lw)` grid. Always tiles.
+    pub fn encode_tiles_from(
+        &self,
+        (lh, lw): (usize, usize),
+        tile: EncodeTiles,
+        mut pixels: impl FnMut((usize, usize), (usize, usize)) -> candle_core::Result<Tensor>,
+    ) -> candle_core::Result<Tensor> {
+        let cells = tile.cells.max(1);
         let halo = tile.halo_cells;
         let mut rows = Vec::new();
         for y0 in (0..lh).step_by(cells) {
@@ -307,11 +330,7 @@ impl TinyAutoencoder {
             for x0 in (0..lw).step_by(cells) {
                 let x1 = (x0 + cells).min(lw);
                 let (b0, b1) = (x0.saturating_sub(halo), (x1 + halo).min(lw));
-                let crop = images
-                    .narrow(1, a0 * LATENT_SCALE, (a1 - a0) * LATENT_SCALE)?
-                    .narrow(2, b0 * LATENT_SCALE, (b1 - b0) * LATENT_SCALE)?
-                    .contiguous()?;
-                let z = self.encode(&crop)?;
+                let z = self.encode(&pixels((a0, a1), (b0, b1))?)?;
                 row.push(
                     z.narrow(1, y0 - a0, y1 - y0)?
                         .narrow(2, x0 - b0, x1 - x0)?

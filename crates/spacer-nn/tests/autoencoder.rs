@@ -371,3 +371,51 @@ fn a_download_is_verified_and_renamed_into_the_cache() {
         .next()
         .is_none());
 }
+
+#[test]
+fn tiled_encoding_is_whole_below_the_threshold_and_close_above_it() {
+    let weights = VaeWeights::from_dir(&vae_dir(), TaesdVariant::Taef2).expect("weights");
+    let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load");
+    let x = load_photo(&textures_dir().join("test/paving_stones_02.jpg"), 192);
+    let whole = vae.encode(&x).expect("whole");
+    // 24 cells a side: encoded whole under the default tiles, bit for bit.
+    let same = vae
+        .encode_tiled(&x, spacer_nn::EncodeTiles::default())
+        .expect("default tiles");
+    let a: Vec<f32> = whole
+        .flatten_all()
+        .expect("flat")
+        .to_vec1()
+        .expect("whole values");
+    let b: Vec<f32> = same
+        .flatten_all()
+        .expect("flat")
+        .to_vec1()
+        .expect("tiled values");
+    assert!(a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()));
+    // Forced into 8-cell tiles with an 8-cell halo: the same shape, and close to the whole.
+    let small = spacer_nn::EncodeTiles {
+        whole_cells: 4,
+        cells: 8,
+        halo_cells: 8,
+    };
+    let tiled = vae.encode_tiled(&x, small).expect("tiled");
+    assert_eq!(tiled.dims(), whole.dims());
+    let diff = (&tiled - &whole).expect("diff").abs().expect("abs");
+    let mean = diff
+        .mean_all()
+        .expect("mean")
+        .to_scalar::<f32>()
+        .expect("scalar");
+    let spread = whole
+        .abs()
+        .expect("abs")
+        .mean_all()
+        .expect("mean")
+        .to_scalar::<f32>()
+        .expect("scalar");
+    assert!(
+        mean < 0.1 * spread,
+        "tiled latents differ by {mean} on average (latents average {spread})"
+    );
+}

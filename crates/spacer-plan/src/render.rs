@@ -1,4 +1,4 @@
-//! Overlay images: a planned path drawn on the operator's image or on a grey rendering of the
+//! Overlay images: a planned path drawn on the operator's image or on a colour rendering of the
 //! costmap.
 
 use std::path::Path;
@@ -12,8 +12,8 @@ const START_COLOUR: Rgb<u8> = Rgb([40, 220, 40]);
 const GOAL_COLOUR: Rgb<u8> = Rgb([40, 120, 255]);
 const IMPASSABLE_COLOUR: Rgb<u8> = Rgb([90, 0, 90]);
 
-/// The costmap as a grey image: black = cheapest passable cost, white = dearest, impassable
-/// cells purple.
+/// The costmap in the project's colour ramp ([`crate::cost_colour`]), stretched from the
+/// cheapest passable cost (dark blue) to the dearest (yellow-white); impassable cells purple.
 pub fn render_costmap(grid: &CostGrid) -> RgbImage {
     let lo = grid.min_passable_cost().unwrap_or(0.0);
     let hi = grid.max_passable_cost().unwrap_or(1.0);
@@ -22,8 +22,7 @@ pub fn render_costmap(grid: &CostGrid) -> RgbImage {
     RgbImage::from_fn(grid.width() as u32, grid.height() as u32, |x, y| {
         let c = grid.costs()[y as usize * w + x as usize];
         if c.is_finite() {
-            let v = (((c - lo) / span) * 255.0).round().clamp(0.0, 255.0) as u8;
-            Rgb([v, v, v])
+            Rgb(crate::cost_colour((c - lo) / span))
         } else {
             IMPASSABLE_COLOUR
         }

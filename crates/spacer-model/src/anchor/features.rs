@@ -215,27 +215,7 @@ impl PixelFeatures {
             latent_blocks: blocks.len(),
             chroma: cfg.chroma,
         };
-        let rgb: Vec<f32> = image
-            .as_raw()
-            .iter()
-            .map(|&v| f32::from(v) / 255.0)
-            .collect();
-        let mean = box_mean(&rgb, width, height, cfg.colour_radius_px as usize);
-        let spread_mean = box_mean(&rgb, width, height, cfg.spread_radius_px as usize);
-        let squares: Vec<f32> = rgb.iter().map(|v| v * v).collect();
-        let spread_sq = box_mean(&squares, width, height, cfg.spread_radius_px as usize);
-        let mut colour = Vec::with_capacity(width * height * 2 * RGB);
-        for p in 0..width * height {
-            let i = p * RGB;
-            colour.extend_from_slice(&mean[i..i + RGB]);
-            for ch in i..i + RGB {
-                colour.push(
-                    (spread_sq[ch] - spread_mean[ch] * spread_mean[ch])
-                        .max(0.0)
-                        .sqrt(),
-                );
-            }
-        }
+        let colour = colour_features(image, cfg);
         let blocks = blocks
             .iter()
             .map(|b| UnitBlock {
@@ -375,6 +355,48 @@ fn cell_coord(p: usize, n: usize, stride: f32) -> (usize, usize, f32) {
     (i0, i1, u - i0 as f32)
 }
 
+/// Rows of the image the colour features are computed for at a time.
+const COLOUR_STRIP_ROWS: usize = 256;
+
+/// The colour block of every pixel: the box-mean RGB over `colour_radius_px` and the RGB
+/// standard deviation over `spread_radius_px`, six values per pixel, row-major.
+///
+/// Computed a strip of rows at a time, each with the rows its boxes reach above and below, so
+/// that the working memory is one strip's whatever the image's height. The box sums are f64
+/// prefix sums of f32 values, exact at these magnitudes, so a strip gives the values the whole
+/// image would (the tests check it bit for bit).
+fn colour_features(image: &RgbImage, cfg: &FeatureConfig) -> Vec<f32> {
+    let (width, height) = (image.width() as usize, image.height() as usize);
+    let reach = cfg.colour_radius_px.max(cfg.spread_radius_px) as usize;
+    let raw = image.as_raw();
+    let mut colour = Vec::with_capacity(width * height * 2 * RGB);
+    for y0 in (0..height).step_by(COLOUR_STRIP_ROWS) {
+        let y1 = (y0 + COLOUR_STRIP_ROWS).min(height);
+        let (a0, a1) = (y0.saturating_sub(reach), (y1 + reach).min(height));
+        let rows = a1 - a0;
+        let rgb: Vec<f32> = raw[a0 * width * RGB..a1 * width * RGB]
+            .iter()
+            .map(|&v| f32::from(v) / 255.0)
+            .collect();
+        let mean = box_mean(&rgb, width, rows, cfg.colour_radius_px as usize);
+        let spread_mean = box_mean(&rgb, width, rows, cfg.spread_radius_px as usize);
+        let squares: Vec<f32> = rgb.iter().map(|v| v * v).collect();
+        let spread_sq = box_mean(&squares, width, rows, cfg.spread_radius_px as usize);
+        for p in (y0 - a0) * width..(y1 - a0) * width {
+            let i = p * RGB;
+            colour.extend_from_slice(&mean[i..i + RGB]);
+            for ch in i..i + RGB {
+                colour.push(
+                    (spread_sq[ch] - spread_mean[ch] * spread_mean[ch])
+                        .max(0.0)
+                        .sqrt(),
+                );
+            }
+        }
+    }
+    colour
+}
+
 /// The mean of each channel of an interleaved `width x height x 3` image over a
 /// `(2 r + 1)^2` box, clipped at the borders (separable running sums in f64).
 pub(crate) fn box_mean(values: &[f32], width: usize, height: usize, radius: usize) -> Vec<f32> {
@@ -423,6 +445,43 @@ pub(crate) fn box_mean(values: &[f32], width: usize, height: usize, radius: usiz
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn colour_features_in_strips_equal_the_whole_image_bit_for_bit() {
+        let (w, h) = (37usize, 2 * COLOUR_STRIP_ROWS + 41);
+        let image = RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            let v = (x * 7919 + y * 104_729 + x * y * 31) as u8;
+            image::Rgb([v, v.wrapping_mul(3), v.wrapping_add(101)])
+        });
+        let cfg = FeatureConfig::default();
+        let rgb: Vec<f32> = image
+            .as_raw()
+            .iter()
+            .map(|&v| f32::from(v) / 255.0)
+            .collect();
+        let mean = box_mean(&rgb, w, h, cfg.colour_radius_px as usize);
+        let spread_mean = box_mean(&rgb, w, h, cfg.spread_radius_px as usize);
+        let squares: Vec<f32> = rgb.iter().map(|v| v * v).collect();
+        let spread_sq = box_mean(&squares, w, h, cfg.spread_radius_px as usize);
+        let mut whole = Vec::new();
+        for p in 0..w * h {
+            let i = p * RGB;
+            whole.extend_from_slice(&mean[i..i + RGB]);
+            for ch in i..i + RGB {
+                whole.push(
+                    (spread_sq[ch] - spread_mean[ch] * spread_mean[ch])
+                        .max(0.0)
+                        .sqrt(),
+                );
+            }
+        }
+        let strips = colour_features(&image, &cfg);
+        assert_eq!(strips.len(), whole.len());
+        assert!(strips
+            .iter()
+            .zip(&whole)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
 
     #[test]
     fn box_mean_keeps_constants_and_averages_neighbours() {
