@@ -158,15 +158,6 @@ impl PreferenceContext {
         Ok(())
     }
 
-    /// The context-level inverse over this context's pairs (see [`crate::infer_costs`]).
-    pub fn infer_costs(
-        &self,
-        bt: &crate::BradleyTerry,
-        config: &crate::InferenceConfig,
-    ) -> Result<crate::CostEstimate> {
-        crate::infer_costs(&self.pairs, bt, config)
-    }
-
     /// Parses and validates a version 1 JSON context. `image_size` (`(width, height)` in
     /// pixels), when known, bounds the rectangle patches.
     pub fn from_json_str(json: &str, image_size: Option<(u32, u32)>) -> Result<Self> {

@@ -10,7 +10,8 @@
 
 use std::collections::BTreeMap;
 
-use crate::{BradleyTerry, Error, Result, ScaledPreference, MAX_STRENGTH};
+use crate::context::{PreferenceContext, ScaledPreference};
+use crate::{BradleyTerry, Error, Result, MAX_STRENGTH};
 
 /// How pairs are weighted in the least squares.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -145,6 +146,13 @@ impl CostEstimate {
     }
 }
 
+impl PreferenceContext {
+    /// The context-level inverse over this context's pairs (see [`infer_costs`]).
+    pub fn infer_costs(&self, bt: &BradleyTerry, config: &InferenceConfig) -> Result<CostEstimate> {
+        infer_costs(&self.pairs, bt, config)
+    }
+}
+
 /// One comparison in node indices.
 #[derive(Debug, Clone, Copy)]
 struct Edge {
@@ -172,49 +180,8 @@ pub fn infer_costs(
     if pairs.is_empty() {
         return Err(Error::NoPairs);
     }
-    // Terrain ids -> dense node indices, ascending.
-    let mut node_of: BTreeMap<u32, usize> = BTreeMap::new();
-    for (index, pair) in pairs.iter().enumerate() {
-        let preferred = pair.preferred_terrain.ok_or(Error::MissingTerrainId {
-            index,
-            field: "preferred_terrain",
-        })?;
-        let other = pair.other_terrain.ok_or(Error::MissingTerrainId {
-            index,
-            field: "other_terrain",
-        })?;
-        if !pair.strength.is_finite() || !(0.0..=1.0).contains(&pair.strength) {
-            return Err(Error::InvalidPair {
-                index,
-                field: "strength",
-                reason: format!("{} is not a finite number in [0, 1]", pair.strength),
-            });
-        }
-        node_of.insert(preferred, 0);
-        node_of.insert(other, 0);
-    }
-    for (idx, slot) in node_of.values_mut().enumerate() {
-        *slot = idx;
-    }
-    let terrains: Vec<u32> = node_of.keys().copied().collect();
+    let (terrains, edges) = comparison_graph(pairs, bt)?;
     let n = terrains.len();
-    let edges: Vec<Edge> = pairs
-        .iter()
-        .map(|pair| {
-            // Both ids were checked above.
-            let preferred = pair
-                .preferred_terrain
-                .and_then(|t| node_of.get(&t).copied());
-            let other = pair.other_terrain.and_then(|t| node_of.get(&t).copied());
-            let strength = f64::from(pair.strength);
-            Edge {
-                preferred: preferred.unwrap_or(0),
-                other: other.unwrap_or(0),
-                strength,
-                gap: bt.gap_from_strength_f64(strength),
-            }
-        })
-        .collect();
 
     let (component_of, n_components) = connected_components(n, &edges);
     let mut components: Vec<Vec<u32>> = vec![Vec::new(); n_components];
@@ -245,22 +212,7 @@ pub fn infer_costs(
         )?;
     }
 
-    let residuals: Vec<PairResidual> = edges
-        .iter()
-        .enumerate()
-        .map(|(pair_index, e)| {
-            let fitted_gap = costs[e.other] - costs[e.preferred];
-            PairResidual {
-                pair_index,
-                preferred_terrain: terrains[e.preferred],
-                other_terrain: terrains[e.other],
-                target_gap: e.gap,
-                fitted_gap,
-                residual: fitted_gap - e.gap,
-                order_violated: e.strength > 0.0 && fitted_gap <= 0.0,
-            }
-        })
-        .collect();
+    let residuals = pair_residuals(&edges, &costs, &terrains);
     let rms_residual = (residuals
         .iter()
         .map(|r| r.residual * r.residual)
@@ -298,6 +250,78 @@ pub fn infer_costs(
         unit_costs,
         unit_scales,
     })
+}
+
+/// The comparison graph of `pairs`: the terrain ids, ascending (node `i` is `terrains[i]`),
+/// and one edge per pair, in input order, with its gap under `bt`. Errors on a missing
+/// terrain id or a strength outside [0, 1].
+fn comparison_graph(
+    pairs: &[ScaledPreference],
+    bt: &BradleyTerry,
+) -> Result<(Vec<u32>, Vec<Edge>)> {
+    // Terrain ids -> dense node indices, ascending.
+    let mut node_of: BTreeMap<u32, usize> = BTreeMap::new();
+    for (index, pair) in pairs.iter().enumerate() {
+        let preferred = pair.preferred_terrain.ok_or(Error::MissingTerrainId {
+            index,
+            field: "preferred_terrain",
+        })?;
+        let other = pair.other_terrain.ok_or(Error::MissingTerrainId {
+            index,
+            field: "other_terrain",
+        })?;
+        if !pair.strength.is_finite() || !(0.0..=1.0).contains(&pair.strength) {
+            return Err(Error::InvalidPair {
+                index,
+                field: "strength",
+                reason: format!("{} is not a finite number in [0, 1]", pair.strength),
+            });
+        }
+        node_of.insert(preferred, 0);
+        node_of.insert(other, 0);
+    }
+    for (idx, slot) in node_of.values_mut().enumerate() {
+        *slot = idx;
+    }
+    let terrains: Vec<u32> = node_of.keys().copied().collect();
+    let edges = pairs
+        .iter()
+        .map(|pair| {
+            // Both ids were checked above.
+            let preferred = pair
+                .preferred_terrain
+                .and_then(|t| node_of.get(&t).copied());
+            let other = pair.other_terrain.and_then(|t| node_of.get(&t).copied());
+            let strength = f64::from(pair.strength);
+            Edge {
+                preferred: preferred.unwrap_or(0),
+                other: other.unwrap_or(0),
+                strength,
+                gap: bt.gap_from_strength_f64(strength),
+            }
+        })
+        .collect();
+    Ok((terrains, edges))
+}
+
+/// The residual of every edge under `costs`, in input order.
+fn pair_residuals(edges: &[Edge], costs: &[f64], terrains: &[u32]) -> Vec<PairResidual> {
+    edges
+        .iter()
+        .enumerate()
+        .map(|(pair_index, e)| {
+            let fitted_gap = costs[e.other] - costs[e.preferred];
+            PairResidual {
+                pair_index,
+                preferred_terrain: terrains[e.preferred],
+                other_terrain: terrains[e.other],
+                target_gap: e.gap,
+                fitted_gap,
+                residual: fitted_gap - e.gap,
+                order_violated: e.strength > 0.0 && fitted_gap <= 0.0,
+            }
+        })
+        .collect()
 }
 
 /// Labels connected components (ignoring direction), numbered in order of their smallest node.

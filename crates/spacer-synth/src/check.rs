@@ -4,9 +4,10 @@
 
 use std::path::Path;
 
+use image::GrayImage;
 use rayon::prelude::*;
 use serde::Serialize;
-use spacer_prefs::{BradleyTerry, Patch, PreferenceContext};
+use spacer_prefs::{BradleyTerry, Patch, PreferenceContext, ScaledPreference};
 
 use crate::dataset::{read_manifest, sample_path};
 use crate::io::{decode_cost, read_image};
@@ -111,68 +112,111 @@ fn check_sample(dir: &Path, index: usize, bt: BradleyTerry) -> std::result::Resu
         min_frac: area.iter().copied().min().unwrap_or(0) as f32 / (w * h) as f32,
     };
     for (p, pair) in context.pairs.iter().enumerate() {
-        let (Some(a), Some(b)) = (pair.preferred_terrain, pair.other_terrain) else {
-            return Err(fail("context.json", format!("pair {p} lacks terrain ids")));
-        };
-        let (a, b) = (a as usize, b as usize);
-        if a >= k || b >= k || a == b {
-            return Err(fail(
-                "context.json",
-                format!("pair {p} has terrains {a}, {b} for {k} regions"),
-            ));
-        }
-        if mean[a] > mean[b] + 1e-6 {
-            return Err(fail(
-                "context.json",
-                format!(
-                    "pair {p}: the preferred region {a} costs {} but the other region {b} costs {}",
-                    mean[a], mean[b]
-                ),
-            ));
-        }
-        let model = bt.strength_from_mask_means(mean[a], mean[b]);
-        let err = (model - pair.strength).abs();
-        if err > STRENGTH_TOLERANCE {
-            return Err(fail("context.json", format!("pair {p} has strength {} but the Bradley-Terry model of costs {} and {} gives {model}", pair.strength, mean[a], mean[b])));
-        }
+        let (a, b, err) = check_pair(dir, index, p, pair, &mean, &labels, bt)?;
         one.max_err = one.max_err.max(err);
         one.sum_strength += pair.strength;
         one.max_strength = one.max_strength.max(pair.strength);
         one.ties += usize::from(mean[a] == mean[b]);
-        for (side, patch, label) in [("preferred", &pair.preferred, a), ("other", &pair.other, b)] {
-            match patch {
-                Patch::Rect {
-                    x,
-                    y,
-                    width,
-                    height,
-                } => {
-                    for yy in *y..y + height {
-                        for xx in *x..x + width {
-                            let got = usize::from(labels.get_pixel(xx, yy).0[0]);
-                            if got != label {
-                                return Err(fail("context.json", format!("pair {p}: the {side} patch covers pixel ({xx}, {yy}) of region {got}, outside its region {label}")));
-                            }
-                        }
+    }
+    Ok(one)
+}
+
+/// Checks pair `p` of sample `index`'s context against the sample's region mean costs `mean`
+/// and its `labels`: terrain ids in range, the preferred region not dearer, the strength the
+/// Bradley-Terry model's, each rectangle patch inside its region and each patch file readable.
+/// Returns the two terrains and the strength's error.
+fn check_pair(
+    dir: &Path,
+    index: usize,
+    p: usize,
+    pair: &ScaledPreference,
+    mean: &[f32],
+    labels: &GrayImage,
+    bt: BradleyTerry,
+) -> std::result::Result<(usize, usize, f32), Error> {
+    let fail = |part: &str, reason: String| Error::CorruptSample {
+        index,
+        path: sample_path(dir, index, part),
+        reason,
+    };
+    let k = mean.len();
+    let (Some(a), Some(b)) = (pair.preferred_terrain, pair.other_terrain) else {
+        return Err(fail("context.json", format!("pair {p} lacks terrain ids")));
+    };
+    let (a, b) = (a as usize, b as usize);
+    if a >= k || b >= k || a == b {
+        return Err(fail(
+            "context.json",
+            format!("pair {p} has terrains {a}, {b} for {k} regions"),
+        ));
+    }
+    if mean[a] > mean[b] + 1e-6 {
+        return Err(fail(
+            "context.json",
+            format!(
+                "pair {p}: the preferred region {a} costs {} but the other region {b} costs {}",
+                mean[a], mean[b]
+            ),
+        ));
+    }
+    let model = bt.strength_from_mask_means(mean[a], mean[b]);
+    let err = (model - pair.strength).abs();
+    if err > STRENGTH_TOLERANCE {
+        return Err(fail("context.json", format!("pair {p} has strength {} but the Bradley-Terry model of costs {} and {} gives {model}", pair.strength, mean[a], mean[b])));
+    }
+    for (side, patch, label) in [("preferred", &pair.preferred, a), ("other", &pair.other, b)] {
+        check_patch(dir, index, p, side, patch, label, labels)?;
+    }
+    Ok((a, b, err))
+}
+
+/// Checks that the `side` patch of pair `p` of sample `index` lies inside region `label`
+/// (a rectangle) or names a readable file.
+fn check_patch(
+    dir: &Path,
+    index: usize,
+    p: usize,
+    side: &str,
+    patch: &Patch,
+    label: usize,
+    labels: &GrayImage,
+) -> std::result::Result<(), Error> {
+    let fail = |part: &str, reason: String| Error::CorruptSample {
+        index,
+        path: sample_path(dir, index, part),
+        reason,
+    };
+    match patch {
+        Patch::Rect {
+            x,
+            y,
+            width,
+            height,
+        } => {
+            for yy in *y..y + height {
+                for xx in *x..x + width {
+                    let got = usize::from(labels.get_pixel(xx, yy).0[0]);
+                    if got != label {
+                        return Err(fail("context.json", format!("pair {p}: the {side} patch covers pixel ({xx}, {yy}) of region {got}, outside its region {label}")));
                     }
-                }
-                Patch::File { path } => {
-                    let full = if path.is_absolute() {
-                        path.clone()
-                    } else {
-                        dir.join("samples").join(path)
-                    };
-                    read_image(&full).map_err(|r| {
-                        fail(
-                            "context.json",
-                            format!("pair {p}: {side} patch file {}: {r}", full.display()),
-                        )
-                    })?;
                 }
             }
         }
+        Patch::File { path } => {
+            let full = if path.is_absolute() {
+                path.clone()
+            } else {
+                dir.join("samples").join(path)
+            };
+            read_image(&full).map_err(|r| {
+                fail(
+                    "context.json",
+                    format!("pair {p}: {side} patch file {}: {r}", full.display()),
+                )
+            })?;
+        }
     }
-    Ok(one)
+    Ok(())
 }
 
 /// Checks every sample of the dataset at `dir`; errors on the first (lowest index) violation,

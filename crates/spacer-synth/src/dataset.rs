@@ -1,5 +1,5 @@
-//! The dataset on disk: a versioned manifest, per-sample PNGs and context JSON, a resumable
-//! parallel writer and a validating reader.
+//! The dataset on disk: a versioned manifest, per-sample PNGs and context JSON, and a
+//! validating reader (the writer is `write.rs`).
 //!
 //! Layout of a dataset folder:
 //! - `manifest.json`: [`Manifest`] (format, version, config, seed, count, textures with SHA-256).
@@ -11,20 +11,14 @@
 //! - `contact_sheet.png`: the first samples for a person to look at.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Mutex;
 
 use image::RgbImage;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use spacer_prefs::{Patch, PreferenceContext};
 
-use crate::io::{
-    decode_cost, encode_cost, read_image, write_atomic, write_gray16_png, write_gray8_png,
-    write_rgb_png,
-};
-use crate::scene::{generate_scene, Scene, SynthConfig};
-use crate::texture::TextureBank;
+use crate::io::{decode_cost, read_image};
+use crate::scene::SynthConfig;
 use crate::{Error, Result};
 
 /// The `format` field of a manifest.
@@ -96,11 +90,11 @@ pub fn sample_path(dir: &Path, index: usize, part: &str) -> PathBuf {
     dir.join("samples").join(format!("{index:06}_{part}"))
 }
 
-fn manifest_path(dir: &Path) -> PathBuf {
+pub(crate) fn manifest_path(dir: &Path) -> PathBuf {
     dir.join("manifest.json")
 }
 
-fn to_json<T: Serialize>(value: &T, path: &Path) -> Result<Vec<u8>> {
+pub(crate) fn to_json<T: Serialize>(value: &T, path: &Path) -> Result<Vec<u8>> {
     let mut text = serde_json::to_vec_pretty(value).map_err(|source| Error::Json {
         path: path.to_owned(),
         source,
@@ -147,219 +141,9 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     serde_json::from_value(value).map_err(|source| Error::Json { path, source })
 }
 
-/// How to write a dataset.
-#[derive(Debug, Clone)]
-pub struct WriteOptions {
-    /// The dataset folder (created if missing).
-    pub out: PathBuf,
-    /// Number of samples.
-    pub count: usize,
-    /// Dataset seed.
-    pub seed: u64,
-    /// The texture folder, or `procedural`, recorded in the manifest.
-    pub texture_source: String,
-    /// Samples shown in `contact_sheet.png` (0: no sheet).
-    pub contact_sheet_samples: usize,
-}
-
-/// What a write did.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct WriteReport {
-    /// Samples generated in this run.
-    pub written: usize,
-    /// Samples already on disk from an earlier run, skipped.
-    pub skipped: usize,
-    /// The contact sheet, when one was made.
-    pub contact_sheet: Option<PathBuf>,
-}
-
-fn texture_records(bank: &TextureBank) -> Vec<TextureRecord> {
-    bank.textures()
-        .iter()
-        .map(|t| TextureRecord {
-            name: t.name.clone(),
-            kind: t.kind.clone(),
-            file: t.file.clone(),
-            sha256: t.sha256.clone(),
-            width: t.source_size.0,
-            height: t.source_size.1,
-        })
-        .collect()
-}
-
 /// Whether sample `index` is finished on disk (its meta file, written last, exists).
 pub fn sample_finished(dir: &Path, index: usize) -> bool {
     sample_path(dir, index, "meta.json").is_file()
-}
-
-/// Writes one generated scene as sample `index` (meta file last).
-pub fn write_sample(dir: &Path, index: usize, scene: &Scene, bank: &TextureBank) -> Result<()> {
-    let (w, h) = (scene.labels.width(), scene.labels.height());
-    for (pair, (pref, other)) in scene.patch_images.iter().enumerate() {
-        let names = [
-            crate::scene::patch_file_name(index as u64, pair, true),
-            crate::scene::patch_file_name(index as u64, pair, false),
-        ];
-        write_rgb_png(&dir.join("samples").join(&names[0]), pref)?;
-        write_rgb_png(&dir.join("samples").join(&names[1]), other)?;
-    }
-    write_rgb_png(&sample_path(dir, index, "image.png"), &scene.image)?;
-    write_gray16_png(
-        &sample_path(dir, index, "costmap.png"),
-        w,
-        h,
-        scene.costmap.iter().map(|&c| encode_cost(c)).collect(),
-    )?;
-    write_gray8_png(
-        &sample_path(dir, index, "labels.png"),
-        w,
-        h,
-        scene.labels.labels().to_vec(),
-    )?;
-    let context_path = sample_path(dir, index, "context.json");
-    let text = scene
-        .context
-        .to_json_string()
-        .map_err(|source| Error::Context {
-            path: context_path.clone(),
-            source,
-        })?;
-    write_atomic(&context_path, text.as_bytes())?;
-    let meta = SampleMeta {
-        index,
-        k: scene.costs_by_label.len(),
-        roughness: scene.roughness,
-        costs_by_label: scene.costs_by_label.clone(),
-        kinds_by_label: scene
-            .textures_by_label
-            .iter()
-            .map(|&t| bank.texture(t).kind.clone())
-            .collect(),
-        textures_by_label: scene
-            .textures_by_label
-            .iter()
-            .map(|&t| bank.texture(t).name.clone())
-            .collect(),
-    };
-    let meta_path = sample_path(dir, index, "meta.json");
-    write_atomic(&meta_path, &to_json(&meta, &meta_path)?)
-}
-
-/// Generates and writes a dataset, in parallel (rayon), resuming a partial one: samples already
-/// finished are skipped, so a rerun with the same arguments completes an interrupted run and
-/// gives the same bytes. `on_sample` is called once per sample done (written or skipped), from
-/// any thread, for a progress bar.
-///
-/// Errors when `opts.out` holds a dataset made with another config, seed or texture bank.
-pub fn write_dataset(
-    bank: &TextureBank,
-    cfg: &SynthConfig,
-    opts: &WriteOptions,
-    on_sample: &(dyn Fn() + Sync),
-) -> Result<WriteReport> {
-    cfg.validate()?;
-    if bank.kinds().len() < cfg.k_min {
-        return Err(Error::TooFewKinds {
-            available: bank.kinds().len(),
-            needed: cfg.k_min,
-        });
-    }
-    let dir = &opts.out;
-    let samples_dir = dir.join("samples");
-    std::fs::create_dir_all(&samples_dir).map_err(|source| Error::Io {
-        action: "cannot create dataset folder",
-        path: samples_dir.clone(),
-        source,
-    })?;
-    let mut manifest = Manifest {
-        format: DATASET_FORMAT.to_owned(),
-        version: DATASET_VERSION,
-        generator: format!("spacer-synth {}", env!("CARGO_PKG_VERSION")),
-        seed: opts.seed,
-        count: opts.count,
-        complete: false,
-        texture_source: opts.texture_source.clone(),
-        config: cfg.clone(),
-        kinds: bank.kinds().to_vec(),
-        textures: texture_records(bank),
-    };
-    let mpath = manifest_path(dir);
-    if mpath.exists() {
-        let old = read_manifest(dir)?;
-        let mismatch = |what: &str| Error::ManifestMismatch {
-            path: dir.clone(),
-            what: what.to_owned(),
-        };
-        if old.seed != manifest.seed {
-            return Err(mismatch(&format!(
-                "seed ({} there, {} now)",
-                old.seed, opts.seed
-            )));
-        }
-        if old.config != manifest.config {
-            return Err(mismatch("config"));
-        }
-        let sums = |m: &Manifest| {
-            m.textures
-                .iter()
-                .map(|t| (t.name.clone(), t.sha256.clone()))
-                .collect::<Vec<_>>()
-        };
-        if sums(&old) != sums(&manifest) {
-            return Err(mismatch("texture bank (names or SHA-256 differ)"));
-        }
-    }
-    write_atomic(&mpath, &to_json(&manifest, &mpath)?)?;
-    let cpath = dir.join("config.json");
-    write_atomic(&cpath, &to_json(cfg, &cpath)?)?;
-
-    let pending: Vec<usize> = (0..opts.count)
-        .filter(|&i| {
-            let done = sample_finished(dir, i);
-            if done {
-                on_sample();
-            }
-            !done
-        })
-        .collect();
-    let skipped = opts.count - pending.len();
-    let failed = AtomicBool::new(false);
-    let first_error: Mutex<Option<Error>> = Mutex::new(None);
-    pending.par_iter().for_each(|&i| {
-        if failed.load(Ordering::Relaxed) {
-            return;
-        }
-        let result = generate_scene(bank, cfg, opts.seed, i as u64)
-            .and_then(|scene| write_sample(dir, i, &scene, bank));
-        match result {
-            Ok(()) => on_sample(),
-            Err(e) => {
-                failed.store(true, Ordering::Relaxed);
-                if let Ok(mut slot) = first_error.lock() {
-                    slot.get_or_insert(e);
-                }
-            }
-        }
-    });
-    if let Some(e) = first_error.into_inner().ok().flatten() {
-        return Err(e);
-    }
-    manifest.complete = true;
-    write_atomic(&mpath, &to_json(&manifest, &mpath)?)?;
-    let contact_sheet = if opts.contact_sheet_samples > 0 && opts.count > 0 {
-        let dataset = Dataset::open(dir)?;
-        let sheet = crate::contact::contact_sheet(&dataset, opts.contact_sheet_samples)?;
-        let path = dir.join("contact_sheet.png");
-        write_rgb_png(&path, &sheet)?;
-        Some(path)
-    } else {
-        None
-    };
-    Ok(WriteReport {
-        written: pending.len(),
-        skipped,
-        contact_sheet,
-    })
 }
 
 /// One sample read back from disk.
@@ -441,113 +225,13 @@ impl Dataset {
                 len: self.len(),
             });
         }
-        let corrupt = |part: &str, reason: String| Error::CorruptSample {
-            index,
-            path: sample_path(&self.dir, index, part),
-            reason,
-        };
         let size = self.manifest.config.size_px;
-        let meta_path = sample_path(&self.dir, index, "meta.json");
-        let meta: SampleMeta =
-            read_json(&meta_path).map_err(|e| corrupt("meta.json", e.to_string()))?;
+        let meta = self.read_meta(index)?;
         let k = meta.costs_by_label.len();
-        if meta.index != index || k == 0 || meta.kinds_by_label.len() != k {
-            return Err(corrupt(
-                "meta.json",
-                format!(
-                    "index {} and {} costs / {} kinds do not fit",
-                    meta.index,
-                    k,
-                    meta.kinds_by_label.len()
-                ),
-            ));
-        }
-        let image = read_image(&sample_path(&self.dir, index, "image.png"))
-            .map_err(|r| corrupt("image.png", r))?
-            .to_rgb8();
-        if image.dimensions() != (size, size) {
-            return Err(corrupt(
-                "image.png",
-                format!(
-                    "is {:?}, the manifest says {size} x {size}",
-                    image.dimensions()
-                ),
-            ));
-        }
-        let labels_img = read_image(&sample_path(&self.dir, index, "labels.png"))
-            .map_err(|r| corrupt("labels.png", r))?;
-        let image::DynamicImage::ImageLuma8(labels_img) = labels_img else {
-            return Err(corrupt("labels.png", "is not an 8-bit grey PNG".to_owned()));
-        };
-        if labels_img.dimensions() != (size, size) {
-            return Err(corrupt(
-                "labels.png",
-                format!("is {:?}, not {size} x {size}", labels_img.dimensions()),
-            ));
-        }
-        let labels = labels_img.into_raw();
-        if let Some(bad) = labels.iter().find(|&&l| usize::from(l) >= k) {
-            return Err(corrupt(
-                "labels.png",
-                format!("holds label {bad} but the sample has {k} regions"),
-            ));
-        }
-        let cost_img = read_image(&sample_path(&self.dir, index, "costmap.png"))
-            .map_err(|r| corrupt("costmap.png", r))?;
-        let image::DynamicImage::ImageLuma16(cost_img) = cost_img else {
-            return Err(corrupt(
-                "costmap.png",
-                "is not a 16-bit grey PNG".to_owned(),
-            ));
-        };
-        if cost_img.dimensions() != (size, size) {
-            return Err(corrupt(
-                "costmap.png",
-                format!("is {:?}, not {size} x {size}", cost_img.dimensions()),
-            ));
-        }
-        let costmap: Vec<f32> = cost_img.into_raw().into_iter().map(decode_cost).collect();
-        for (i, (&c, &l)) in costmap.iter().zip(&labels).enumerate() {
-            let expected = meta.costs_by_label[usize::from(l)];
-            if (c - expected).abs() > 1.0 / 65535.0 + 1e-6 {
-                return Err(corrupt(
-                    "costmap.png",
-                    format!("pixel {i} has cost {c} but its region {l} costs {expected}"),
-                ));
-            }
-        }
-        let context_path = sample_path(&self.dir, index, "context.json");
-        let text = std::fs::read_to_string(&context_path)
-            .map_err(|e| corrupt("context.json", format!("cannot read: {e}")))?;
-        let mut context = PreferenceContext::from_json_str(&text, Some((size, size)))
-            .map_err(|e| corrupt("context.json", e.to_string()))?;
-        for (p, pair) in context.pairs.iter_mut().enumerate() {
-            for terrain in [pair.preferred_terrain, pair.other_terrain] {
-                match terrain {
-                    Some(t) if (t as usize) < k => {}
-                    _ => {
-                        return Err(corrupt(
-                            "context.json",
-                            format!("pair {p} has terrain {terrain:?}, not a label id below {k}"),
-                        ))
-                    }
-                }
-            }
-            for patch in [&mut pair.preferred, &mut pair.other] {
-                if let Some(path) = patch.resolved_path(&self.dir.join("samples")) {
-                    if !path.is_file() {
-                        return Err(corrupt(
-                            "context.json",
-                            format!(
-                                "pair {p} names patch file {} which is missing",
-                                path.display()
-                            ),
-                        ));
-                    }
-                    *patch = Patch::File { path };
-                }
-            }
-        }
+        let image = self.read_image_part(index, size)?;
+        let labels = self.read_labels(index, size, k)?;
+        let costmap = self.read_costmap(index, size, &meta, &labels)?;
+        let context = self.read_context(index, size, k)?;
         Ok(Sample {
             index,
             image,
@@ -558,6 +242,141 @@ impl Dataset {
             costs_by_label: meta.costs_by_label,
             kinds_by_label: meta.kinds_by_label,
         })
+    }
+
+    /// The error for a corrupt `part` of sample `index`.
+    fn corrupt(&self, index: usize, part: &str, reason: String) -> Error {
+        Error::CorruptSample {
+            index,
+            path: sample_path(&self.dir, index, part),
+            reason,
+        }
+    }
+
+    /// Sample `index`'s meta file, checked against its index and its region count.
+    fn read_meta(&self, index: usize) -> Result<SampleMeta> {
+        let meta_path = sample_path(&self.dir, index, "meta.json");
+        let meta: SampleMeta =
+            read_json(&meta_path).map_err(|e| self.corrupt(index, "meta.json", e.to_string()))?;
+        let k = meta.costs_by_label.len();
+        if meta.index != index || k == 0 || meta.kinds_by_label.len() != k {
+            return Err(self.corrupt(
+                index,
+                "meta.json",
+                format!(
+                    "index {} and {} costs / {} kinds do not fit",
+                    meta.index,
+                    k,
+                    meta.kinds_by_label.len()
+                ),
+            ));
+        }
+        Ok(meta)
+    }
+
+    /// Sample `index`'s scene image, `size` x `size`.
+    fn read_image_part(&self, index: usize, size: u32) -> Result<RgbImage> {
+        let corrupt = |r: String| self.corrupt(index, "image.png", r);
+        let image = read_image(&sample_path(&self.dir, index, "image.png"))
+            .map_err(corrupt)?
+            .to_rgb8();
+        if image.dimensions() != (size, size) {
+            return Err(corrupt(format!(
+                "is {:?}, the manifest says {size} x {size}",
+                image.dimensions()
+            )));
+        }
+        Ok(image)
+    }
+
+    /// Sample `index`'s label ids, each below `k`.
+    fn read_labels(&self, index: usize, size: u32, k: usize) -> Result<Vec<u8>> {
+        let corrupt = |r: String| self.corrupt(index, "labels.png", r);
+        let labels_img =
+            read_image(&sample_path(&self.dir, index, "labels.png")).map_err(corrupt)?;
+        let image::DynamicImage::ImageLuma8(labels_img) = labels_img else {
+            return Err(corrupt("is not an 8-bit grey PNG".to_owned()));
+        };
+        if labels_img.dimensions() != (size, size) {
+            return Err(corrupt(format!(
+                "is {:?}, not {size} x {size}",
+                labels_img.dimensions()
+            )));
+        }
+        let labels = labels_img.into_raw();
+        if let Some(bad) = labels.iter().find(|&&l| usize::from(l) >= k) {
+            return Err(corrupt(format!(
+                "holds label {bad} but the sample has {k} regions"
+            )));
+        }
+        Ok(labels)
+    }
+
+    /// Sample `index`'s costmap, which must equal its regions' costs.
+    fn read_costmap(
+        &self,
+        index: usize,
+        size: u32,
+        meta: &SampleMeta,
+        labels: &[u8],
+    ) -> Result<Vec<f32>> {
+        let corrupt = |r: String| self.corrupt(index, "costmap.png", r);
+        let cost_img =
+            read_image(&sample_path(&self.dir, index, "costmap.png")).map_err(corrupt)?;
+        let image::DynamicImage::ImageLuma16(cost_img) = cost_img else {
+            return Err(corrupt("is not a 16-bit grey PNG".to_owned()));
+        };
+        if cost_img.dimensions() != (size, size) {
+            return Err(corrupt(format!(
+                "is {:?}, not {size} x {size}",
+                cost_img.dimensions()
+            )));
+        }
+        let costmap: Vec<f32> = cost_img.into_raw().into_iter().map(decode_cost).collect();
+        for (i, (&c, &l)) in costmap.iter().zip(labels).enumerate() {
+            let expected = meta.costs_by_label[usize::from(l)];
+            if (c - expected).abs() > 1.0 / 65535.0 + 1e-6 {
+                return Err(corrupt(format!(
+                    "pixel {i} has cost {c} but its region {l} costs {expected}"
+                )));
+            }
+        }
+        Ok(costmap)
+    }
+
+    /// Sample `index`'s context: valid, its terrains below `k`, its patch files present (and
+    /// resolved to their paths).
+    fn read_context(&self, index: usize, size: u32, k: usize) -> Result<PreferenceContext> {
+        let corrupt = |r: String| self.corrupt(index, "context.json", r);
+        let context_path = sample_path(&self.dir, index, "context.json");
+        let text = std::fs::read_to_string(&context_path)
+            .map_err(|e| corrupt(format!("cannot read: {e}")))?;
+        let mut context = PreferenceContext::from_json_str(&text, Some((size, size)))
+            .map_err(|e| corrupt(e.to_string()))?;
+        for (p, pair) in context.pairs.iter_mut().enumerate() {
+            for terrain in [pair.preferred_terrain, pair.other_terrain] {
+                match terrain {
+                    Some(t) if (t as usize) < k => {}
+                    _ => {
+                        return Err(corrupt(format!(
+                            "pair {p} has terrain {terrain:?}, not a label id below {k}"
+                        )))
+                    }
+                }
+            }
+            for patch in [&mut pair.preferred, &mut pair.other] {
+                if let Some(path) = patch.resolved_path(&self.dir.join("samples")) {
+                    if !path.is_file() {
+                        return Err(corrupt(format!(
+                            "pair {p} names patch file {} which is missing",
+                            path.display()
+                        )));
+                    }
+                    *patch = Patch::File { path };
+                }
+            }
+        }
+        Ok(context)
     }
 
     /// Reads every sample ([`Self::get`]), in parallel; returns the first error by index.

@@ -17,12 +17,13 @@ mod masks;
 mod procedural;
 mod scene;
 mod texture;
+mod write;
 
 pub use check::{check_dataset, CheckReport, STRENGTH_TOLERANCE};
 pub use contact::contact_sheet;
 pub use dataset::{
-    read_manifest, sample_finished, sample_path, write_dataset, write_sample, Dataset, Manifest,
-    Sample, SampleMeta, TextureRecord, WriteOptions, WriteReport, DATASET_FORMAT, DATASET_VERSION,
+    read_manifest, sample_finished, sample_path, Dataset, Manifest, Sample, SampleMeta,
+    TextureRecord, DATASET_FORMAT, DATASET_VERSION,
 };
 pub use error::{Error, Result};
 pub use heightmap::{diamond_square, level_for_side, Heightmap};
@@ -37,3 +38,4 @@ pub use texture::{
     kind_from_file_name, sha256_hex, AugmentConfig, Texture, TextureBank, TextureView,
     MIN_TEXTURE_SIDE_PX,
 };
+pub use write::{write_dataset, write_sample, WriteOptions, WriteReport};

@@ -347,6 +347,52 @@ fn try_scene(
         rng,
     )?;
     // Steps 3-4: k distinct terrain kinds (one texture of each) and k costs from G.
+    let (textures_by_label, costs_by_label) = draw_terrains(bank, cfg, k, rng);
+    // Step 5: the image and the target costmap.
+    let views: Vec<TextureView> = textures_by_label
+        .iter()
+        .map(|&t| TextureView::random(bank, t, &cfg.augment, rng))
+        .collect();
+    let image = render_image(bank, &labels, &views, cfg);
+    let costmap: Vec<f32> = labels
+        .labels()
+        .iter()
+        .map(|&l| costs_by_label[usize::from(l)])
+        .collect();
+    // Step 6: the context.
+    let (context, patch_images) = match draw_context(
+        bank,
+        cfg,
+        index,
+        &labels,
+        &textures_by_label,
+        &costs_by_label,
+        rng,
+    ) {
+        Ok(drawn) => drawn,
+        Err(why) => return Ok(Err(why)),
+    };
+    Ok(Ok(Scene {
+        image,
+        labels,
+        costmap,
+        costs_by_label,
+        textures_by_label,
+        context,
+        patch_images,
+        roughness,
+    }))
+}
+
+/// Steps 3-4 of a scene with `k` regions: `k` distinct terrain kinds (one texture of each)
+/// and `k` costs from G; returns the texture and the cost of each label.
+fn draw_terrains(
+    bank: &TextureBank,
+    cfg: &SynthConfig,
+    k: usize,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<usize>, Vec<f32>) {
+    let n_kinds = bank.kinds().len();
     let kinds = index::sample(rng, n_kinds, k).into_vec();
     let textures_by_label: Vec<usize> = kinds
         .iter()
@@ -364,29 +410,37 @@ fn try_scene(
     } else {
         (0..k).map(|_| g[rng.gen_range(0..g.len())]).collect()
     };
-    // Step 5: the image and the target costmap.
-    let views: Vec<TextureView> = textures_by_label
-        .iter()
-        .map(|&t| TextureView::random(bank, t, &cfg.augment, rng))
-        .collect();
-    let image = render_image(bank, &labels, &views, cfg);
-    let costmap: Vec<f32> = labels
-        .labels()
-        .iter()
-        .map(|&l| costs_by_label[usize::from(l)])
-        .collect();
-    // Step 6: the context. First where each region can hold a patch.
+    (textures_by_label, costs_by_label)
+}
+
+/// A drawn context and its patch images, or why the scene cannot hold one.
+type ContextDraw = std::result::Result<(PreferenceContext, Vec<(RgbImage, RgbImage)>), String>;
+
+/// Step 6 of a scene: its context (and, for the `other_crop` patch source, the patch images);
+/// the `Err` is a recoverable reason to redraw the scene.
+fn draw_context(
+    bank: &TextureBank,
+    cfg: &SynthConfig,
+    index: u64,
+    labels: &LabelMap,
+    textures_by_label: &[usize],
+    costs_by_label: &[f32],
+    rng: &mut ChaCha8Rng,
+) -> ContextDraw {
+    let size = cfg.size_px;
+    let k = costs_by_label.len();
+    // First where each region can hold a patch.
     let sides = cfg.patch_sides();
     let placements: Vec<Option<Placement>> = (0..k)
         .map(|l| place_patches(&labels.square_sides(l as u8), size, &sides))
         .collect();
     let usable: Vec<usize> = (0..k).filter(|&l| placements[l].is_some()).collect();
     if usable.len() < 2 {
-        return Ok(Err(format!(
+        return Err(format!(
             "only {} of {k} regions can hold a {}-pixel patch",
             usable.len(),
             cfg.min_patch_px
-        )));
+        ));
     }
     let mut all_pairs = Vec::new();
     for (i, &a) in usable.iter().enumerate() {
@@ -437,17 +491,7 @@ fn try_scene(
                 .with_terrains(a as u32, b as u32),
         );
     }
-    let context = PreferenceContext { pairs };
-    Ok(Ok(Scene {
-        image,
-        labels,
-        costmap,
-        costs_by_label,
-        textures_by_label,
-        context,
-        patch_images,
-        roughness,
-    }))
+    Ok((PreferenceContext { pairs }, patch_images))
 }
 
 /// Paints every pixel from its region's texture view; with soft boundaries, pixels within
