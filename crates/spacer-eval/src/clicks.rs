@@ -4,7 +4,9 @@
 use image::GrayImage;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use spacer_prefs::{Patch, PreferenceContext, ScaledPreference};
 
+use crate::error::{Error, Result};
 use crate::prefs_bridge;
 use crate::settings::ClassCosts;
 
@@ -277,6 +279,22 @@ pub fn simulate_operator(
         });
     }
     Some(SimulatedContext { present, pairs })
+}
+
+/// The operator's context as spacer-prefs sees it: rectangle patches in the image, with the
+/// clicked class ids as terrain ids.
+pub fn to_preference_context(sim: &SimulatedContext) -> Result<PreferenceContext> {
+    let pairs = sim
+        .pairs
+        .iter()
+        .map(|p| {
+            let rect = |c: &Click| Patch::rect(c.x, c.y, c.size, c.size);
+            ScaledPreference::new(rect(&p.preferred), rect(&p.other), p.strength)
+                .with_terrains(u32::from(p.preferred.class_id), u32::from(p.other.class_id))
+        })
+        .collect();
+    PreferenceContext::new(pairs)
+        .map_err(|e| Error::Config(format!("simulated context is invalid: {e}")))
 }
 
 #[cfg(test)]

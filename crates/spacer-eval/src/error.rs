@@ -1,6 +1,6 @@
 //! The crate's error type.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Everything that can go wrong while evaluating.
 #[derive(Debug, thiserror::Error)]
@@ -44,7 +44,7 @@ pub enum Error {
         path: PathBuf,
     },
     /// A set has no `preferences.json`.
-    #[error("{}", crate::preferences::missing_help(path))]
+    #[error("{}", missing_help(path))]
     MissingPreferences {
         /// The file that should exist.
         path: PathBuf,
@@ -106,4 +106,15 @@ impl Error {
             source,
         }
     }
+}
+
+/// The message of a set without `preferences.json`: what to write and where.
+fn missing_help(path: &Path) -> String {
+    format!(
+        "{} is missing: write the set's preference settings there (format: docs/EVAL.md, \
+         section `preferences.json`), e.g. {{\"version\": 1, \"ignore\": [], \
+         \"crop_top_class\": null, \"orderings\": {{\"P1\": [\"cheapest class\", \"...\", \
+         \"dearest class\"]}}, \"environments\": []}}",
+        path.display()
+    )
 }

@@ -17,11 +17,13 @@ mod clicks;
 mod dataset;
 mod error;
 mod figures;
+mod legend;
 mod methods;
 mod metrics;
 mod planning;
 mod preferences;
 mod prefs_bridge;
+mod question;
 mod raster;
 mod records;
 mod report;
@@ -32,19 +34,19 @@ mod settings;
 
 pub use baselines::nearest_colour_costmap;
 pub use clicks::{
-    simulate_operator, ClassSites, Click, ClickConfig, ClickSites, ClickedPair, ContextLength,
-    SimulatedContext,
+    simulate_operator, to_preference_context, ClassSites, Click, ClickConfig, ClickSites,
+    ClickedPair, ContextLength, SimulatedContext,
 };
 pub use dataset::{
     discover_sets, group_of, load_set, resize_labels_nearest, resolve_eval_dir,
-    to_working_resolution, working_size, ClassInfo, EvalImage, EvalSet, Legend, LoadConfig,
-    IGNORE_LABEL,
+    to_working_resolution, working_size, EvalImage, EvalSet, LoadConfig,
 };
 pub use error::{Error, Result};
 pub use figures::{
     cost_color, costmap_image, draw_disc, draw_endpoints, draw_path, draw_text, save_png_atomic,
     text_width, Grid,
 };
+pub use legend::{ClassInfo, Legend, IGNORE_LABEL};
 pub use methods::{encode_for_methods, MethodId, MethodOutput, MethodSet, Query};
 pub use metrics::{gt_costmap, mae, normalise_to_gt, MaeResult};
 pub use planning::{
@@ -54,14 +56,15 @@ pub use planning::{
 pub use preferences::{
     Environment, Orderings, SetPreferences, PREFERENCES_FILE, PREFERENCES_VERSION,
 };
-pub use prefs_bridge::{infer_terrain_costs, strength_from_gap, to_preference_context};
+pub use prefs_bridge::{infer_terrain_costs, strength_from_gap};
+pub use question::Question;
 pub use raster::{downsample_mean, fill_nearest, oracle_costmap};
 pub use records::{
     ClassShare, EvalResults, MethodRuntime, Q1Record, Q2Record, Q3CheckpointRecord,
     Q3ContextRecord, RandomOrdering, Runtimes, SetSummary, RESULTS_VERSION,
 };
 pub use report::{q1_summary_lines, render_markdown, spacer_losses, RunSettings};
-pub use run::{default_out_dir, run_eval, EvalConfig, EvalOutcome, Question};
+pub use run::{default_out_dir, run_eval, EvalConfig, EvalOutcome};
 pub use segmentation::{SegConfig, SegmentationBaseline};
 pub use selection::{SelectionConfig, SelectionData, SelectionMethod, SelectionScore, SetScore};
 pub use settings::{

@@ -8,12 +8,11 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use spacer_model::{AnchorNet, Spacer};
 use spacer_nn::TinyAutoencoder;
-use spacer_prefs::BradleyTerry;
+use spacer_prefs::{BradleyTerry, PreferenceContext};
 
-use crate::clicks::SimulatedContext;
+use crate::clicks::{to_preference_context, SimulatedContext};
 use crate::dataset::EvalImage;
 use crate::error::{Error, Result};
-use crate::prefs_bridge::to_preference_context;
 use crate::raster::oracle_costmap;
 use crate::segmentation::SegmentationBaseline;
 use crate::settings::ClassCosts;
@@ -193,11 +192,7 @@ impl MethodSet<'_> {
     /// network pass; each is charged the full time.
     pub fn run(&self, q: &Query<'_>, methods: &[MethodId]) -> Result<Vec<MethodOutput>> {
         let (w, h) = q.image.image.dimensions();
-        let fail = |m: MethodId, e: String| Error::Method {
-            method: m.label().to_string(),
-            image: q.image.stem.clone(),
-            reason: e,
-        };
+        let fail = |m: MethodId, e: String| method_error(m, q, e);
         let ctx = to_preference_context(q.context)?;
         let mut out = Vec::with_capacity(methods.len());
         let mut seg_cache: Option<(Vec<f32>, Vec<f32>, f64)> = None;
@@ -223,40 +218,7 @@ impl MethodSet<'_> {
                         .costs
                 }
                 MethodId::SpacerPaper | MethodId::SpacerRefined => {
-                    let Some(spacer) = self.spacer else { continue };
-                    if spacer_cache.is_none() {
-                        let c = spacer
-                            .costmap(&q.image.image, &ctx)
-                            .map_err(|e| fail(m, e.to_string()))?;
-                        spacer_cache = Some((c, t0.elapsed().as_secs_f64()));
-                    }
-                    let Some((costmap, spacer_s)) = &spacer_cache else {
-                        continue;
-                    };
-                    if m == MethodId::SpacerPaper {
-                        out.push(MethodOutput {
-                            method: m,
-                            costs: costmap.costs.clone(),
-                            seconds: *spacer_s,
-                        });
-                        continue;
-                    }
-                    let t1 = Instant::now();
-                    let refined = spacer_model::refine_costmap_guided(
-                        Some(self.vae),
-                        &q.image.image,
-                        q.latents,
-                        costmap,
-                        &ctx,
-                        &self.bt,
-                        &self.refine,
-                    )
-                    .map_err(|e| fail(m, e.to_string()))?;
-                    out.push(MethodOutput {
-                        method: m,
-                        costs: refined.costs,
-                        seconds: spacer_s + t1.elapsed().as_secs_f64(),
-                    });
+                    out.extend(self.paper_output(m, q, &ctx, t0, &mut spacer_cache)?);
                     continue;
                 }
                 MethodId::NearestPatch => {
@@ -275,32 +237,7 @@ impl MethodSet<'_> {
                         .map_err(|e| fail(m, e.to_string()))?
                 }
                 MethodId::SegWeighted | MethodId::SegArgmax => {
-                    let Some(seg) = self.seg else { continue };
-                    if seg_cache.is_none() {
-                        let clicks: Vec<_> = q
-                            .context
-                            .clicks()
-                            .into_iter()
-                            .filter_map(|c| q.costs.unit_cost(c.class_id).map(|cost| (c, cost)))
-                            .collect();
-                        let (cw, ch, weighted, argmax) = seg.cell_costs(q.latents, &clicks)?;
-                        let up = |v: &[f32]| {
-                            spacer_model::upsample_latent_grid(v, cw, ch, w as usize, h as usize)
-                        };
-                        seg_cache = Some((up(&weighted), up(&argmax), t0.elapsed().as_secs_f64()));
-                    }
-                    let Some((weighted, argmax, secs)) = &seg_cache else {
-                        continue;
-                    };
-                    out.push(MethodOutput {
-                        method: m,
-                        costs: if m == MethodId::SegWeighted {
-                            weighted.clone()
-                        } else {
-                            argmax.clone()
-                        },
-                        seconds: *secs,
-                    });
+                    out.extend(self.seg_output(m, q, t0, &mut seg_cache)?);
                     continue;
                 }
             };
@@ -317,6 +254,103 @@ impl MethodSet<'_> {
             });
         }
         Ok(out)
+    }
+    /// The paper's network (`SpacerPaper`) or its refined costmap (`SpacerRefined`) on one
+    /// query; the network's costmap and its time, counted from `t0`, are computed once per
+    /// query into `cache`. `None` when the network is not loaded.
+    fn paper_output(
+        &self,
+        m: MethodId,
+        q: &Query<'_>,
+        ctx: &PreferenceContext,
+        t0: Instant,
+        cache: &mut Option<(spacer_model::Costmap, f64)>,
+    ) -> Result<Option<MethodOutput>> {
+        let fail = |m: MethodId, e: String| method_error(m, q, e);
+        let Some(spacer) = self.spacer else {
+            return Ok(None);
+        };
+        if cache.is_none() {
+            let c = spacer
+                .costmap(&q.image.image, ctx)
+                .map_err(|e| fail(m, e.to_string()))?;
+            *cache = Some((c, t0.elapsed().as_secs_f64()));
+        }
+        let Some((costmap, spacer_s)) = cache.as_ref() else {
+            return Ok(None);
+        };
+        if m == MethodId::SpacerPaper {
+            return Ok(Some(MethodOutput {
+                method: m,
+                costs: costmap.costs.clone(),
+                seconds: *spacer_s,
+            }));
+        }
+        let t1 = Instant::now();
+        let refined = spacer_model::refine_costmap_guided(
+            Some(self.vae),
+            &q.image.image,
+            q.latents,
+            costmap,
+            ctx,
+            &self.bt,
+            &self.refine,
+        )
+        .map_err(|e| fail(m, e.to_string()))?;
+        Ok(Some(MethodOutput {
+            method: m,
+            costs: refined.costs,
+            seconds: spacer_s + t1.elapsed().as_secs_f64(),
+        }))
+    }
+
+    /// One segmentation variant on one query; the network's pass (both variants and its time,
+    /// counted from `t0`) is computed once per query into `cache`. `None` when the baseline
+    /// is not trained.
+    fn seg_output(
+        &self,
+        m: MethodId,
+        q: &Query<'_>,
+        t0: Instant,
+        cache: &mut Option<(Vec<f32>, Vec<f32>, f64)>,
+    ) -> Result<Option<MethodOutput>> {
+        let (w, h) = q.image.image.dimensions();
+        let Some(seg) = self.seg else {
+            return Ok(None);
+        };
+        if cache.is_none() {
+            let clicks: Vec<_> = q
+                .context
+                .clicks()
+                .into_iter()
+                .filter_map(|c| q.costs.unit_cost(c.class_id).map(|cost| (c, cost)))
+                .collect();
+            let (cw, ch, weighted, argmax) = seg.cell_costs(q.latents, &clicks)?;
+            let up =
+                |v: &[f32]| spacer_model::upsample_latent_grid(v, cw, ch, w as usize, h as usize);
+            *cache = Some((up(&weighted), up(&argmax), t0.elapsed().as_secs_f64()));
+        }
+        let Some((weighted, argmax, secs)) = cache.as_ref() else {
+            return Ok(None);
+        };
+        Ok(Some(MethodOutput {
+            method: m,
+            costs: if m == MethodId::SegWeighted {
+                weighted.clone()
+            } else {
+                argmax.clone()
+            },
+            seconds: *secs,
+        }))
+    }
+}
+
+/// The error of method `m` on query `q`.
+fn method_error(m: MethodId, q: &Query<'_>, reason: String) -> Error {
+    Error::Method {
+        method: m.label().to_string(),
+        image: q.image.stem.clone(),
+        reason,
     }
 }
 

@@ -3,7 +3,7 @@
 
 use image::GrayImage;
 
-use crate::dataset::IGNORE_LABEL;
+use crate::legend::IGNORE_LABEL;
 
 /// The ground-truth costmap of a label image under a class-cost lookup table (`NaN` where the
 /// pixel is ignored or its class has no cost).

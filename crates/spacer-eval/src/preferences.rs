@@ -6,8 +6,8 @@ use std::path::Path;
 use serde::de::{MapAccess, Visitor};
 use serde::{Deserialize, Deserializer, Serialize};
 
-use crate::dataset::Legend;
 use crate::error::{Error, Result};
+use crate::legend::Legend;
 use crate::settings::{Ordering, RANDOM_SETTING};
 
 /// The file name of a set's preference settings, beside its `legend.tsv`.
@@ -246,17 +246,6 @@ impl SetPreferences {
                 classes: Vec::new(),
             })
     }
-}
-
-/// The message of a set without `preferences.json`: what to write and where.
-pub(crate) fn missing_help(path: &Path) -> String {
-    format!(
-        "{} is missing: write the set's preference settings there (format: docs/EVAL.md, \
-         section `preferences.json`), e.g. {{\"version\": 1, \"ignore\": [], \
-         \"crop_top_class\": null, \"orderings\": {{\"P1\": [\"cheapest class\", \"...\", \
-         \"dearest class\"]}}, \"environments\": []}}",
-        path.display()
-    )
 }
 
 #[cfg(test)]

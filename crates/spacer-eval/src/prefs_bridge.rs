@@ -1,12 +1,11 @@
-//! The evaluation's uses of spacer-prefs in one place: the context-level inverse for terrain
-//! chains, the forward model, and turning a simulated operator into a `PreferenceContext`.
+//! The evaluation's uses of spacer-prefs' model in one place: the context-level inverse for
+//! terrain chains and the forward model. (A simulated operator becomes a `PreferenceContext`
+//! in `clicks.rs`.)
 
 use spacer_prefs::{
-    infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext, ScaledPreference,
-    MAX_CONTEXT_PAIRS,
+    infer_costs, BradleyTerry, InferenceConfig, Patch, ScaledPreference, MAX_CONTEXT_PAIRS,
 };
 
-use crate::clicks::SimulatedContext;
 use crate::error::{Error, Result};
 
 /// Costs of `n` terrains (ids `0..n`) from `(preferred, other, strength)` pairs by the
@@ -49,22 +48,6 @@ pub fn strength_from_gap(bt: &BradleyTerry, gap: f32) -> f32 {
 /// The largest context spacer-prefs accepts.
 pub(crate) fn max_context_pairs() -> usize {
     MAX_CONTEXT_PAIRS
-}
-
-/// The operator's context as spacer-prefs sees it: rectangle patches in the image, with the
-/// clicked class ids as terrain ids.
-pub fn to_preference_context(sim: &SimulatedContext) -> Result<PreferenceContext> {
-    let pairs = sim
-        .pairs
-        .iter()
-        .map(|p| {
-            let rect = |c: &crate::clicks::Click| Patch::rect(c.x, c.y, c.size, c.size);
-            ScaledPreference::new(rect(&p.preferred), rect(&p.other), p.strength)
-                .with_terrains(u32::from(p.preferred.class_id), u32::from(p.other.class_id))
-        })
-        .collect();
-    PreferenceContext::new(pairs)
-        .map_err(|e| Error::Config(format!("simulated context is invalid: {e}")))
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@ use std::collections::VecDeque;
 
 use image::GrayImage;
 
-use crate::dataset::IGNORE_LABEL;
+use crate::legend::IGNORE_LABEL;
 
 /// Fills the non-finite cells of a grid with the value of the nearest finite cell (breadth-first
 /// over 4-neighbours, ties broken by visiting order, so deterministic). A grid without any

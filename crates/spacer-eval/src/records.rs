@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::methods::MethodId;
 use crate::preferences::Environment;
-use crate::run::Question;
+use crate::question::Question;
 
 /// Version of the `results.json` layout (2: random orderings, `questions`, the sets'
 /// environments).

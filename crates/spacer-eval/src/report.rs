@@ -5,7 +5,8 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use crate::methods::MethodId;
-use crate::records::{EvalResults, Q2Record, Runtimes};
+use crate::question::Question;
+use crate::records::{ClassShare, EvalResults, Q2Record, Runtimes, SetSummary};
 use crate::settings::{RANDOM_MIN_SHARE, RANDOM_SETTING, RANDOM_STRENGTHS};
 
 /// How the run was set up, for the report's header.
@@ -68,6 +69,23 @@ fn methods_present(r: &EvalResults) -> Vec<MethodId> {
 pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) -> String {
     let mut md = String::new();
     let methods = methods_present(r);
+    header_section(&mut md, r, s);
+    missing_section(&mut md, r);
+    q1_section(&mut md, r, &methods);
+    q2_section(&mut md, r, &methods);
+    if r.questions.contains(&Question::Q3) {
+        q3_section(&mut md, r);
+    }
+    if let Some(rt) = rt {
+        runtimes_section(&mut md, r, rt);
+    }
+    losses_section(&mut md, r, &methods);
+    figures_section(&mut md, r);
+    md
+}
+
+/// The title, the command that reproduces the run and the run's settings.
+fn header_section(md: &mut String, r: &EvalResults, s: &RunSettings) {
     let _ = writeln!(md, "# SPACER evaluation results\n");
     let _ = writeln!(
         md,
@@ -80,7 +98,7 @@ pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) 
         } else {
             ""
         },
-        if r.questions.len() < crate::run::Question::ALL.len() {
+        if r.questions.len() < Question::ALL.len() {
             let names: Vec<&str> = r.questions.iter().map(|q| q.name()).collect();
             format!(" (questions {} only)", names.join(", "))
         } else {
@@ -105,6 +123,10 @@ pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) 
         s.pairs_per_image,
         s.q2_strengths
     );
+}
+
+/// The methods and ablations that could not run, and why.
+fn missing_section(md: &mut String, r: &EvalResults) {
     if !r.missing.is_empty() || !r.missing_ablations.is_empty() {
         let _ = writeln!(md, "## Missing\n");
         for (m, why) in &r.missing {
@@ -115,8 +137,10 @@ pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) 
         }
         let _ = writeln!(md);
     }
+}
 
-    // Q1.
+/// Q1: how the settings are built, then one table per set.
+fn q1_section(md: &mut String, r: &EvalResults, methods: &[MethodId]) {
     let _ = writeln!(
         md,
         "## Q1: costmap accuracy (MAE after min/max normalisation, lower is better)\n"
@@ -136,192 +160,206 @@ pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) 
         RANDOM_STRENGTHS.end()
     );
     for set in &r.sets {
-        let top: Vec<_> = set.classes.iter().take(3).collect();
-        let _ = writeln!(md, "### {} ({} images)\n", set.name, set.images.len());
-        let shares: Vec<String> = set
-            .classes
-            .iter()
-            .map(|c| format!("{} {:.0}%", c.name, 100.0 * c.fraction))
+        q1_set_table(md, r, set, methods);
+    }
+}
+
+/// Q1 on one set: its class distribution, its orderings' costs and its table (total MAE and
+/// the MAE of its three most frequent classes, per setting and method).
+fn q1_set_table(md: &mut String, r: &EvalResults, set: &SetSummary, methods: &[MethodId]) {
+    let top: Vec<_> = set.classes.iter().take(3).collect();
+    let _ = writeln!(md, "### {} ({} images)\n", set.name, set.images.len());
+    let shares: Vec<String> = set
+        .classes
+        .iter()
+        .map(|c| format!("{} {:.0}%", c.name, 100.0 * c.fraction))
+        .collect();
+    let _ = writeln!(md, "Class distribution: {}.\n", shares.join(", "));
+    for (p, costs) in &set.q1_costs {
+        let list: Vec<String> = costs.iter().map(|(n, c)| format!("{n} {c:.2}")).collect();
+        let _ = writeln!(md, "- {p} costs: {}", list.join(" < "));
+    }
+    let _ = writeln!(md);
+    let mut header = "| Preference | Method | Total MAE |".to_string();
+    for c in &top {
+        let _ = write!(header, " {} MAE |", c.name);
+    }
+    let _ = writeln!(md, "{header}");
+    let _ = writeln!(md, "|{}", "---|".repeat(3 + top.len()));
+    let mut settings: Vec<&str> = set.q1_costs.iter().map(|(p, _)| p.as_str()).collect();
+    if r.q1
+        .iter()
+        .any(|q| q.set == set.name && q.setting == RANDOM_SETTING)
+    {
+        settings.push(RANDOM_SETTING);
+    }
+    for p in settings {
+        q1_setting_rows(md, r, set, p, &top, methods);
+    }
+    let _ = writeln!(md);
+}
+
+/// The rows of one Q1 setting `p` of `set`'s table: each method's total MAE and its MAE on
+/// each class of `top`.
+fn q1_setting_rows(
+    md: &mut String,
+    r: &EvalResults,
+    set: &SetSummary,
+    p: &str,
+    top: &[&ClassShare],
+    methods: &[MethodId],
+) {
+    let recs: Vec<_> =
+        r.q1.iter()
+            .filter(|q| q.set == set.name && q.setting == p)
             .collect();
-        let _ = writeln!(md, "Class distribution: {}.\n", shares.join(", "));
-        for (p, costs) in &set.q1_costs {
-            let list: Vec<String> = costs.iter().map(|(n, c)| format!("{n} {c:.2}")).collect();
-            let _ = writeln!(md, "- {p} costs: {}", list.join(" < "));
-        }
-        let _ = writeln!(md);
-        let mut header = "| Preference | Method | Total MAE |".to_string();
-        for c in &top {
-            let _ = write!(header, " {} MAE |", c.name);
-        }
-        let _ = writeln!(md, "{header}");
-        let _ = writeln!(md, "|{}", "---|".repeat(3 + top.len()));
-        let mut settings: Vec<&str> = set.q1_costs.iter().map(|(p, _)| p.as_str()).collect();
-        if r.q1
-            .iter()
-            .any(|q| q.set == set.name && q.setting == RANDOM_SETTING)
-        {
-            settings.push(RANDOM_SETTING);
-        }
-        for p in settings {
-            let recs: Vec<_> =
-                r.q1.iter()
-                    .filter(|q| q.set == set.name && q.setting == p)
-                    .collect();
-            let totals: Vec<(MethodId, Option<f64>)> = methods
+    let totals: Vec<(MethodId, Option<f64>)> = methods
+        .iter()
+        .map(|&m| {
+            let v: Vec<f64> = recs
+                .iter()
+                .filter(|q| q.method == m)
+                .map(|q| q.total)
+                .collect();
+            (m, mean(&v))
+        })
+        .collect();
+    let class_vals: Vec<Vec<(MethodId, Option<f64>)>> = top
+        .iter()
+        .map(|c| {
+            methods
                 .iter()
                 .map(|&m| {
-                    let v: Vec<f64> = recs
-                        .iter()
-                        .filter(|q| q.method == m)
-                        .map(|q| q.total)
-                        .collect();
-                    (m, mean(&v))
+                    let mut sum = 0.0;
+                    let mut n = 0u64;
+                    for q in recs.iter().filter(|q| q.method == m) {
+                        if let Some((_, v, k)) = q.per_class.iter().find(|(id, _, _)| *id == c.id) {
+                            sum += v * *k as f64;
+                            n += k;
+                        }
+                    }
+                    (m, (n > 0).then(|| sum / n as f64))
                 })
-                .collect();
-            let class_vals: Vec<Vec<(MethodId, Option<f64>)>> = top
-                .iter()
-                .map(|c| {
-                    methods
-                        .iter()
-                        .map(|&m| {
-                            let mut sum = 0.0;
-                            let mut n = 0u64;
-                            for q in recs.iter().filter(|q| q.method == m) {
-                                if let Some((_, v, k)) =
-                                    q.per_class.iter().find(|(id, _, _)| *id == c.id)
-                                {
-                                    sum += v * *k as f64;
-                                    n += k;
-                                }
-                            }
-                            (m, (n > 0).then(|| sum / n as f64))
-                        })
-                        .collect()
-                })
-                .collect();
-            let best_total = best_of(&totals);
-            let best_class: Vec<Option<f64>> = class_vals.iter().map(|v| best_of(v)).collect();
-            for (i, &m) in methods.iter().enumerate() {
-                let mut row = format!(
-                    "| {} | {} | {} |",
-                    if i == 0 { p } else { "" },
-                    m.label(),
-                    cell(totals[i].1, best_total.filter(|_| m != MethodId::Oracle), 4)
-                );
-                for (k, v) in class_vals.iter().enumerate() {
-                    let _ = write!(
-                        row,
-                        " {} |",
-                        cell(v[i].1, best_class[k].filter(|_| m != MethodId::Oracle), 4)
-                    );
-                }
-                let _ = writeln!(md, "{row}");
-            }
+                .collect()
+        })
+        .collect();
+    let best_total = best_of(&totals);
+    let best_class: Vec<Option<f64>> = class_vals.iter().map(|v| best_of(v)).collect();
+    for (i, &m) in methods.iter().enumerate() {
+        let mut row = format!(
+            "| {} | {} | {} |",
+            if i == 0 { p } else { "" },
+            m.label(),
+            cell(totals[i].1, best_total.filter(|_| m != MethodId::Oracle), 4)
+        );
+        for (k, v) in class_vals.iter().enumerate() {
+            let _ = write!(
+                row,
+                " {} |",
+                cell(v[i].1, best_class[k].filter(|_| m != MethodId::Oracle), 4)
+            );
         }
-        let _ = writeln!(md);
+        let _ = writeln!(md, "{row}");
     }
+}
 
-    // Q2.
+/// Q2: the environments, then one table per path metric and the unreached deployments.
+fn q2_section(md: &mut String, r: &EvalResults, methods: &[MethodId]) {
     let envs: Vec<String> = {
         let mut e: Vec<String> = r.q2.iter().map(|q| q.env.clone()).collect();
         e.sort();
         e.dedup();
         e
     };
-    if !envs.is_empty() {
-        let _ = writeln!(md, "## Q2: planned paths (lower is better)\n");
-        let described: Vec<String> = r
-            .sets
+    if envs.is_empty() {
+        return;
+    }
+    let _ = writeln!(md, "## Q2: planned paths (lower is better)\n");
+    let described: Vec<String> = r
+        .sets
+        .iter()
+        .flat_map(|set| {
+            set.environments.iter().map(move |e| {
+                let n = set.images.iter().filter(|i| e.contains(i)).count();
+                let which = if e.prefix.is_empty() {
+                    String::new()
+                } else {
+                    format!(" `{}*`", e.prefix)
+                };
+                format!("{} {}{which} ({n} images)", e.name, set.name)
+            })
+        })
+        .collect();
+    let _ = writeln!(
+        md,
+        "Environments (each set's `preferences.json`, its first ordering): {}. Means over every \
+         deployment (image x strength x start/goal pair); Hausdorff distance in planning-grid \
+         cells. A method that found no path is counted in `unreached` and left out of the \
+         mean.\n",
+        described.join(", ")
+    );
+    let metric = |q: &Q2Record, k: usize| match k {
+        0 => q.hausdorff_cells,
+        1 => q.rho_star,
+        _ => q.rho_hat,
+    };
+    for (k, title) in ["Hausdorff distance (cells)", "rho_star", "rho_hat"]
+        .iter()
+        .enumerate()
+    {
+        let _ = writeln!(md, "### {title}\n");
+        let _ = writeln!(md, "| Method | {} |", envs.join(" | "));
+        let _ = writeln!(md, "|---|{}", "---|".repeat(envs.len()));
+        let table: Vec<Vec<(MethodId, Option<f64>)>> = envs
             .iter()
-            .flat_map(|set| {
-                set.environments.iter().map(move |e| {
-                    let n = set.images.iter().filter(|i| e.contains(i)).count();
-                    let which = if e.prefix.is_empty() {
-                        String::new()
-                    } else {
-                        format!(" `{}*`", e.prefix)
-                    };
-                    format!("{} {}{which} ({n} images)", e.name, set.name)
-                })
+            .map(|e| {
+                methods
+                    .iter()
+                    .map(|&m| {
+                        let v: Vec<f64> =
+                            r.q2.iter()
+                                .filter(|q| &q.env == e && q.method == m)
+                                .filter_map(|q| metric(q, k))
+                                .collect();
+                        (m, mean(&v))
+                    })
+                    .collect()
             })
             .collect();
-        let _ = writeln!(
-            md,
-            "Environments (each set's `preferences.json`, its first ordering): {}. Means over every \
-             deployment (image x strength x start/goal pair); Hausdorff distance in planning-grid \
-             cells. A method that found no path is counted in `unreached` and left out of the \
-             mean.\n",
-            described.join(", ")
-        );
-        let metric = |q: &Q2Record, k: usize| match k {
-            0 => q.hausdorff_cells,
-            1 => q.rho_star,
-            _ => q.rho_hat,
-        };
-        for (k, title) in ["Hausdorff distance (cells)", "rho_star", "rho_hat"]
-            .iter()
-            .enumerate()
-        {
-            let _ = writeln!(md, "### {title}\n");
-            let _ = writeln!(md, "| Method | {} |", envs.join(" | "));
-            let _ = writeln!(md, "|---|{}", "---|".repeat(envs.len()));
-            let table: Vec<Vec<(MethodId, Option<f64>)>> = envs
-                .iter()
-                .map(|e| {
-                    methods
-                        .iter()
-                        .map(|&m| {
-                            let v: Vec<f64> =
-                                r.q2.iter()
-                                    .filter(|q| &q.env == e && q.method == m)
-                                    .filter_map(|q| metric(q, k))
-                                    .collect();
-                            (m, mean(&v))
-                        })
-                        .collect()
-                })
-                .collect();
-            for (i, &m) in methods.iter().enumerate() {
-                let mut row = format!("| {} |", m.label());
-                for col in &table {
-                    let best = best_of(col).filter(|_| m != MethodId::Oracle);
-                    let _ = write!(row, " {} |", cell(col[i].1, best, 2));
-                }
-                let _ = writeln!(md, "{row}");
+        for (i, &m) in methods.iter().enumerate() {
+            let mut row = format!("| {} |", m.label());
+            for col in &table {
+                let best = best_of(col).filter(|_| m != MethodId::Oracle);
+                let _ = write!(row, " {} |", cell(col[i].1, best, 2));
             }
-            let _ = writeln!(md);
+            let _ = writeln!(md, "{row}");
         }
-        let unreached: Vec<String> = methods
-            .iter()
-            .filter_map(|&m| {
-                let n =
-                    r.q2.iter()
-                        .filter(|q| q.method == m && q.hausdorff_cells.is_none())
-                        .count();
-                (n > 0).then(|| format!("{}: {n}", m.label()))
-            })
-            .collect();
-        let n_deploy = r.q2.iter().filter(|q| q.method == methods[0]).count();
-        let _ = writeln!(
-            md,
-            "Deployments per method: {n_deploy}; unreached: {}.\n",
-            if unreached.is_empty() {
-                "none".to_string()
-            } else {
-                unreached.join(", ")
-            }
-        );
+        let _ = writeln!(md);
     }
+    let unreached: Vec<String> = methods
+        .iter()
+        .filter_map(|&m| {
+            let n =
+                r.q2.iter()
+                    .filter(|q| q.method == m && q.hausdorff_cells.is_none())
+                    .count();
+            (n > 0).then(|| format!("{}: {n}", m.label()))
+        })
+        .collect();
+    let n_deploy = r.q2.iter().filter(|q| q.method == methods[0]).count();
+    let _ = writeln!(
+        md,
+        "Deployments per method: {n_deploy}; unreached: {}.\n",
+        if unreached.is_empty() {
+            "none".to_string()
+        } else {
+            unreached.join(", ")
+        }
+    );
+}
 
-    if r.questions.contains(&crate::run::Question::Q3) {
-        q3_section(&mut md, r);
-    }
-
-    if let Some(rt) = rt {
-        runtimes_section(&mut md, r, rt);
-    }
-
-    // Where SPACER loses.
+/// Every table cell where SPACER is not the best (oracle aside).
+fn losses_section(md: &mut String, r: &EvalResults, methods: &[MethodId]) {
     let _ = writeln!(md, "## Where SPACER loses\n");
     let losses = spacer_losses(r);
     if !methods.contains(&MethodId::Spacer) {
@@ -337,6 +375,10 @@ pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) 
         }
         let _ = writeln!(md);
     }
+}
+
+/// Links to the figures.
+fn figures_section(md: &mut String, r: &EvalResults) {
     if !r.figures.is_empty() {
         let _ = writeln!(md, "## Figures\n");
         for f in &r.figures {
@@ -344,7 +386,6 @@ pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) 
         }
         let _ = writeln!(md);
     }
-    md
 }
 
 /// Every table cell where a non-oracle method beats SPACER.

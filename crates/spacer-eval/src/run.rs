@@ -9,23 +9,22 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 use spacer_model::Spacer;
 use spacer_nn::{TaesdVariant, TinyAutoencoder, VaeWeights};
 use spacer_prefs::BradleyTerry;
 
 use crate::clicks::{simulate_operator, ClickConfig, ClickSites, ContextLength, SimulatedContext};
-use crate::dataset::{
-    discover_sets, load_set, resolve_eval_dir, EvalImage, EvalSet, LoadConfig, IGNORE_LABEL,
-};
+use crate::dataset::{discover_sets, load_set, resolve_eval_dir, EvalImage, EvalSet, LoadConfig};
 use crate::error::{Error, Result};
 use crate::figures;
+use crate::legend::IGNORE_LABEL;
 use crate::methods::{encode_for_methods, MethodId, MethodOutput, MethodSet, Query};
 use crate::metrics::{gt_costmap, mae, normalise_to_gt};
 use crate::planning::{
     evaluate_method, plan_ground_truth, planning_grid, sample_endpoints, PlanSetup,
 };
-use crate::preferences::SetPreferences;
+use crate::preferences::{Environment, SetPreferences};
+use crate::question::Question;
 use crate::raster::{downsample_mean, fill_nearest};
 use crate::records::{
     ClassShare, EvalResults, MethodRuntime, Q1Record, Q2Record, Q3CheckpointRecord,
@@ -36,56 +35,6 @@ use crate::segmentation::{write_atomic, SegConfig, SegmentationBaseline};
 use crate::settings::{
     random_settings, ClassCosts, PreferenceSetting, FIGURE_SWEEP_STRENGTHS, Q2_SWEEP_STRENGTHS,
 };
-
-/// A part of the evaluation that can be asked for on its own (`--questions q1,q2`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Question {
-    /// Costmap accuracy (fixed and random orderings).
-    Q1,
-    /// Planned paths in the environments, and the figures.
-    Q2,
-    /// The ablations: context length and the loss/head checkpoints.
-    Q3,
-    /// The timings (`runtimes.json` and the report's last table).
-    Runtimes,
-}
-
-impl Question {
-    /// Every question, in run order.
-    pub const ALL: [Question; 4] = [Question::Q1, Question::Q2, Question::Q3, Question::Runtimes];
-
-    /// The name on the command line (`q1`, ..., `runtimes`).
-    pub fn name(self) -> &'static str {
-        match self {
-            Question::Q1 => "q1",
-            Question::Q2 => "q2",
-            Question::Q3 => "q3",
-            Question::Runtimes => "runtimes",
-        }
-    }
-
-    /// Parses a comma-separated list of names (`q1,runtimes`) into questions in run order,
-    /// without repeats.
-    pub fn parse_list(list: &str) -> Result<Vec<Question>> {
-        let mut wanted = Vec::new();
-        for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
-            let Some(q) = Question::ALL.into_iter().find(|q| q.name() == name) else {
-                return Err(Error::Config(format!(
-                    "unknown question `{name}`: use a comma-separated list of q1, q2, q3, runtimes"
-                )));
-            };
-            wanted.push(q);
-        }
-        if wanted.is_empty() {
-            return Err(Error::Config("no question given".into()));
-        }
-        Ok(Question::ALL
-            .into_iter()
-            .filter(|q| wanted.contains(q))
-            .collect())
-    }
-}
 
 /// Where a run writes when no output directory is given: the committed `docs/results` only for
 /// the full run (every question and method on the default sets, not `--quick`);
@@ -279,20 +228,133 @@ struct QualitativeCase {
     paths: Vec<(MethodId, Vec<(usize, usize)>)>,
 }
 
+/// The frozen autoencoder and the methods' models, loaded once per run.
+struct Models {
+    weights: VaeWeights,
+    vae: TinyAutoencoder,
+    spacer: Option<Spacer>,
+    seg: Option<SegmentationBaseline>,
+    anchor: Option<spacer_model::AnchorNet>,
+    /// The checkpoint's model of strengths (or the synthetic data's).
+    bt: BradleyTerry,
+    /// The checkpoint directory's name, when the paper's network loaded.
+    checkpoint_name: Option<String>,
+    /// The methods asked for that cannot run, and why.
+    missing: Vec<(MethodId, String)>,
+    /// Seconds spent loading or training the segmentation baseline.
+    seg_training_s: f64,
+}
+
+/// What every question reads: the run's settings, the methods and the prepared sets.
+struct Inputs<'a> {
+    cfg: &'a EvalConfig,
+    methods: &'a MethodSet<'a>,
+    /// The methods asked for that can run.
+    available: &'a [MethodId],
+    sets: &'a [(EvalSet, Vec<Prepared>)],
+    bt: BradleyTerry,
+}
+
 /// Runs the whole evaluation and writes its outputs into `cfg.out_dir`.
 pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let t_run = Instant::now();
-    let device = Device::Cpu;
-    let weights = VaeWeights::resolve(cfg.vae.as_deref())
-        .map_err(|e| Error::Config(format!("frozen autoencoder: {e}")))?;
-    let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &device)
-        .map_err(|e| Error::Config(format!("frozen autoencoder: {e}")))?;
-
     let asks = |q: Question| cfg.questions.contains(&q);
     let requested: Vec<MethodId> = cfg
         .methods
         .clone()
         .unwrap_or_else(|| MethodId::ALL.to_vec());
+    let models = load_models(cfg, &requested)?;
+    let methods = MethodSet {
+        vae: &models.vae,
+        spacer: models.spacer.as_ref(),
+        anchor: models.anchor.as_ref(),
+        seg: models.seg.as_ref(),
+        bt: models.bt,
+        refine: cfg.refine,
+    };
+    let available: Vec<MethodId> = methods
+        .available()
+        .into_iter()
+        .filter(|m| requested.contains(m))
+        .collect();
+    let mut timer = Timer::default();
+    let sets = load_sets(cfg, &models.vae, &mut timer)?;
+    let inputs = Inputs {
+        cfg,
+        methods: &methods,
+        available: &available,
+        sets: &sets,
+        bt: models.bt,
+    };
+
+    let (q1, summaries) = run_q1(&inputs, &mut timer)?;
+    let (q2, cases) = run_q2(&inputs, &mut timer)?;
+    let q3_context = run_q3_context(&inputs, &mut timer)?;
+    // Q3: loss and head checkpoints (when SPACER is asked for).
+    let (q3_checkpoints, missing_ablations) =
+        if asks(Question::Q3) && requested.contains(&MethodId::SpacerPaper) {
+            checkpoint_ablations(cfg, &models.weights, &models.vae, &models.bt, &sets)?
+        } else {
+            (Vec::new(), Vec::new())
+        };
+    if asks(Question::Runtimes) && timer.method.is_empty() {
+        run_runtimes_alone(&inputs, &mut timer)?;
+    }
+    let figure_files = write_figures(&inputs, &cases)?;
+
+    let mut results = EvalResults {
+        version: RESULTS_VERSION,
+        seed: cfg.seed,
+        quick: cfg.quick,
+        questions: cfg.questions.clone(),
+        random_orderings: cfg.random_orderings,
+        beta: models.bt.beta,
+        checkpoint: models.checkpoint_name.clone(),
+        anchor: models.anchor.as_ref().and_then(|_| {
+            cfg.anchor
+                .as_ref()
+                .and_then(|p| p.file_name())
+                .map(|n| n.to_string_lossy().to_string())
+        }),
+        max_side: cfg.max_side,
+        plan_max_side: cfg.plan.max_side,
+        missing: models.missing.clone(),
+        missing_ablations,
+        sets: summaries,
+        q1,
+        q2,
+        q3_context,
+        q3_checkpoints,
+        seg_baseline: models.seg.as_ref().map(|s| {
+            let (l, a) = s.training_summary();
+            (l, a, s.kinds().to_vec())
+        }),
+        figures: Vec::new(),
+    };
+    results.figures = figure_files
+        .iter()
+        .filter_map(|f| f.strip_prefix(&cfg.out_dir).ok())
+        .map(|p| p.display().to_string())
+        .collect();
+    let runtimes = runtimes_of(&timer, models.seg_training_s, t_run);
+    let files = write_outputs(cfg, &results, &runtimes, figure_files)?;
+    Ok(EvalOutcome {
+        results,
+        runtimes,
+        files,
+    })
+}
+
+/// Loads the frozen autoencoder, the paper's network (whose beta sets the ground truth), the
+/// segmentation baseline (when one of its variants is asked for by a question that runs
+/// methods) and the context-anchored network.
+fn load_models(cfg: &EvalConfig, requested: &[MethodId]) -> Result<Models> {
+    let asks = |q: Question| cfg.questions.contains(&q);
+    let device = Device::Cpu;
+    let weights = VaeWeights::resolve(cfg.vae.as_deref())
+        .map_err(|e| Error::Config(format!("frozen autoencoder: {e}")))?;
+    let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &device)
+        .map_err(|e| Error::Config(format!("frozen autoencoder: {e}")))?;
     let mut missing: Vec<(MethodId, String)> = Vec::new();
     // Loaded even when no SPACER method is asked for: its beta sets the ground truth, so that
     // every run on a checkpoint measures against the same costs.
@@ -332,22 +394,26 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     };
     let seg_training_s = t_seg.elapsed().as_secs_f64();
     let anchor = load_anchor(cfg.anchor.as_deref());
-    let methods = MethodSet {
-        vae: &vae,
-        spacer: spacer.as_ref(),
-        anchor: anchor.as_ref(),
-        seg: seg.as_ref(),
+    Ok(Models {
+        weights,
+        vae,
+        spacer,
+        seg,
+        anchor,
         bt,
-        refine: cfg.refine,
-    };
-    let available: Vec<MethodId> = methods
-        .available()
-        .into_iter()
-        .filter(|m| requested.contains(m))
-        .collect();
-    let mut timer = Timer::default();
+        checkpoint_name,
+        missing,
+        seg_training_s,
+    })
+}
 
-    // Sets: every subfolder with images/, labels/ and legend.tsv.
+/// Loads every set of `cfg.eval_dir` (every subfolder with images/, labels/ and legend.tsv)
+/// and prepares its images: their latents and their click sites.
+fn load_sets(
+    cfg: &EvalConfig,
+    vae: &TinyAutoencoder,
+    timer: &mut Timer,
+) -> Result<Vec<(EvalSet, Vec<Prepared>)>> {
     let mut sets: Vec<(EvalSet, Vec<Prepared>)> = Vec::new();
     for name in discover_sets(&cfg.eval_dir)? {
         // Quick: one image per environment (spread over them), one for a set without any.
@@ -383,7 +449,7 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         let mut prepared = Vec::with_capacity(set.images.len());
         for image in &set.images {
             let t0 = Instant::now();
-            let latents = encode_for_methods(&vae, &image.image)?;
+            let latents = encode_for_methods(vae, &image.image)?;
             timer.encoder.0 += t0.elapsed().as_secs_f64();
             timer.encoder.1 += 1;
             let sites = ClickSites::find(&image.labels, &class_ids, &cfg.click);
@@ -396,15 +462,21 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         tracing::info!(set = %name, images = prepared.len(), "loaded");
         sets.push((set, prepared));
     }
+    Ok(sets)
+}
 
-    // Q1: the fixed orderings of each set, then the random orderings of each image.
+/// Q1: the fixed orderings of each set, then the random orderings of each image. The sets'
+/// summaries (with their orderings' costs) are made whether or not Q1 is asked for.
+fn run_q1(inputs: &Inputs<'_>, timer: &mut Timer) -> Result<(Vec<Q1Record>, Vec<SetSummary>)> {
+    let cfg = inputs.cfg;
+    let asks_q1 = cfg.questions.contains(&Question::Q1);
     let mut q1 = Vec::new();
     let mut summaries = Vec::new();
-    for (set, prepared) in &sets {
+    for (set, prepared) in inputs.sets {
         let mut q1_costs = Vec::new();
         for ordering in set.preferences.ordering_list() {
             let setting = PreferenceSetting::q1(&ordering);
-            let costs = setting.class_costs(&set.legend, &bt)?;
+            let costs = setting.class_costs(&set.legend, &inputs.bt)?;
             q1_costs.push((
                 setting.label.clone(),
                 ordering
@@ -414,19 +486,19 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
                     .map(|(n, c)| (n.clone(), *c))
                     .collect(),
             ));
-            if !asks(Question::Q1) {
+            if !asks_q1 {
                 continue;
             }
             for p in prepared {
                 let label = format!("q1/{}/{}/{}", set.name, setting.label, p.image.stem);
                 let Some((sim, outs)) = run_methods(
-                    &methods,
+                    inputs.methods,
                     p,
                     &costs,
                     ContextLength::Chain,
                     &mut rng_for(cfg.seed, &label),
-                    &available,
-                    &mut timer,
+                    inputs.available,
+                    timer,
                 )?
                 else {
                     continue;
@@ -435,61 +507,92 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
             }
             tracing::info!(set = %set.name, setting = %setting.label, "q1 done");
         }
-        if asks(Question::Q1) && cfg.random_orderings > 0 {
-            for p in prepared {
-                let draw_label = format!("q1-random/{}/{}", set.name, p.image.stem);
-                let draws = random_settings(
-                    &p.image.labels,
-                    &set.legend,
-                    cfg.random_orderings,
-                    &mut rng_for(cfg.seed, &draw_label),
-                );
-                for (k, setting) in draws.iter().enumerate() {
-                    let costs = setting.class_costs(&set.legend, &bt)?;
-                    let label =
-                        format!("q1/{}/{}/{}", set.name, setting.ordering.name, p.image.stem);
-                    let Some((sim, outs)) = run_methods(
-                        &methods,
-                        p,
-                        &costs,
-                        ContextLength::Chain,
-                        &mut rng_for(cfg.seed, &label),
-                        &available,
-                        &mut timer,
-                    )?
-                    else {
-                        continue;
-                    };
-                    let random = RandomOrdering {
-                        draw: k,
-                        classes: setting.ordering.classes.clone(),
-                        strengths: setting.strengths.clone(),
-                    };
-                    q1.extend(q1_records(
-                        set,
-                        setting,
-                        p,
-                        &costs,
-                        &sim,
-                        outs,
-                        Some(random),
-                    ));
-                }
-            }
+        if asks_q1 && cfg.random_orderings > 0 {
+            q1.extend(q1_random(inputs, set, prepared, timer)?);
             tracing::info!(set = %set.name, "q1 random orderings done");
         }
         summaries.push(set_summary(set, prepared, q1_costs));
     }
+    Ok((q1, summaries))
+}
 
-    // Q2.
+/// Q1 on `cfg.random_orderings` random orderings of each image of `set`.
+fn q1_random(
+    inputs: &Inputs<'_>,
+    set: &EvalSet,
+    prepared: &[Prepared],
+    timer: &mut Timer,
+) -> Result<Vec<Q1Record>> {
+    let cfg = inputs.cfg;
+    let mut q1 = Vec::new();
+    for p in prepared {
+        let draw_label = format!("q1-random/{}/{}", set.name, p.image.stem);
+        let draws = random_settings(
+            &p.image.labels,
+            &set.legend,
+            cfg.random_orderings,
+            &mut rng_for(cfg.seed, &draw_label),
+        );
+        for (k, setting) in draws.iter().enumerate() {
+            let costs = setting.class_costs(&set.legend, &inputs.bt)?;
+            let label = format!("q1/{}/{}/{}", set.name, setting.ordering.name, p.image.stem);
+            let Some((sim, outs)) = run_methods(
+                inputs.methods,
+                p,
+                &costs,
+                ContextLength::Chain,
+                &mut rng_for(cfg.seed, &label),
+                inputs.available,
+                timer,
+            )?
+            else {
+                continue;
+            };
+            let random = RandomOrdering {
+                draw: k,
+                classes: setting.ordering.classes.clone(),
+                strengths: setting.strengths.clone(),
+            };
+            q1.extend(q1_records(
+                set,
+                setting,
+                p,
+                &costs,
+                &sim,
+                outs,
+                Some(random),
+            ));
+        }
+    }
+    Ok(q1)
+}
+
+/// One Q2 query: an environment's image under one strength of the swept pair.
+struct Q2Query<'b> {
+    env: &'b Environment,
+    /// The setting's label, part of the image's seed label.
+    setting_label: &'b str,
+    strength: f32,
+    costs: &'b ClassCosts,
+    /// Whether the query's first deployment is kept for the figures.
+    keep_case: bool,
+}
+
+/// Q2: the planned paths of every method in every environment, over the swept strengths;
+/// also the deployments the figures show (the first of each environment at the middle
+/// strength).
+fn run_q2(inputs: &Inputs<'_>, timer: &mut Timer) -> Result<(Vec<Q2Record>, Vec<QualitativeCase>)> {
+    let cfg = inputs.cfg;
+    let asks_q2 = cfg.questions.contains(&Question::Q2);
     let mut q2 = Vec::new();
     let mut cases: Vec<QualitativeCase> = Vec::new();
     let planner_cfg = cfg.plan.planner_config();
     let mut planner =
         spacer_plan::Planner::new(&planner_cfg).map_err(|e| Error::Plan(e.to_string()))?;
-    let q2_envs: Vec<_> = sets
+    let q2_envs: Vec<_> = inputs
+        .sets
         .iter()
-        .filter(|_| asks(Question::Q2))
+        .filter(|_| asks_q2)
         .flat_map(|(set, prepared)| {
             set.preferences
                 .environments
@@ -505,105 +608,132 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
             .collect();
         for (si, &strength) in cfg.q2_strengths.iter().enumerate() {
             let setting = PreferenceSetting::sweep(&ordering, strength);
-            let costs = setting.class_costs(&set.legend, &bt)?;
+            let costs = setting.class_costs(&set.legend, &inputs.bt)?;
             for (ii, p) in images.iter().enumerate() {
-                let label = format!("q2/{}/{}/{}", env.name, setting.label, p.image.stem);
-                let mut rng = rng_for(cfg.seed, &label);
-                let Some((_, outs)) = run_methods(
-                    &methods,
-                    p,
-                    &costs,
-                    ContextLength::Chain,
-                    &mut rng,
-                    &available,
-                    &mut timer,
-                )?
-                else {
-                    continue;
+                let query = Q2Query {
+                    env,
+                    setting_label: &setting.label,
+                    strength,
+                    costs: &costs,
+                    keep_case: ii == 0 && si == cfg.q2_strengths.len() / 2,
                 };
-                let (w, h) = p.image.image.dimensions();
-                let (w, h) = (w as usize, h as usize);
-                let gt = gt_costmap(&p.image.labels, &costs.lut());
-                let gt_filled = fill_nearest(&gt, w, h, 0.5);
-                let (pw, ph) = cfg.plan.grid_size(w, h);
-                let gt_grid = planning_grid(&gt_filled, w, h, pw, ph)?;
-                let labelled: Vec<f32> = gt
-                    .iter()
-                    .map(|g| f32::from(u8::from(g.is_finite())))
-                    .collect();
-                let valid: Vec<bool> = downsample_mean(&labelled, w, h, pw, ph)
-                    .iter()
-                    .map(|f| *f >= 0.99)
-                    .collect();
-                let min_dist = cfg.plan.min_dist_frac * ((pw * pw + ph * ph) as f64).sqrt();
-                let endpoints =
-                    sample_endpoints(&valid, pw, ph, cfg.plan.pairs_per_image, min_dist, &mut rng);
-                let grids: Vec<(MethodId, spacer_plan::CostGrid, Vec<f32>)> = outs
-                    .iter()
-                    .map(|o| {
-                        let norm = normalise_to_gt(&o.costs, &gt);
-                        planning_grid(&norm, w, h, pw, ph).map(|g| (o.method, g, norm))
-                    })
-                    .collect::<Result<_>>()?;
-                for (pi, &(start, goal)) in endpoints.iter().enumerate() {
-                    let Some((gt_path, secs)) =
-                        plan_ground_truth(&mut planner, &gt_grid, start, goal)?
-                    else {
-                        continue;
-                    };
-                    timer.planner.0 += secs;
-                    timer.planner.1 += 1;
-                    let mut paths = Vec::new();
-                    for (m, grid, _) in &grids {
-                        let r = evaluate_method(
-                            &mut planner,
-                            &gt_grid,
-                            &gt_path,
-                            grid,
-                            start,
-                            goal,
-                            cfg.plan.cost_per_cell,
-                        )?;
-                        if let Some(r) = &r {
-                            timer.planner.0 += r.plan_seconds;
-                            timer.planner.1 += 1;
-                            paths.push((*m, r.path.clone()));
-                        }
-                        q2.push(Q2Record {
-                            env: env.name.clone(),
-                            image: p.image.stem.clone(),
-                            strength,
-                            pair: pi,
-                            start,
-                            goal,
-                            method: *m,
-                            hausdorff_cells: r.as_ref().map(|r| r.hausdorff_cells),
-                            rho_star: r.as_ref().map(|r| r.rho_star),
-                            rho_hat: r.as_ref().map(|r| r.rho_hat),
-                        });
-                    }
-                    let middle = cfg.q2_strengths.len() / 2;
-                    if ii == 0 && pi == 0 && si == middle {
-                        cases.push(QualitativeCase {
-                            env: env.name.clone(),
-                            image: p.image.image.clone(),
-                            size: (w as u32, h as u32),
-                            gt: gt.clone(),
-                            maps: grids.iter().map(|(m, _, n)| (*m, n.clone())).collect(),
-                            plan_size: (pw, ph),
-                            start,
-                            goal,
-                            gt_path: gt_path.clone(),
-                            paths,
-                        });
-                    }
-                }
+                let (records, case) = q2_image(inputs, &mut planner, &query, p, timer)?;
+                q2.extend(records);
+                cases.extend(case);
             }
         }
         tracing::info!(env = %env.name, "q2 done");
     }
+    Ok((q2, cases))
+}
 
-    // Q3: context length.
+/// Q2 on one image: the methods' costmaps, then for each sampled start and goal the ground
+/// truth's path and each method's path scored against it.
+fn q2_image(
+    inputs: &Inputs<'_>,
+    planner: &mut spacer_plan::Planner,
+    query: &Q2Query<'_>,
+    p: &Prepared,
+    timer: &mut Timer,
+) -> Result<(Vec<Q2Record>, Option<QualitativeCase>)> {
+    let cfg = inputs.cfg;
+    let env = query.env;
+    let mut q2 = Vec::new();
+    let mut case = None;
+    let label = format!("q2/{}/{}/{}", env.name, query.setting_label, p.image.stem);
+    let mut rng = rng_for(cfg.seed, &label);
+    let Some((_, outs)) = run_methods(
+        inputs.methods,
+        p,
+        query.costs,
+        ContextLength::Chain,
+        &mut rng,
+        inputs.available,
+        timer,
+    )?
+    else {
+        return Ok((q2, case));
+    };
+    let (w, h) = p.image.image.dimensions();
+    let (w, h) = (w as usize, h as usize);
+    let gt = gt_costmap(&p.image.labels, &query.costs.lut());
+    let gt_filled = fill_nearest(&gt, w, h, 0.5);
+    let (pw, ph) = cfg.plan.grid_size(w, h);
+    let gt_grid = planning_grid(&gt_filled, w, h, pw, ph)?;
+    let labelled: Vec<f32> = gt
+        .iter()
+        .map(|g| f32::from(u8::from(g.is_finite())))
+        .collect();
+    let valid: Vec<bool> = downsample_mean(&labelled, w, h, pw, ph)
+        .iter()
+        .map(|f| *f >= 0.99)
+        .collect();
+    let min_dist = cfg.plan.min_dist_frac * ((pw * pw + ph * ph) as f64).sqrt();
+    let endpoints = sample_endpoints(&valid, pw, ph, cfg.plan.pairs_per_image, min_dist, &mut rng);
+    let grids: Vec<(MethodId, spacer_plan::CostGrid, Vec<f32>)> = outs
+        .iter()
+        .map(|o| {
+            let norm = normalise_to_gt(&o.costs, &gt);
+            planning_grid(&norm, w, h, pw, ph).map(|g| (o.method, g, norm))
+        })
+        .collect::<Result<_>>()?;
+    for (pi, &(start, goal)) in endpoints.iter().enumerate() {
+        let Some((gt_path, secs)) = plan_ground_truth(planner, &gt_grid, start, goal)? else {
+            continue;
+        };
+        timer.planner.0 += secs;
+        timer.planner.1 += 1;
+        let mut paths = Vec::new();
+        for (m, grid, _) in &grids {
+            let r = evaluate_method(
+                planner,
+                &gt_grid,
+                &gt_path,
+                grid,
+                start,
+                goal,
+                cfg.plan.cost_per_cell,
+            )?;
+            if let Some(r) = &r {
+                timer.planner.0 += r.plan_seconds;
+                timer.planner.1 += 1;
+                paths.push((*m, r.path.clone()));
+            }
+            q2.push(Q2Record {
+                env: env.name.clone(),
+                image: p.image.stem.clone(),
+                strength: query.strength,
+                pair: pi,
+                start,
+                goal,
+                method: *m,
+                hausdorff_cells: r.as_ref().map(|r| r.hausdorff_cells),
+                rho_star: r.as_ref().map(|r| r.rho_star),
+                rho_hat: r.as_ref().map(|r| r.rho_hat),
+            });
+        }
+        if query.keep_case && pi == 0 {
+            case = Some(QualitativeCase {
+                env: env.name.clone(),
+                image: p.image.image.clone(),
+                size: (w as u32, h as u32),
+                gt: gt.clone(),
+                maps: grids.iter().map(|(m, _, n)| (*m, n.clone())).collect(),
+                plan_size: (pw, ph),
+                start,
+                goal,
+                gt_path: gt_path.clone(),
+                paths,
+            });
+        }
+    }
+    Ok((q2, case))
+}
+
+/// Q3's context-length ablation: the MAE of the context-driven methods over the first
+/// `cfg.q3_images_per_set` images of each set, for each context length.
+fn run_q3_context(inputs: &Inputs<'_>, timer: &mut Timer) -> Result<Vec<Q3ContextRecord>> {
+    let cfg = inputs.cfg;
     let mut q3_context = Vec::new();
     let context_methods: Vec<MethodId> = [
         MethodId::Spacer,
@@ -612,23 +742,24 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         MethodId::NearestPatch,
     ]
     .into_iter()
-    .filter(|m| available.contains(m))
+    .filter(|m| inputs.available.contains(m))
     .collect();
-    for (set, prepared) in sets.iter().filter(|_| asks(Question::Q3)) {
+    let asks_q3 = cfg.questions.contains(&Question::Q3);
+    for (set, prepared) in inputs.sets.iter().filter(|_| asks_q3) {
         let setting = PreferenceSetting::q1(&set.preferences.primary_ordering());
-        let costs = setting.class_costs(&set.legend, &bt)?;
+        let costs = setting.class_costs(&set.legend, &inputs.bt)?;
         for p in prepared.iter().take(cfg.q3_images_per_set) {
             let gt = gt_costmap(&p.image.labels, &costs.lut());
             for (label, length) in context_lengths() {
                 let seed_label = format!("q3/{}/{}/{label}", set.name, p.image.stem);
                 let Some((sim, outs)) = run_methods(
-                    &methods,
+                    inputs.methods,
                     p,
                     &costs,
                     length,
                     &mut rng_for(cfg.seed, &seed_label),
                     &context_methods,
-                    &mut timer,
+                    timer,
                 )?
                 else {
                     continue;
@@ -647,89 +778,60 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
             }
         }
     }
+    Ok(q3_context)
+}
 
-    // Q3: loss and head checkpoints (when SPACER is asked for).
-    let (q3_checkpoints, missing_ablations) =
-        if asks(Question::Q3) && requested.contains(&MethodId::SpacerPaper) {
-            checkpoint_ablations(cfg, &weights, &vae, &bt, &sets)?
-        } else {
-            (Vec::new(), Vec::new())
-        };
-
-    // Runtimes alone: one timed query per image and method (the first ordering's Q1 setting,
-    // its own seeds, nothing recorded) when no question above timed any.
-    if asks(Question::Runtimes) && timer.method.is_empty() {
-        for (set, prepared) in &sets {
-            let setting = PreferenceSetting::q1(&set.preferences.primary_ordering());
-            let costs = setting.class_costs(&set.legend, &bt)?;
-            for p in prepared {
-                let label = format!("runtimes/{}/{}", set.name, p.image.stem);
-                run_methods(
-                    &methods,
-                    p,
-                    &costs,
-                    ContextLength::Chain,
-                    &mut rng_for(cfg.seed, &label),
-                    &available,
-                    &mut timer,
-                )?;
-            }
+/// Runtimes alone: one timed query per image and method (the first ordering's Q1 setting, its
+/// own seeds, nothing recorded), for a run in which no other question timed any.
+fn run_runtimes_alone(inputs: &Inputs<'_>, timer: &mut Timer) -> Result<()> {
+    for (set, prepared) in inputs.sets {
+        let setting = PreferenceSetting::q1(&set.preferences.primary_ordering());
+        let costs = setting.class_costs(&set.legend, &inputs.bt)?;
+        for p in prepared {
+            let label = format!("runtimes/{}/{}", set.name, p.image.stem);
+            run_methods(
+                inputs.methods,
+                p,
+                &costs,
+                ContextLength::Chain,
+                &mut rng_for(inputs.cfg.seed, &label),
+                inputs.available,
+                timer,
+            )?;
         }
     }
+    Ok(())
+}
 
-    // Figures (with Q2, whose deployments they show).
+/// The figures (with Q2, whose deployments they show): the strength sweep, the qualitative
+/// comparison and each kept deployment's paths.
+fn write_figures(inputs: &Inputs<'_>, cases: &[QualitativeCase]) -> Result<Vec<PathBuf>> {
+    let cfg = inputs.cfg;
     let fig_dir = cfg.out_dir.join("figures");
     let mut figure_files = Vec::new();
-    if asks(Question::Q2) {
-        if let Some(f) = strength_sweep_figure(cfg, &methods, &sets, &bt, &fig_dir)? {
+    if cfg.questions.contains(&Question::Q2) {
+        if let Some(f) =
+            strength_sweep_figure(cfg, inputs.methods, inputs.sets, &inputs.bt, &fig_dir)?
+        {
             figure_files.push(f);
         }
     }
     if !cases.is_empty() {
-        figure_files.push(qualitative_figure(&cases, &available, &fig_dir)?);
-        for c in &cases {
+        figure_files.push(qualitative_figure(cases, inputs.available, &fig_dir)?);
+        for c in cases {
             figure_files.push(paths_figure(c, &fig_dir)?);
         }
     }
+    Ok(figure_files)
+}
 
-    let mut results = EvalResults {
-        version: RESULTS_VERSION,
-        seed: cfg.seed,
-        quick: cfg.quick,
-        questions: cfg.questions.clone(),
-        random_orderings: cfg.random_orderings,
-        beta,
-        checkpoint: checkpoint_name,
-        anchor: anchor.as_ref().and_then(|_| {
-            cfg.anchor
-                .as_ref()
-                .and_then(|p| p.file_name())
-                .map(|n| n.to_string_lossy().to_string())
-        }),
-        max_side: cfg.max_side,
-        plan_max_side: cfg.plan.max_side,
-        missing,
-        missing_ablations,
-        sets: summaries,
-        q1,
-        q2,
-        q3_context,
-        q3_checkpoints,
-        seg_baseline: seg.as_ref().map(|s| {
-            let (l, a) = s.training_summary();
-            (l, a, s.kinds().to_vec())
-        }),
-        figures: Vec::new(),
-    };
-    results.figures = figure_files
-        .iter()
-        .filter_map(|f| f.strip_prefix(&cfg.out_dir).ok())
-        .map(|p| p.display().to_string())
-        .collect();
+/// The run's timings: each method's mean query time (the shared encoder's added to the
+/// methods that use its latents), the encoder's, the planner's and the whole run's.
+fn runtimes_of(timer: &Timer, seg_training_s: f64, t_run: Instant) -> Runtimes {
     let threads = candle_core::utils::get_num_threads();
     let mean = |(s, n): (f64, usize)| if n > 0 { s / n as f64 } else { 0.0 };
     let encoder_mean_s = mean(timer.encoder);
-    let runtimes = Runtimes {
+    Runtimes {
         methods: timer
             .method
             .iter()
@@ -753,8 +855,17 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         seg_training_s,
         total_s: t_run.elapsed().as_secs_f64(),
         threads,
-    };
+    }
+}
 
+/// Writes `results.json`, `runtimes.json` (when asked for) and `RESULTS.md`; returns every file
+/// of the run, the figures first.
+fn write_outputs(
+    cfg: &EvalConfig,
+    results: &EvalResults,
+    runtimes: &Runtimes,
+    figure_files: Vec<PathBuf>,
+) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(&cfg.out_dir).map_err(|e| Error::io(&cfg.out_dir, e))?;
     let mut files = figure_files;
     let json = |v: &dyn erased::Json, name: &str| -> Result<PathBuf> {
@@ -766,20 +877,19 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         write_atomic(&path, text.as_bytes())?;
         Ok(path)
     };
-    files.push(json(&results, "results.json")?);
-    let timed = asks(Question::Runtimes).then_some(&runtimes);
+    files.push(json(results, "results.json")?);
+    let timed = cfg
+        .questions
+        .contains(&Question::Runtimes)
+        .then_some(runtimes);
     if timed.is_some() {
-        files.push(json(&runtimes, "runtimes.json")?);
+        files.push(json(runtimes, "runtimes.json")?);
     }
-    let md = report::render_markdown(&results, timed, &cfg_summary(cfg));
+    let md = report::render_markdown(results, timed, &cfg_summary(cfg));
     let md_path = cfg.out_dir.join("RESULTS.md");
     write_atomic(&md_path, md.as_bytes())?;
     files.push(md_path);
-    Ok(EvalOutcome {
-        results,
-        runtimes,
-        files,
-    })
+    Ok(files)
 }
 
 mod erased {
@@ -895,7 +1005,7 @@ fn load_spacer(
 fn environment_count(set_dir: &Path) -> Result<usize> {
     let legend_path = set_dir.join("legend.tsv");
     let text = std::fs::read_to_string(&legend_path).map_err(|e| Error::io(&legend_path, e))?;
-    let legend = crate::dataset::Legend::parse(&text, &legend_path)?;
+    let legend = crate::legend::Legend::parse(&text, &legend_path)?;
     Ok(SetPreferences::read(set_dir, &legend)?.environments.len())
 }
 

@@ -255,54 +255,11 @@ impl SegmentationBaseline {
             let s = dataset
                 .get(i)
                 .map_err(|e| Error::Config(format!("synthetic sample {i}: {e}")))?;
-            let latents = encode_image(vae, &s.image)?;
-            let (_, h, w, _) = latents.dims4()?;
-            let (iw, ih) = (s.size.0 as usize, s.size.1 as usize);
-            let mut targets = Vec::with_capacity(h * w);
-            for cy in 0..h {
-                for cx in 0..w {
-                    let mut counts = vec![0u32; kinds.len()];
-                    for y in cy * CELL..((cy + 1) * CELL).min(ih) {
-                        for x in cx * CELL..((cx + 1) * CELL).min(iw) {
-                            let label = s.labels[y * iw + x] as usize;
-                            let kind = s
-                                .kinds_by_label
-                                .get(label)
-                                .and_then(|k| kind_index.get(k.as_str()))
-                                .copied();
-                            if let Some(k) = kind {
-                                counts[k as usize] += 1;
-                            }
-                        }
-                    }
-                    let best = counts
-                        .iter()
-                        .enumerate()
-                        .fold(
-                            (0usize, 0u32),
-                            |a, (k, &c)| if c > a.1 { (k, c) } else { a },
-                        );
-                    targets.push(best.0 as u32);
-                }
-            }
-            scenes.push(SceneCells { latents, targets });
+            scenes.push(scene_cells(vae, &s, kinds.len(), &kind_index)?);
         }
         let c = scenes[0].latents.dims4()?.3;
         // Per-channel standardisation from the training latents.
-        let all = Tensor::cat(
-            &scenes
-                .iter()
-                .map(|s| s.latents.reshape(((), c)))
-                .collect::<candle_core::Result<Vec<_>>>()?,
-            0,
-        )?;
-        let mean = all.mean(0)?;
-        let std = all
-            .broadcast_sub(&mean)?
-            .sqr()?
-            .mean(0)?
-            .sqrt()?
-            .clamp(1e-4, 1e9)?;
+        let (mean, std) = channel_stats(&scenes, c)?;
         let channel_mean = mean.to_vec1::<f32>()?;
         let channel_std = std.to_vec1::<f32>()?;
 
@@ -310,57 +267,9 @@ impl SegmentationBaseline {
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
         let net = SegNet::new(vb, c, cfg.hidden, kinds.len())?;
         seeded_init(&varmap, cfg.seed)?;
-        let mut opt = candle_nn::AdamW::new(
-            varmap.all_vars(),
-            candle_nn::ParamsAdamW {
-                lr: cfg.lr,
-                weight_decay: 1e-4,
-                ..Default::default()
-            },
-        )?;
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5e9);
-        let mut order: Vec<usize> = (0..scenes.len()).collect();
-        let mut cursor = order.len();
-        let mut final_loss = f32::NAN;
-        for step in 0..cfg.steps {
-            let mut xs = Vec::with_capacity(cfg.batch);
-            let mut ys = Vec::with_capacity(cfg.batch);
-            for _ in 0..cfg.batch {
-                if cursor == order.len() {
-                    order.shuffle(&mut rng);
-                    cursor = 0;
-                }
-                let s = &scenes[order[cursor]];
-                cursor += 1;
-                xs.push(s.latents.clone());
-                ys.extend_from_slice(&s.targets);
-            }
-            let x = standardise(&Tensor::cat(&xs, 0)?, &mean, &std)?;
-            let logits = net.forward(&x)?;
-            let k = kinds.len();
-            let logits = logits.permute((0, 2, 3, 1))?.reshape(((), k))?;
-            let y = Tensor::from_vec(ys, logits.dim(0)?, &Device::Cpu)?;
-            let loss = candle_nn::loss::cross_entropy(&logits, &y)?;
-            opt.backward_step(&loss)?;
-            if step + 1 == cfg.steps || step % 100 == 0 {
-                final_loss = loss.to_scalar::<f32>()?;
-                tracing::debug!(step, loss = final_loss, "segmentation baseline");
-            }
-        }
+        let final_loss = fit(&net, &varmap, &scenes, (&mean, &std), kinds.len(), cfg)?;
         // Accuracy on the training cells.
-        let mut correct = 0usize;
-        let mut total = 0usize;
-        for s in &scenes {
-            let x = standardise(&s.latents, &mean, &std)?;
-            let pred = net
-                .forward(&x)?
-                .argmax(1)?
-                .flatten_all()?
-                .to_vec1::<u32>()?;
-            correct += pred.iter().zip(&s.targets).filter(|(a, b)| a == b).count();
-            total += s.targets.len();
-        }
-        let train_accuracy = correct as f32 / total.max(1) as f32;
+        let train_accuracy = train_accuracy(&net, &scenes, &mean, &std)?;
         tracing::info!(final_loss, train_accuracy, "segmentation baseline trained");
         Ok(SegmentationBaseline {
             meta: SegMeta {
@@ -502,4 +411,129 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
     Ok(spacer_io::write_atomic(path, bytes)?)
+}
+
+/// One synthetic scene's latents and the majority kind of each latent cell (of `n_kinds`,
+/// numbered by `kind_index`).
+fn scene_cells(
+    vae: &TinyAutoencoder,
+    s: &spacer_synth::Sample,
+    n_kinds: usize,
+    kind_index: &HashMap<&str, u32>,
+) -> Result<SceneCells> {
+    let latents = encode_image(vae, &s.image)?;
+    let (_, h, w, _) = latents.dims4()?;
+    let (iw, ih) = (s.size.0 as usize, s.size.1 as usize);
+    let mut targets = Vec::with_capacity(h * w);
+    for cy in 0..h {
+        for cx in 0..w {
+            let mut counts = vec![0u32; n_kinds];
+            for y in cy * CELL..((cy + 1) * CELL).min(ih) {
+                for x in cx * CELL..((cx + 1) * CELL).min(iw) {
+                    let label = s.labels[y * iw + x] as usize;
+                    let kind = s
+                        .kinds_by_label
+                        .get(label)
+                        .and_then(|k| kind_index.get(k.as_str()))
+                        .copied();
+                    if let Some(k) = kind {
+                        counts[k as usize] += 1;
+                    }
+                }
+            }
+            let best =
+                counts.iter().enumerate().fold(
+                    (0usize, 0u32),
+                    |a, (k, &c)| if c > a.1 { (k, c) } else { a },
+                );
+            targets.push(best.0 as u32);
+        }
+    }
+    Ok(SceneCells { latents, targets })
+}
+
+/// The per-channel mean and standard deviation (at least 1e-4) of the scenes' latents with
+/// `c` channels.
+fn channel_stats(scenes: &[SceneCells], c: usize) -> Result<(Tensor, Tensor)> {
+    let all = Tensor::cat(
+        &scenes
+            .iter()
+            .map(|s| s.latents.reshape(((), c)))
+            .collect::<candle_core::Result<Vec<_>>>()?,
+        0,
+    )?;
+    let mean = all.mean(0)?;
+    let std = all
+        .broadcast_sub(&mean)?
+        .sqr()?
+        .mean(0)?
+        .sqrt()?
+        .clamp(1e-4, 1e9)?;
+    Ok((mean, std))
+}
+
+/// Trains `net` (whose variables are `varmap`'s) for `cfg.steps` AdamW steps on seeded
+/// shuffled batches of the standardised scenes; returns the last logged loss.
+fn fit(
+    net: &SegNet,
+    varmap: &VarMap,
+    scenes: &[SceneCells],
+    (mean, std): (&Tensor, &Tensor),
+    k: usize,
+    cfg: &SegConfig,
+) -> Result<f32> {
+    let mut opt = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: cfg.lr,
+            weight_decay: 1e-4,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5e9);
+    let mut order: Vec<usize> = (0..scenes.len()).collect();
+    let mut cursor = order.len();
+    let mut final_loss = f32::NAN;
+    for step in 0..cfg.steps {
+        let mut xs = Vec::with_capacity(cfg.batch);
+        let mut ys = Vec::with_capacity(cfg.batch);
+        for _ in 0..cfg.batch {
+            if cursor == order.len() {
+                order.shuffle(&mut rng);
+                cursor = 0;
+            }
+            let s = &scenes[order[cursor]];
+            cursor += 1;
+            xs.push(s.latents.clone());
+            ys.extend_from_slice(&s.targets);
+        }
+        let x = standardise(&Tensor::cat(&xs, 0)?, mean, std)?;
+        let logits = net.forward(&x)?;
+        let logits = logits.permute((0, 2, 3, 1))?.reshape(((), k))?;
+        let y = Tensor::from_vec(ys, logits.dim(0)?, &Device::Cpu)?;
+        let loss = candle_nn::loss::cross_entropy(&logits, &y)?;
+        opt.backward_step(&loss)?;
+        if step + 1 == cfg.steps || step % 100 == 0 {
+            final_loss = loss.to_scalar::<f32>()?;
+            tracing::debug!(step, loss = final_loss, "segmentation baseline");
+        }
+    }
+    Ok(final_loss)
+}
+
+/// The share of the scenes' cells whose predicted kind is their majority kind.
+fn train_accuracy(net: &SegNet, scenes: &[SceneCells], mean: &Tensor, std: &Tensor) -> Result<f32> {
+    let mut correct = 0usize;
+    let mut total = 0usize;
+    for s in scenes {
+        let x = standardise(&s.latents, mean, std)?;
+        let pred = net
+            .forward(&x)?
+            .argmax(1)?
+            .flatten_all()?
+            .to_vec1::<u32>()?;
+        correct += pred.iter().zip(&s.targets).filter(|(a, b)| a == b).count();
+        total += s.targets.len();
+    }
+    Ok(correct as f32 / total.max(1) as f32)
 }

@@ -12,12 +12,12 @@ use rand_chacha::ChaCha8Rng;
 use spacer_nn::TinyAutoencoder;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
+use crate::clicks::to_preference_context;
 use crate::clicks::{simulate_operator, ClickConfig, ClickSites, ContextLength};
 use crate::dataset::{discover_sets, load_set, EvalImage, LoadConfig};
 use crate::error::{Error, Result};
 use crate::methods::encode_for_methods;
 use crate::metrics::{gt_costmap, mae, normalise_to_gt};
-use crate::prefs_bridge::to_preference_context;
 use crate::settings::{present_classes, random_settings, PreferenceSetting, RANDOM_MIN_SHARE};
 
 /// How the selection cases are drawn.

@@ -7,8 +7,8 @@ use rand::seq::SliceRandom;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::dataset::{Legend, IGNORE_LABEL};
 use crate::error::{Error, Result};
+use crate::legend::{Legend, IGNORE_LABEL};
 use crate::prefs_bridge;
 
 /// Strengths of the adjacent pairs of an ordering for Q1, cycled over the pairs. Chosen inside

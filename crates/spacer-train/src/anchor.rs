@@ -311,52 +311,10 @@ pub fn train_anchor(
     out: &Path,
     validate: &mut dyn FnMut(&AnchorNet) -> Result<Validation>,
 ) -> Result<AnchorTrainReport> {
-    cfg.validate()?;
-    if samples.is_empty() {
-        return Err(Error::Input(
-            "no usable training scenes: every scene's context named fewer than two terrains; \
-             raise the scene count or the context size"
-                .into(),
-        ));
-    }
-    std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
-    let cfg_path = out.join("train_config.json");
-    let mut cfg_bytes = serde_json::to_vec_pretty(cfg).map_err(|source| Error::Json {
-        path: cfg_path.clone(),
-        source,
-    })?;
-    cfg_bytes.push(b'\n');
-    write_atomic(&cfg_path, &cfg_bytes)?;
-
+    check_anchor_run(samples, cfg, out)?;
     let last = out.join(ANCHOR_LAST_DIR);
     let best_dir = out.join(ANCHOR_BEST_DIR);
-    let dim = cfg.anchor.layout().dim();
-    if let Some(s) = samples.iter().find(|s| s.dim() != dim) {
-        return Err(Error::Config(format!(
-            "the training scenes have {}-value features but the config's layout has {dim}; \
-             build the samples with the same feature config",
-            s.dim()
-        )));
-    }
-    let (net, mut state, opt_state) = match read_json::<AnchorTrainState>(&last.join("state.json"))
-    {
-        Ok(state) => {
-            let net = AnchorNet::load(&last)?;
-            let opt =
-                candle_core::safetensors::load(last.join("optimizer.safetensors"), &Device::Cpu)?;
-            tracing::info!(step = state.step, "resuming the anchored metric");
-            (net, state, Some(opt))
-        }
-        Err(_) => (
-            AnchorNet::init(cfg.anchor.clone())?,
-            AnchorTrainState {
-                step: 0,
-                best_val: None,
-                best_step: None,
-            },
-            None,
-        ),
-    };
+    let (net, mut state, opt_state) = anchor_start(cfg, &last)?;
     let var = net.metric_var()?;
     let mut opt = AdamW::new(
         vec![("metric".to_string(), var.clone())],
@@ -398,37 +356,11 @@ pub fn train_anchor(
         log.push(rec);
     }
     while state.step < cfg.steps {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0ba7_c4e5);
-        rng.set_stream(state.step);
-        let mut total: Option<Tensor> = None;
-        let (mut ce_sum, mut cost_sum) = (0f64, 0f64);
-        for _ in 0..cfg.batch_scenes {
-            let s = &samples[rng.gen_range(0..samples.len())];
-            let (l, ce, c) = s.loss(var.as_tensor(), cfg.ce_weight, cfg.cost_weight)?;
-            ce_sum += f64::from(ce.to_scalar::<f32>()?);
-            cost_sum += f64::from(c.to_scalar::<f32>()?);
-            total = Some(match total {
-                Some(t) => (t + l)?,
-                None => l,
-            });
-        }
-        let Some(total) = total else {
-            return Err(Error::Config("batch_scenes must be at least 1".into()));
-        };
-        let loss = (total / cfg.batch_scenes as f64)?;
-        let loss_value = f64::from(loss.to_scalar::<f32>()?);
-        if !loss_value.is_finite() {
-            return Err(Error::Config(format!(
-                "the anchored metric's loss diverged at step {} ({loss_value}); lower lr",
-                state.step
-            )));
-        }
-        let grads = loss.backward()?;
-        opt.step(&[grads.get(var.as_tensor()).cloned()], cfg.lr)?;
+        let (loss_value, ce, cost_err) = anchor_step(samples, cfg, &var, &mut opt, state.step)?;
         state.step += 1;
         sums.0 += loss_value;
-        sums.1 += ce_sum / cfg.batch_scenes as f64;
-        sums.2 += cost_sum / cfg.batch_scenes as f64;
+        sums.1 += ce;
+        sums.2 += cost_err;
         sums.3 += 1;
         if state.step % cfg.val_every == 0 || state.step == cfg.steps {
             let current = snapshot(&var)?;
@@ -468,6 +400,113 @@ pub fn train_anchor(
         best_step: state.best_step.unwrap_or(0),
         log,
     })
+}
+
+/// Checks an anchored-metric run's inputs (a valid config, usable scenes whose features fit
+/// the config's layout) and writes its config to `out/train_config.json`.
+fn check_anchor_run(samples: &[AnchorSample], cfg: &AnchorTrainConfig, out: &Path) -> Result<()> {
+    cfg.validate()?;
+    if samples.is_empty() {
+        return Err(Error::Input(
+            "no usable training scenes: every scene's context named fewer than two terrains; \
+             raise the scene count or the context size"
+                .into(),
+        ));
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
+    let cfg_path = out.join("train_config.json");
+    let mut cfg_bytes = serde_json::to_vec_pretty(cfg).map_err(|source| Error::Json {
+        path: cfg_path.clone(),
+        source,
+    })?;
+    cfg_bytes.push(b'\n');
+    write_atomic(&cfg_path, &cfg_bytes)?;
+
+    let dim = cfg.anchor.layout().dim();
+    if let Some(s) = samples.iter().find(|s| s.dim() != dim) {
+        return Err(Error::Config(format!(
+            "the training scenes have {}-value features but the config's layout has {dim}; \
+             build the samples with the same feature config",
+            s.dim()
+        )));
+    }
+    Ok(())
+}
+
+/// The metric, the state and the optimiser state a run starts from: the last checkpoint's in
+/// `last` when there is one, else a fresh metric at step 0.
+fn anchor_start(
+    cfg: &AnchorTrainConfig,
+    last: &Path,
+) -> Result<(
+    AnchorNet,
+    AnchorTrainState,
+    Option<std::collections::HashMap<String, Tensor>>,
+)> {
+    Ok(
+        match read_json::<AnchorTrainState>(&last.join("state.json")) {
+            Ok(state) => {
+                let net = AnchorNet::load(&last)?;
+                let opt = candle_core::safetensors::load(
+                    last.join("optimizer.safetensors"),
+                    &Device::Cpu,
+                )?;
+                tracing::info!(step = state.step, "resuming the anchored metric");
+                (net, state, Some(opt))
+            }
+            Err(_) => (
+                AnchorNet::init(cfg.anchor.clone())?,
+                AnchorTrainState {
+                    step: 0,
+                    best_val: None,
+                    best_step: None,
+                },
+                None,
+            ),
+        },
+    )
+}
+
+/// One optimiser step after `step` on `cfg.batch_scenes` seeded scenes; returns the loss and
+/// the mean cross-entropy and cost error of its scenes. Errors when the loss diverges.
+fn anchor_step(
+    samples: &[AnchorSample],
+    cfg: &AnchorTrainConfig,
+    var: &candle_core::Var,
+    opt: &mut AdamW,
+    step: u64,
+) -> Result<(f64, f64, f64)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0ba7_c4e5);
+    rng.set_stream(step);
+    let mut total: Option<Tensor> = None;
+    let (mut ce_sum, mut cost_sum) = (0f64, 0f64);
+    for _ in 0..cfg.batch_scenes {
+        let s = &samples[rng.gen_range(0..samples.len())];
+        let (l, ce, c) = s.loss(var.as_tensor(), cfg.ce_weight, cfg.cost_weight)?;
+        ce_sum += f64::from(ce.to_scalar::<f32>()?);
+        cost_sum += f64::from(c.to_scalar::<f32>()?);
+        total = Some(match total {
+            Some(t) => (t + l)?,
+            None => l,
+        });
+    }
+    let Some(total) = total else {
+        return Err(Error::Config("batch_scenes must be at least 1".into()));
+    };
+    let loss = (total / cfg.batch_scenes as f64)?;
+    let loss_value = f64::from(loss.to_scalar::<f32>()?);
+    if !loss_value.is_finite() {
+        return Err(Error::Config(format!(
+            "the anchored metric's loss diverged at step {step} ({loss_value}); lower lr"
+        )));
+    }
+    let grads = loss.backward()?;
+    opt.step(&[grads.get(var.as_tensor()).cloned()], cfg.lr)?;
+    Ok((
+        loss_value,
+        ce_sum / cfg.batch_scenes as f64,
+        cost_sum / cfg.batch_scenes as f64,
+    ))
 }
 
 /// The latest network, optimiser and state, written to `<dir>.tmp` and renamed to `dir`.

@@ -543,22 +543,7 @@ fn train_with_precision_set(
     vae: Option<&TinyAutoencoder>,
     opts: &TrainOptions,
 ) -> Result<TrainReport> {
-    cfg.validate()?;
-    if cfg.model.head == HeadKind::Decoder && vae.is_none() {
-        return Err(Error::Config(
-            "the decoder head needs the frozen taef2 autoencoder; pass its weights".into(),
-        ));
-    }
-    if train_set.scenes.is_empty() {
-        return Err(Error::UnusableDataset("the training set is empty".into()));
-    }
-    if cfg.latent_weight > 0.0 && train_set.target_latents.is_none() {
-        return Err(Error::Config(
-            "latent_weight > 0 needs the training set's target latents; \
-             fill them with attach_target_latents first"
-                .into(),
-        ));
-    }
+    check_train_inputs(cfg, train_set, vae)?;
     let device = train_set.image_latents.device().clone();
     let out = &opts.out_dir;
     std::fs::create_dir_all(out).map_err(|e| Error::io("create", out, e))?;
@@ -577,39 +562,8 @@ fn train_with_precision_set(
     )?;
     let log_path = out.join(LOG_FILE);
     let beta = training_beta(cfg, train_set);
-
-    let (mut step, lambda, mut log) = match (opts.resume, latest_checkpoint(out)) {
-        (true, Some(dir)) => {
-            let (state, tensors) = read_train_state(&dir, &device)?;
-            if state.seed != cfg.seed {
-                return Err(Error::Checkpoint {
-                    path: dir,
-                    reason: format!(
-                        "was trained with seed {}, the config says {}; resume with the same config",
-                        state.seed, cfg.seed
-                    ),
-                });
-            }
-            opt.restore(&tensors, state.step)?;
-            let mut log = read_jsonl::<LogRecord>(&log_path)?;
-            log.retain(|r| r.step <= state.step);
-            write_jsonl(&log_path, &log)?;
-            tracing::info!(step = state.step, checkpoint = %dir.display(), "resuming");
-            (state.step, state.lambda, log)
-        }
-        _ => {
-            let inherited = match &cfg.init_from {
-                Some(dir) => warm_start(&store, dir, &cfg.model, &device)?,
-                None => None,
-            };
-            let lambda = match (cfg.lambda, inherited) {
-                (None, Some(l)) => l,
-                _ => calibrate_lambda(cfg, &net, vae, train_set)?,
-            };
-            write_jsonl::<LogRecord>(&log_path, &[])?;
-            (0, lambda, Vec::new())
-        }
-    };
+    let (mut step, lambda, mut log) =
+        start_or_resume(cfg, opts, train_set, vae, &store, &net, &mut opt)?;
     let loss_cfg = loss_config(cfg, beta, lambda)?;
     let ck_config = CheckpointConfig {
         version: CHECKPOINT_VERSION,
@@ -637,79 +591,24 @@ fn train_with_precision_set(
     };
 
     let end = opts.stop_at.map_or(cfg.steps, |s| s.min(cfg.steps));
-    let bar = if opts.progress {
-        let b = indicatif::ProgressBar::new(cfg.steps);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "train {bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b.set_position(step);
-        b
-    } else {
-        indicatif::ProgressBar::hidden()
+    let bar = progress_bar(cfg, opts, step);
+    let inputs = StepInputs {
+        cfg,
+        net: &net,
+        vae,
+        train_set,
+        vars: &vars,
+        loss_cfg: &loss_cfg,
     };
     let mut order = BatchOrder::new(cfg.seed, train_set.scenes.len());
     let started = Instant::now();
     let first_step = step;
     while step < end {
-        let t0 = Instant::now();
-        let lr = cfg.lr_at(step);
-        let mut acc = GradAccumulator::new(vars.len());
-        let (mut l_sum, mut l1_sum, mut l2_sum) = (0f64, 0f64, 0f64);
-        let mut lz_sum: Option<f64> = None;
-        let mut ln_sum: Option<f64> = None;
-        for m in 0..cfg.grad_accum {
-            let (ids, offsets) = micro_batch(cfg, &mut order, train_set, step, m)?;
-            let crop = cfg.decode_crop.map(|k| (k, offsets.as_slice()));
-            let (_, parts) = batch_loss(&net, vae, train_set, &ids, crop, &loss_cfg)?;
-            let grads = parts.total.backward()?;
-            acc.add(&vars, &grads)?;
-            l_sum += f64::from(parts.total.to_scalar::<f32>()?);
-            l1_sum += f64::from(parts.l1.to_scalar::<f32>()?);
-            l2_sum += f64::from(parts.l2.to_scalar::<f32>()?);
-            if let Some(lz) = &parts.latent {
-                *lz_sum.get_or_insert(0.0) += f64::from(lz.to_scalar::<f32>()?);
-            }
-            if let Some(ln) = &parts.normalised {
-                *ln_sum.get_or_insert(0.0) += f64::from(ln.to_scalar::<f32>()?);
-            }
-        }
-        let k = cfg.grad_accum as f64;
-        let (grads, grad_norm) = acc.finish(1.0 / k, cfg.grad_clip)?;
-        opt.step(&grads, lr)?;
+        let rec = inputs.train_step(&mut order, &mut opt, step)?;
         step += 1;
-        let rec = LogRecord {
-            kind: "train".into(),
-            step,
-            lr: Some(lr),
-            loss: l_sum / k,
-            l1: l1_sum / k,
-            l2: l2_sum / k,
-            latent: lz_sum.map(|v| v / k),
-            normalised: ln_sum.map(|v| v / k),
-            grad_norm: Some(grad_norm),
-            secs: t0.elapsed().as_secs_f64(),
-            metrics: None,
-        };
-        if !rec.loss.is_finite() {
-            return Err(Error::Diverged {
-                step,
-                loss: rec.loss,
-            });
-        }
         append_jsonl(&log_path, &rec)?;
         if step % cfg.log_every.max(1) == 0 {
-            tracing::info!(
-                step,
-                loss = rec.loss,
-                l1 = rec.l1,
-                l2 = rec.l2,
-                lr,
-                secs = rec.secs,
-                "train"
-            );
+            log_train_step(&rec);
         }
         bar.set_message(format!("loss {:.4}", rec.loss));
         bar.inc(1);
@@ -717,31 +616,7 @@ fn train_with_precision_set(
         let is_last = step == cfg.steps;
         if let Some(val) = val_set {
             if (cfg.val_every > 0 && step % cfg.val_every == 0) || is_last {
-                let t = Instant::now();
-                let (loss, l1, l2, metrics) = evaluate(&net, vae, val, cfg.val_scenes, &loss_cfg)?;
-                let rec = LogRecord {
-                    kind: "val".into(),
-                    step,
-                    lr: None,
-                    loss,
-                    l1,
-                    l2,
-                    latent: None,
-                    normalised: None,
-                    grad_norm: None,
-                    secs: t.elapsed().as_secs_f64(),
-                    metrics: Some(metrics),
-                };
-                tracing::info!(
-                    step,
-                    loss,
-                    l1,
-                    l2,
-                    mae = metrics.mae,
-                    pair_accuracy = metrics.pair_accuracy,
-                    spearman = metrics.spearman,
-                    "validation"
-                );
+                let rec = inputs.validation(val, step)?;
                 append_jsonl(&log_path, &rec)?;
                 log.push(rec);
             }
@@ -774,6 +649,216 @@ fn train_with_precision_set(
         log,
         final_checkpoint,
     })
+}
+
+/// Checks what a training run needs before it starts: a valid config, the autoencoder for the
+/// decoder head, a non-empty training set, and its target latents for the latent loss.
+fn check_train_inputs(
+    cfg: &TrainConfig,
+    train_set: &LatentSet,
+    vae: Option<&TinyAutoencoder>,
+) -> Result<()> {
+    cfg.validate()?;
+    if cfg.model.head == HeadKind::Decoder && vae.is_none() {
+        return Err(Error::Config(
+            "the decoder head needs the frozen taef2 autoencoder; pass its weights".into(),
+        ));
+    }
+    if train_set.scenes.is_empty() {
+        return Err(Error::UnusableDataset("the training set is empty".into()));
+    }
+    if cfg.latent_weight > 0.0 && train_set.target_latents.is_none() {
+        return Err(Error::Config(
+            "latent_weight > 0 needs the training set's target latents; \
+             fill them with attach_target_latents first"
+                .into(),
+        ));
+    }
+    Ok(())
+}
+
+/// The step, lambda and log a run starts from: the latest checkpoint's with `opts.resume`
+/// (its optimiser state restored into `opt`, the log cut at its step), else step 0 with the
+/// network warm-started from `cfg.init_from` (when given), lambda from the config, the warm
+/// start or a calibration, and an empty log.
+fn start_or_resume(
+    cfg: &TrainConfig,
+    opts: &TrainOptions,
+    train_set: &LatentSet,
+    vae: Option<&TinyAutoencoder>,
+    store: &ParamStore,
+    net: &SpacerNet,
+    opt: &mut AdamW,
+) -> Result<(u64, f64, Vec<LogRecord>)> {
+    let device = train_set.image_latents.device();
+    let out = &opts.out_dir;
+    let log_path = out.join(LOG_FILE);
+    match (opts.resume, latest_checkpoint(out)) {
+        (true, Some(dir)) => {
+            let (state, tensors) = read_train_state(&dir, device)?;
+            if state.seed != cfg.seed {
+                return Err(Error::Checkpoint {
+                    path: dir,
+                    reason: format!(
+                        "was trained with seed {}, the config says {}; resume with the same config",
+                        state.seed, cfg.seed
+                    ),
+                });
+            }
+            opt.restore(&tensors, state.step)?;
+            let mut log = read_jsonl::<LogRecord>(&log_path)?;
+            log.retain(|r| r.step <= state.step);
+            write_jsonl(&log_path, &log)?;
+            tracing::info!(step = state.step, checkpoint = %dir.display(), "resuming");
+            Ok((state.step, state.lambda, log))
+        }
+        _ => {
+            let inherited = match &cfg.init_from {
+                Some(dir) => warm_start(store, dir, &cfg.model, device)?,
+                None => None,
+            };
+            let lambda = match (cfg.lambda, inherited) {
+                (None, Some(l)) => l,
+                _ => calibrate_lambda(cfg, net, vae, train_set)?,
+            };
+            write_jsonl::<LogRecord>(&log_path, &[])?;
+            Ok((0, lambda, Vec::new()))
+        }
+    }
+}
+
+/// The run's progress bar at `step` of `cfg.steps` (hidden without `opts.progress`).
+fn progress_bar(cfg: &TrainConfig, opts: &TrainOptions, step: u64) -> indicatif::ProgressBar {
+    if opts.progress {
+        let b = indicatif::ProgressBar::new(cfg.steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "train {bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b.set_position(step);
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    }
+}
+
+/// Logs a training step's record.
+fn log_train_step(rec: &LogRecord) {
+    tracing::info!(
+        step = rec.step,
+        loss = rec.loss,
+        l1 = rec.l1,
+        l2 = rec.l2,
+        lr = rec.lr,
+        secs = rec.secs,
+        "train"
+    );
+}
+
+/// What every optimiser step and validation of a training run reads.
+struct StepInputs<'a> {
+    cfg: &'a TrainConfig,
+    net: &'a SpacerNet,
+    vae: Option<&'a TinyAutoencoder>,
+    train_set: &'a LatentSet,
+    /// The trainable variables, in the optimiser's order.
+    vars: &'a [(String, candle_core::Var)],
+    loss_cfg: &'a LossConfig,
+}
+
+impl StepInputs<'_> {
+    /// One optimiser step after `step` (`cfg.grad_accum` micro-batches, clipped mean
+    /// gradients); returns its log record (at `step + 1`). Errors when the loss diverges.
+    fn train_step(&self, order: &mut BatchOrder, opt: &mut AdamW, step: u64) -> Result<LogRecord> {
+        let cfg = self.cfg;
+        let t0 = Instant::now();
+        let lr = cfg.lr_at(step);
+        let mut acc = GradAccumulator::new(self.vars.len());
+        let (mut l_sum, mut l1_sum, mut l2_sum) = (0f64, 0f64, 0f64);
+        let mut lz_sum: Option<f64> = None;
+        let mut ln_sum: Option<f64> = None;
+        for m in 0..cfg.grad_accum {
+            let (ids, offsets) = micro_batch(cfg, order, self.train_set, step, m)?;
+            let crop = cfg.decode_crop.map(|k| (k, offsets.as_slice()));
+            let (_, parts) = batch_loss(
+                self.net,
+                self.vae,
+                self.train_set,
+                &ids,
+                crop,
+                self.loss_cfg,
+            )?;
+            let grads = parts.total.backward()?;
+            acc.add(self.vars, &grads)?;
+            l_sum += f64::from(parts.total.to_scalar::<f32>()?);
+            l1_sum += f64::from(parts.l1.to_scalar::<f32>()?);
+            l2_sum += f64::from(parts.l2.to_scalar::<f32>()?);
+            if let Some(lz) = &parts.latent {
+                *lz_sum.get_or_insert(0.0) += f64::from(lz.to_scalar::<f32>()?);
+            }
+            if let Some(ln) = &parts.normalised {
+                *ln_sum.get_or_insert(0.0) += f64::from(ln.to_scalar::<f32>()?);
+            }
+        }
+        let k = cfg.grad_accum as f64;
+        let (grads, grad_norm) = acc.finish(1.0 / k, cfg.grad_clip)?;
+        opt.step(&grads, lr)?;
+        let step = step + 1;
+        let rec = LogRecord {
+            kind: "train".into(),
+            step,
+            lr: Some(lr),
+            loss: l_sum / k,
+            l1: l1_sum / k,
+            l2: l2_sum / k,
+            latent: lz_sum.map(|v| v / k),
+            normalised: ln_sum.map(|v| v / k),
+            grad_norm: Some(grad_norm),
+            secs: t0.elapsed().as_secs_f64(),
+            metrics: None,
+        };
+        if !rec.loss.is_finite() {
+            return Err(Error::Diverged {
+                step,
+                loss: rec.loss,
+            });
+        }
+        Ok(rec)
+    }
+
+    /// The validation at `step`: the loss and the costmap metrics on the first
+    /// `cfg.val_scenes` scenes of `val`.
+    fn validation(&self, val: &LatentSet, step: u64) -> Result<LogRecord> {
+        let t = Instant::now();
+        let (loss, l1, l2, metrics) =
+            evaluate(self.net, self.vae, val, self.cfg.val_scenes, self.loss_cfg)?;
+        let rec = LogRecord {
+            kind: "val".into(),
+            step,
+            lr: None,
+            loss,
+            l1,
+            l2,
+            latent: None,
+            normalised: None,
+            grad_norm: None,
+            secs: t.elapsed().as_secs_f64(),
+            metrics: Some(metrics),
+        };
+        tracing::info!(
+            step,
+            loss,
+            l1,
+            l2,
+            mae = metrics.mae,
+            pair_accuracy = metrics.pair_accuracy,
+            spearman = metrics.spearman,
+            "validation"
+        );
+        Ok(rec)
+    }
 }
 
 /// A training job over dataset folders (what `cargo xtask train` runs).
