@@ -433,20 +433,19 @@ fn check_anchor_run(samples: &[AnchorSample], cfg: &AnchorTrainConfig, out: &Pat
     Ok(())
 }
 
+/// The saved state of the optimiser, by tensor name.
+type OptimizerState = std::collections::HashMap<String, Tensor>;
+
 /// The metric, the state and the optimiser state a run starts from: the last checkpoint's in
 /// `last` when there is one, else a fresh metric at step 0.
 fn anchor_start(
     cfg: &AnchorTrainConfig,
     last: &Path,
-) -> Result<(
-    AnchorNet,
-    AnchorTrainState,
-    Option<std::collections::HashMap<String, Tensor>>,
-)> {
+) -> Result<(AnchorNet, AnchorTrainState, Option<OptimizerState>)> {
     Ok(
         match read_json::<AnchorTrainState>(&last.join("state.json")) {
             Ok(state) => {
-                let net = AnchorNet::load(&last)?;
+                let net = AnchorNet::load(last)?;
                 let opt = candle_core::safetensors::load(
                     last.join("optimizer.safetensors"),
                     &Device::Cpu,
