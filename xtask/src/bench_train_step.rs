@@ -120,21 +120,30 @@ impl Module for LatentStack {
     }
 }
 
-/// Times every workload under the fast backend (and the stock one if asked).
-pub(crate) fn bench_train_step(
-    vae: &TinyAutoencoder,
-    a: &BenchConfig,
-) -> anyhow::Result<Vec<BenchRow>> {
-    if !a.size.is_multiple_of(8) || a.size == 0 || a.batch == 0 {
-        return Err(anyhow::anyhow!(
-            "bench: size {} must be a positive multiple of 8 and batch {} positive",
-            a.size,
-            a.batch
-        ));
-    }
-    let (b, s, l) = (a.batch, a.size, a.size / 8);
+/// The inputs and layers every workload runs on.
+struct Inputs {
+    x64: Tensor,
+    conv64: Conv2d,
+    z: Tensor,
+    target: Tensor,
+    x_gn: Tensor,
+    gn: GroupNorm,
+    x_up: Tensor,
+    x_act: Tensor,
+    stack: LatentStack,
+    stack_map: VarMap,
+    // The layers' variables live in these maps.
+    _maps: [VarMap; 2],
+}
 
-    let x64 = wave(&[b, s, s, 64], 0.1, 1.0)?;
+/// One timed workload: its name, its GFLOP where counted, and the work.
+type Workload<'a> = (
+    &'static str,
+    Option<f64>,
+    Box<dyn FnMut() -> candle_core::Result<()> + 'a>,
+);
+
+fn inputs(b: usize, s: usize, l: usize) -> candle_core::Result<Inputs> {
     let varmap = VarMap::new();
     let conv64 = Conv2d::new(
         VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu).pp("conv64"),
@@ -143,9 +152,6 @@ pub(crate) fn bench_train_step(
         Conv2dConfig::same(3),
         Grad::Trainable,
     )?;
-    let z = wave(&[b, l, l, 32], 0.2, 2.0)?;
-    let target = ((wave(&[b, s, s, 3], 0.3, 0.5)? + 0.5)?).detach();
-    let x_gn = wave(&[b, l, l, 256], 0.4, 1.0)?;
     let gn_map = VarMap::new();
     let gn = GroupNorm::new(
         VarBuilder::from_varmap(&gn_map, DType::F32, &Device::Cpu),
@@ -153,35 +159,45 @@ pub(crate) fn bench_train_step(
         256,
         1e-5,
     )?;
-    let x_up = wave(&[b, 4 * l, 4 * l, 64], 0.5, 1.0)?;
-    let x_act = wave(&[b, s, s, 64], 0.6, 2.0)?;
     let stack_map = VarMap::new();
     let stack = LatentStack::new(
         VarBuilder::from_varmap(&stack_map, DType::F32, &Device::Cpu),
         32,
         128,
     )?;
-    let mut opt = candle_nn::AdamW::new_lr(stack_map.all_vars(), 1e-4)?;
+    Ok(Inputs {
+        x64: wave(&[b, s, s, 64], 0.1, 1.0)?,
+        conv64,
+        z: wave(&[b, l, l, 32], 0.2, 2.0)?,
+        target: ((wave(&[b, s, s, 3], 0.3, 0.5)? + 0.5)?).detach(),
+        x_gn: wave(&[b, l, l, 256], 0.4, 1.0)?,
+        gn,
+        x_up: wave(&[b, 4 * l, 4 * l, 64], 0.5, 1.0)?,
+        x_act: wave(&[b, s, s, 64], 0.6, 2.0)?,
+        stack,
+        stack_map,
+        _maps: [varmap, gn_map],
+    })
+}
 
-    let conv_g = conv_gflop(b, s * s, 64, 64, 3);
-    let dec_g = decoder_gflop(b, s);
-    let mut rows = Vec::new();
-    type Work<'a> = Box<dyn FnMut() -> candle_core::Result<()> + 'a>;
-    // Workloads whose names start with "decoder" or "train" run the frozen decoder.
-    let mut workloads: Vec<(&str, Option<f64>, Work)> = vec![
+/// The per-layer workloads (convolution, group norm, upsampling, activations).
+fn layer_workloads(i: &Inputs, conv_g: f64) -> Vec<Workload<'_>> {
+    let (x64, conv64, x_gn, gn, x_up, x_act) =
+        (&i.x64, &i.conv64, &i.x_gn, &i.gn, &i.x_up, &i.x_act);
+    vec![
         (
             "conv3x3_fwd",
             Some(conv_g),
-            Box::new(|| {
-                conv64.forward(&x64)?;
+            Box::new(move || {
+                conv64.forward(x64)?;
                 Ok(())
             }),
         ),
         (
             "conv3x3_fwd_bwd",
             Some(3.0 * conv_g),
-            Box::new(|| {
-                let xv = Var::from_tensor(&x64)?;
+            Box::new(move || {
+                let xv = Var::from_tensor(x64)?;
                 conv64.forward(xv.as_tensor())?.sum_all()?.backward()?;
                 Ok(())
             }),
@@ -189,8 +205,8 @@ pub(crate) fn bench_train_step(
         (
             "group_norm_fwd_bwd",
             None,
-            Box::new(|| {
-                let xv = Var::from_tensor(&x_gn)?;
+            Box::new(move || {
+                let xv = Var::from_tensor(x_gn)?;
                 gn.forward(xv.as_tensor())?.sum_all()?.backward()?;
                 Ok(())
             }),
@@ -198,8 +214,8 @@ pub(crate) fn bench_train_step(
         (
             "upsample_fwd_bwd",
             None,
-            Box::new(|| {
-                let xv = Var::from_tensor(&x_up)?;
+            Box::new(move || {
+                let xv = Var::from_tensor(x_up)?;
                 upsample_nearest2x(xv.as_tensor())?.sum_all()?.backward()?;
                 Ok(())
             }),
@@ -207,8 +223,8 @@ pub(crate) fn bench_train_step(
         (
             "relu_fwd_bwd",
             None,
-            Box::new(|| {
-                let xv = Var::from_tensor(&x_act)?;
+            Box::new(move || {
+                let xv = Var::from_tensor(x_act)?;
                 relu(xv.as_tensor())?.sum_all()?.backward()?;
                 Ok(())
             }),
@@ -216,25 +232,38 @@ pub(crate) fn bench_train_step(
         (
             "silu_fwd_bwd",
             None,
-            Box::new(|| {
-                let xv = Var::from_tensor(&x_act)?;
+            Box::new(move || {
+                let xv = Var::from_tensor(x_act)?;
                 silu(xv.as_tensor())?.sum_all()?.backward()?;
                 Ok(())
             }),
         ),
+    ]
+}
+
+/// The frozen decoder's workloads and the proxy training step (names start with "decoder" or
+/// "train": they also run in bf16 where the CPU has it).
+fn decoder_workloads<'a>(
+    vae: &'a TinyAutoencoder,
+    i: &'a Inputs,
+    opt: &'a mut candle_nn::AdamW,
+    dec_g: f64,
+) -> Vec<Workload<'a>> {
+    let (z, stack, target) = (&i.z, &i.stack, &i.target);
+    vec![
         (
             "decoder_fwd",
             Some(dec_g),
-            Box::new(|| {
-                vae.decode(&z)?;
+            Box::new(move || {
+                vae.decode(z)?;
                 Ok(())
             }),
         ),
         (
             "decoder_fwd_bwd",
             Some(3.0 * dec_g),
-            Box::new(|| {
-                let zv = Var::from_tensor(&z)?;
+            Box::new(move || {
+                let zv = Var::from_tensor(z)?;
                 vae.decode(zv.as_tensor())?.sum_all()?.backward()?;
                 Ok(())
             }),
@@ -244,8 +273,8 @@ pub(crate) fn bench_train_step(
             // frozen net): what the fusion saves, side by side.
             "decoder_fwd_bwd_layered",
             Some(3.0 * dec_g),
-            Box::new(|| {
-                let zv = Var::from_tensor(&z)?;
+            Box::new(move || {
+                let zv = Var::from_tensor(z)?;
                 vae.decoder_net()
                     .forward_layered(zv.as_tensor())?
                     .sum_all()?
@@ -256,14 +285,22 @@ pub(crate) fn bench_train_step(
         (
             "train_step",
             None,
-            Box::new(|| {
-                let img = vae.decode(&stack.forward(&z)?)?;
-                let loss = (img - &target)?.abs()?.mean_all()?;
+            Box::new(move || {
+                let img = vae.decode(&stack.forward(z)?)?;
+                let loss = (img - target)?.abs()?.mean_all()?;
                 opt.backward_step(&loss)?;
                 Ok(())
             }),
         ),
-    ];
+    ]
+}
+
+/// Times each workload under the fast backend (bf16 too for the frozen ones, stock if asked).
+fn time_rows(
+    workloads: &mut [Workload<'_>],
+    a: &BenchConfig,
+) -> candle_core::Result<Vec<BenchRow>> {
+    let mut rows = Vec::new();
     for (name, gflop, work) in workloads.iter_mut() {
         let mut row = BenchRow {
             name: name.to_string(),
@@ -288,6 +325,29 @@ pub(crate) fn bench_train_step(
         rows.push(row);
     }
 
+    Ok(rows)
+}
+
+/// Times every workload under the fast backend (and the stock one if asked).
+pub(crate) fn bench_train_step(
+    vae: &TinyAutoencoder,
+    a: &BenchConfig,
+) -> anyhow::Result<Vec<BenchRow>> {
+    if !a.size.is_multiple_of(8) || a.size == 0 || a.batch == 0 {
+        return Err(anyhow::anyhow!(
+            "bench: size {} must be a positive multiple of 8 and batch {} positive",
+            a.size,
+            a.batch
+        ));
+    }
+    let (b, s, l) = (a.batch, a.size, a.size / 8);
+    let i = inputs(b, s, l)?;
+    let mut opt = candle_nn::AdamW::new_lr(i.stack_map.all_vars(), 1e-4)?;
+    let mut rows = time_rows(&mut layer_workloads(&i, conv_gflop(b, s * s, 64, 64, 3)), a)?;
+    rows.extend(time_rows(
+        &mut decoder_workloads(vae, &i, &mut opt, decoder_gflop(b, s)),
+        a,
+    )?);
     Ok(rows)
 }
 

@@ -9,6 +9,7 @@ mod eval;
 mod fetch_weights;
 mod plan;
 mod refine_args;
+mod score;
 mod synth;
 mod train;
 mod train_anchor;
@@ -28,8 +29,10 @@ struct Cli {
 enum Task {
     /// Generate a synthetic training set (diamond-square masks, texture banks, scaled preferences).
     Synth(synth::Args),
-    /// Train the SPACER model on a synthetic set, or evaluate a checkpoint (`--eval-only`).
+    /// Train the paper's SPACER network on a synthetic set.
     Train(train::Args),
+    /// Score a checkpoint of the paper's network on held-out synthetic scenes.
+    Score(score::Args),
     /// Train SPACER's context-anchored metric, choosing the checkpoint on real validation sets.
     TrainAnchor(train_anchor::Args),
     /// Run the paper's experiments on real labelled maps and write docs/results.
@@ -63,6 +66,7 @@ fn main() -> anyhow::Result<()> {
     match cli.task {
         Task::Synth(args) => synth::run(args),
         Task::Train(args) => train::run(args),
+        Task::Score(args) => score::run(args),
         Task::TrainAnchor(args) => train_anchor::run(args),
         Task::Eval(args) => eval::run(args),
         Task::Plan(args) => plan::run(args),

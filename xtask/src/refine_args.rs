@@ -1,4 +1,4 @@
-//! The context refinement's settings as flags, shared by `train --eval-only --refine` and `eval`.
+//! The context refinement's settings as flags, shared by `score --refine` and `eval`.
 
 /// Settings of `spacer_model::refine_costmap` (defaults: `spacer_model::RefineConfig`).
 #[derive(clap::Args, Debug, Clone)]

@@ -240,74 +240,11 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", s.table(Some(&reference)));
         return synth_report(&args, &net, &vae);
     }
-    let samples = if cfg.steps == 0 {
-        Vec::new()
-    } else {
-        let bank = spacer_synth::TextureBank::from_dir(&textures, cfg.synth.texture_side())
-            .with_context(|| format!("loading the training textures in {}", textures.display()))?;
-        let started = std::time::Instant::now();
-        let bar = indicatif::ProgressBar::new(cfg.scenes as u64);
-        let samples = spacer_train::build_anchor_samples(&vae, &bank, &cfg, |_| bar.inc(1))
-            .context("building the training scenes")?;
-        bar.finish_and_clear();
-        println!(
-            "training scenes: {} usable of {} ({:.0} s)",
-            samples.len(),
-            cfg.scenes,
-            started.elapsed().as_secs_f64()
-        );
-        samples
-    };
-    let select_by = args.select_by;
-    let synth_every = args.synth_every;
-    let synth_val = args.synth_val.clone();
+    let samples = training_samples(&cfg, &textures, &vae)?;
     let mut validate = |net: &AnchorNet| -> spacer_train::Result<spacer_train::Validation> {
-        let s = score(&selection, &vae, net, &bt)
-            .map_err(|e| spacer_train::Error::Input(format!("validation: {e:#}")))?;
-        let mut metrics = std::collections::BTreeMap::new();
-        metrics.insert("val_mae".to_string(), s.objective());
-        metrics.insert("val_worst_ratio".to_string(), s.worst_ratio(&reference));
-        metrics.insert("val_pair_accuracy".to_string(), s.pair_accuracy());
-        for set in &s.sets {
-            metrics.insert(format!("val_{}_own", set.name), set.fixed_mae);
-            metrics.insert(format!("val_{}_random", set.name), set.random_mae);
-        }
-        if let (Some(dir), n) = (&synth_val, synth_every) {
-            if n > 0 {
-                let m = spacer_train::evaluate_anchor(net, &vae, dir, n)?;
-                metrics.insert("synth_pair_accuracy".to_string(), m.pair_accuracy);
-                metrics.insert("synth_spearman".to_string(), m.spearman);
-                metrics.insert("synth_mae".to_string(), m.mae);
-            }
-        }
-        let score = match select_by {
-            SelectBy::WorstRatio => s.worst_ratio(&reference),
-            SelectBy::Mean => s.objective(),
-        };
-        Ok(spacer_train::Validation { score, metrics })
+        validation(&args, &selection, &reference, &vae, net, &bt)
     };
-    let report = if cfg.steps == 0 {
-        let net = AnchorNet::init(cfg.anchor.clone())?;
-        let v = validate(&net)?.score;
-        std::fs::create_dir_all(&out)?;
-        net.save(&out.join(spacer_train::ANCHOR_BEST_DIR))?;
-        spacer_train::AnchorTrainReport {
-            best: net,
-            best_val: Some(v),
-            best_step: 0,
-            log: Vec::new(),
-        }
-    } else {
-        let started = std::time::Instant::now();
-        let r = spacer_train::train_anchor(&samples, &cfg, &out, &mut validate)
-            .context("training the anchored metric")?;
-        println!(
-            "training: {} steps in {:.0} s",
-            cfg.steps,
-            started.elapsed().as_secs_f64()
-        );
-        r
-    };
+    let report = fit(&cfg, &samples, &out, &mut validate)?;
     let best = score(&selection, &vae, &report.best, &bt)?;
     println!(
         "best: step {}, objective {:.4} ({:.3}x nearest patch), worst ratio {:.3}",
@@ -322,6 +259,97 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         println!("shipped to {}", abs(ship).display());
     }
     synth_report(&args, &report.best, &vae)
+}
+
+/// The training scenes of `cfg`, reduced to samples (none for a zero-step run).
+fn training_samples(
+    cfg: &AnchorTrainConfig,
+    textures: &Path,
+    vae: &TinyAutoencoder,
+) -> anyhow::Result<Vec<spacer_model::AnchorSample>> {
+    if cfg.steps == 0 {
+        return Ok(Vec::new());
+    }
+    let bank = spacer_synth::TextureBank::from_dir(textures, cfg.synth.texture_side())
+        .with_context(|| format!("loading the training textures in {}", textures.display()))?;
+    let started = std::time::Instant::now();
+    let bar = indicatif::ProgressBar::new(cfg.scenes as u64);
+    let samples = spacer_train::build_anchor_samples(vae, &bank, cfg, |_| bar.inc(1))
+        .context("building the training scenes")?;
+    bar.finish_and_clear();
+    println!(
+        "training scenes: {} usable of {} ({:.0} s)",
+        samples.len(),
+        cfg.scenes,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(samples)
+}
+
+/// One validation of a network: the score it is chosen by (`--select-by`) and the figures
+/// logged beside it (the real sets' MAE, worst ratio and pair accuracy; the held-out synthetic
+/// scenes' figures with `--synth-val`).
+fn validation(
+    args: &Args,
+    selection: &SelectionData,
+    reference: &SelectionScore,
+    vae: &TinyAutoencoder,
+    net: &AnchorNet,
+    bt: &BradleyTerry,
+) -> spacer_train::Result<spacer_train::Validation> {
+    let s = score(selection, vae, net, bt)
+        .map_err(|e| spacer_train::Error::Input(format!("validation: {e:#}")))?;
+    let mut metrics = std::collections::BTreeMap::new();
+    metrics.insert("val_mae".to_string(), s.objective());
+    metrics.insert("val_worst_ratio".to_string(), s.worst_ratio(reference));
+    metrics.insert("val_pair_accuracy".to_string(), s.pair_accuracy());
+    for set in &s.sets {
+        metrics.insert(format!("val_{}_own", set.name), set.fixed_mae);
+        metrics.insert(format!("val_{}_random", set.name), set.random_mae);
+    }
+    if let (Some(dir), n) = (&args.synth_val, args.synth_every) {
+        if n > 0 {
+            let m = spacer_train::evaluate_anchor(net, vae, dir, n)?;
+            metrics.insert("synth_pair_accuracy".to_string(), m.pair_accuracy);
+            metrics.insert("synth_spearman".to_string(), m.spearman);
+            metrics.insert("synth_mae".to_string(), m.mae);
+        }
+    }
+    let score = match args.select_by {
+        SelectBy::WorstRatio => s.worst_ratio(reference),
+        SelectBy::Mean => s.objective(),
+    };
+    Ok(spacer_train::Validation { score, metrics })
+}
+
+/// Trains (or, for zero steps, scores the initial metric) and returns the report.
+fn fit(
+    cfg: &AnchorTrainConfig,
+    samples: &[spacer_model::AnchorSample],
+    out: &Path,
+    validate: &mut dyn FnMut(&AnchorNet) -> spacer_train::Result<spacer_train::Validation>,
+) -> anyhow::Result<spacer_train::AnchorTrainReport> {
+    if cfg.steps == 0 {
+        let net = AnchorNet::init(cfg.anchor.clone())?;
+        let v = validate(&net)?.score;
+        std::fs::create_dir_all(out)?;
+        net.save(&out.join(spacer_train::ANCHOR_BEST_DIR))?;
+        return Ok(spacer_train::AnchorTrainReport {
+            best: net,
+            best_val: Some(v),
+            best_step: 0,
+            log: Vec::new(),
+        });
+    }
+    let started = std::time::Instant::now();
+    let r = spacer_train::train_anchor(samples, cfg, out, validate)
+        .context("training the anchored metric")?;
+    println!(
+        "training: {} steps in {:.0} s",
+        cfg.steps,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(r)
 }
 
 /// The `--synth-val` figures of a network, printed.

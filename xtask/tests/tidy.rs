@@ -365,8 +365,9 @@ fn long_functions(text: &str, max: usize) -> Vec<(String, usize)> {
     out
 }
 
-/// The development-history labels in `text`: work-period ordinals ("ninth session"), helper
-/// tags ("(model helper)"), issue numbers ("(issue 5)") and clock times ("14:05 UTC").
+/// The development-history labels in `text`: a work-period ordinal before the word for a work
+/// period, a parenthesised tag ending in the word for an assistant, an issue number in
+/// parentheses, and a clock time in UTC (the test below spells each one out).
 fn history_labels(text: &str) -> Vec<String> {
     const ORDINALS: [&str; 12] = [
         "first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth", "ninth",

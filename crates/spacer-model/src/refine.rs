@@ -175,6 +175,30 @@ fn refine(
     bt: &BradleyTerry,
     cfg: &RefineConfig,
 ) -> Result<Costmap> {
+    let guide = check_inputs(image, costmap, context, bt, cfg)?;
+    let size = (costmap.width, costmap.height);
+    let grid = LatentGrid::covering(latents, size)?;
+    let nodes = ContextNodes::of(context);
+    let weights = soft_assignment(vae, &grid, &nodes, cfg)?;
+    let levels = NodeLevels::of(costmap, &grid, &nodes, &weights);
+    let delta = solve_levels(&nodes, &levels, bt, cfg)?;
+    let costs = spread(costmap, &grid, &levels, &delta, guide, cfg);
+    Ok(Costmap {
+        width: size.0,
+        height: size.1,
+        costs,
+    })
+}
+
+/// Checks the inputs; returns the colour guide (the image and the kernel width) when the
+/// colour-guided assignment is on.
+fn check_inputs<'a>(
+    image: Option<&'a RgbImage>,
+    costmap: &Costmap,
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+    cfg: &RefineConfig,
+) -> Result<Option<(&'a RgbImage, f32)>> {
     cfg.validate()?;
     let guide = match (cfg.colour, image) {
         (None, _) => None,
@@ -214,10 +238,17 @@ fn refine(
         ));
     }
     context.validate(Some(size))?;
-    let grid = LatentGrid::covering(latents, size)?;
-    let nodes = ContextNodes::of(context);
+    Ok(guide)
+}
 
-    // Centred, normalised latents of the cells and of the patches.
+/// Each cell's softmax assignment to the context's patches over the centred, normalised
+/// latents, cell-major: `weights[cell * n_patches + i]`.
+fn soft_assignment(
+    vae: Option<&TinyAutoencoder>,
+    grid: &LatentGrid,
+    nodes: &ContextNodes,
+    cfg: &RefineConfig,
+) -> Result<Vec<f32>> {
     let n_cells = grid.w * grid.h;
     let mut mu = vec![0f32; grid.c];
     for cell in 0..n_cells {
@@ -231,8 +262,6 @@ fn refine(
     for patch in &nodes.patches {
         descriptors.push(centred(&grid.patch_mean(vae, patch)?));
     }
-
-    // Softmax weights, cell-major: `weights[cell * n_patches + i]`.
     let n_patches = descriptors.len();
     let mut weights = vec![0f32; n_cells * n_patches];
     for (cell, v) in cells.iter().enumerate() {
@@ -253,39 +282,80 @@ fn refine(
         }
         w.iter_mut().for_each(|wi| *wi /= total);
     }
+    Ok(weights)
+}
 
-    // Each terrain node's weight per cell (the sum over its patches), and the network's level
-    // of the node: its cost averaged with those weights, a soft version of the mask mean that
-    // the loss and the Bradley-Terry model are stated on.
-    let cell_costs = cell_means(costmap, grid.w, grid.h);
-    let terrains = distinct(&nodes.patch_terrain);
-    let k = terrains.len();
-    let node_of = |t: u32| terrains.iter().position(|&u| u == t).unwrap_or(0);
-    let patch_node: Vec<usize> = nodes.patch_terrain.iter().map(|&t| node_of(t)).collect();
-    let mut node_weights = vec![0f32; n_cells * k];
-    for cell in 0..n_cells {
-        for (i, &t) in patch_node.iter().enumerate() {
-            node_weights[cell * k + t] += weights[cell * n_patches + i];
+/// The context's terrain nodes, each one's weight per cell (the sum over its patches), and the
+/// network's level of each node: its cost averaged with those weights, a soft version of the
+/// mask mean that the loss and the Bradley-Terry model are stated on.
+struct NodeLevels {
+    /// The distinct terrains, in the order the nodes are numbered.
+    terrains: Vec<u32>,
+    /// `weights[cell * k + t]`.
+    weights: Vec<f32>,
+    /// The network's level of each node.
+    levels: Vec<f64>,
+}
+
+impl NodeLevels {
+    fn of(
+        costmap: &Costmap,
+        grid: &LatentGrid,
+        nodes: &ContextNodes,
+        patch_weights: &[f32],
+    ) -> Self {
+        let n_cells = grid.w * grid.h;
+        let n_patches = nodes.patches.len();
+        let cell_costs = cell_means(costmap, grid.w, grid.h);
+        let terrains = distinct(&nodes.patch_terrain);
+        let k = terrains.len();
+        let node_of = |t: u32| terrains.iter().position(|&u| u == t).unwrap_or(0);
+        let patch_node: Vec<usize> = nodes.patch_terrain.iter().map(|&t| node_of(t)).collect();
+        let mut weights = vec![0f32; n_cells * k];
+        for cell in 0..n_cells {
+            for (i, &t) in patch_node.iter().enumerate() {
+                weights[cell * k + t] += patch_weights[cell * n_patches + i];
+            }
+        }
+        let overall = cell_costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n_cells as f64;
+        let levels: Vec<f64> = (0..k)
+            .map(|t| {
+                let (mut s, mut n) = (0f64, 0f64);
+                for (cell, &c) in cell_costs.iter().enumerate() {
+                    let w = f64::from(weights[cell * k + t]);
+                    s += w * f64::from(c);
+                    n += w;
+                }
+                if n > 1e-9 {
+                    s / n
+                } else {
+                    overall
+                }
+            })
+            .collect();
+        Self {
+            terrains,
+            weights,
+            levels,
         }
     }
-    let overall = cell_costs.iter().map(|&c| f64::from(c)).sum::<f64>() / n_cells as f64;
-    let m: Vec<f64> = (0..k)
-        .map(|t| {
-            let (mut s, mut n) = (0f64, 0f64);
-            for (cell, &c) in cell_costs.iter().enumerate() {
-                let w = f64::from(node_weights[cell * k + t]);
-                s += w * f64::from(c);
-                n += w;
-            }
-            if n > 1e-9 {
-                s / n
-            } else {
-                overall
-            }
-        })
-        .collect();
 
-    // (L + lambda I) c = lambda m + b.
+    /// The node of terrain `t`.
+    fn node_of(&self, t: u32) -> usize {
+        self.terrains.iter().position(|&u| u == t).unwrap_or(0)
+    }
+}
+
+/// The correction of each node's level, `c - m`, from the least-squares solve
+/// `(L + lambda I) c = lambda m + b` of the context's gaps.
+fn solve_levels(
+    nodes: &ContextNodes,
+    levels: &NodeLevels,
+    bt: &BradleyTerry,
+    cfg: &RefineConfig,
+) -> Result<Vec<f32>> {
+    let m = &levels.levels;
+    let k = m.len();
     let mut a = vec![0f64; k * k];
     let mut rhs: Vec<f64> = m.iter().map(|v| cfg.prior_weight * v).collect();
     for t in 0..k {
@@ -295,7 +365,7 @@ fn refine(
         let (Some(tp), Some(to)) = (pair.preferred_terrain, pair.other_terrain) else {
             continue;
         };
-        let (p, o) = (node_of(tp), node_of(to));
+        let (p, o) = (levels.node_of(tp), levels.node_of(to));
         if p == o {
             continue;
         }
@@ -308,15 +378,28 @@ fn refine(
         rhs[p] -= g;
     }
     let c = solve_spd(a, rhs, k)?;
-    let delta: Vec<f32> = c.iter().zip(&m).map(|(c, m)| (c - m) as f32).collect();
+    Ok(c.iter().zip(m).map(|(c, m)| (c - m) as f32).collect())
+}
 
-    let (iw, ih) = (size.0 as usize, size.1 as usize);
+/// The corrections spread back to the pixels: through per-pixel weights (the pixel-level or
+/// the colour-guided assignment) or, by default, through the latent grid's weights.
+fn spread(
+    costmap: &Costmap,
+    grid: &LatentGrid,
+    levels: &NodeLevels,
+    delta: &[f32],
+    guide: Option<(&RgbImage, f32)>,
+    cfg: &RefineConfig,
+) -> Vec<f32> {
+    let (n_cells, k) = (grid.w * grid.h, levels.levels.len());
+    let node_weights = &levels.weights;
+    let (iw, ih) = (costmap.width as usize, costmap.height as usize);
     let up = |f: &[f32]| upsample_latent_grid(f, grid.w, grid.h, iw, ih);
     let flatten = 1.0 - cfg.detail;
-    let costs: Vec<f32> = if cfg.sharpen.is_some() || guide.is_some() {
+    if cfg.sharpen.is_some() || guide.is_some() {
         let pixel_weights: Vec<Vec<f32>> = match guide {
             Some((image, sigma)) => {
-                colour_guided_weights(image, &node_weights, k, (grid.w, grid.h), sigma)
+                colour_guided_weights(image, node_weights, k, (grid.w, grid.h), sigma)
             }
             None => (0..k)
                 .map(|t| {
@@ -327,54 +410,48 @@ fn refine(
                 })
                 .collect(),
         };
-        let levels: Vec<f32> = m.iter().map(|&v| v as f32).collect();
-        pixel_costs(
+        let m: Vec<f32> = levels.levels.iter().map(|&v| v as f32).collect();
+        return pixel_costs(
             &costmap.costs,
             &pixel_weights,
-            &levels,
-            &delta,
+            &m,
+            delta,
             flatten,
             cfg.sharpen,
-        )
+        );
+    }
+    // Per cell: the correction `sum_t W_t (c_t - m_t)`, the soft masks' total weight
+    // `sum_t W_t` and their network level `sum_t W_t m_t`; upsampled to pixels, the cost
+    // becomes `C + sum_t W_t (c_t - m_t) - (1 - gamma) sum_t W_t (C - m_t)`.
+    let mut cell_correction = vec![0f32; n_cells];
+    let mut cell_weight = vec![0f32; n_cells];
+    let mut cell_level = vec![0f32; n_cells];
+    for cell in 0..n_cells {
+        let w = &node_weights[cell * k..(cell + 1) * k];
+        for ((w, d), m) in w.iter().zip(delta).zip(&levels.levels) {
+            cell_correction[cell] += w * d;
+            cell_weight[cell] += w;
+            cell_level[cell] += w * *m as f32;
+        }
+    }
+    let correction = up(&cell_correction);
+    if cfg.detail < 1.0 {
+        let (weight, level) = (up(&cell_weight), up(&cell_level));
+        costmap
+            .costs
+            .iter()
+            .zip(&correction)
+            .zip(weight.iter().zip(&level))
+            .map(|((c, d), (w, l))| c + d - flatten * (w * c - l))
+            .collect()
     } else {
-        // Per cell: the correction `sum_t W_t (c_t - m_t)`, the soft masks' total weight
-        // `sum_t W_t` and their network level `sum_t W_t m_t`; upsampled to pixels, the cost
-        // becomes `C + sum_t W_t (c_t - m_t) - (1 - gamma) sum_t W_t (C - m_t)`.
-        let mut cell_correction = vec![0f32; n_cells];
-        let mut cell_weight = vec![0f32; n_cells];
-        let mut cell_level = vec![0f32; n_cells];
-        for cell in 0..n_cells {
-            let w = &node_weights[cell * k..(cell + 1) * k];
-            for ((w, d), m) in w.iter().zip(&delta).zip(&m) {
-                cell_correction[cell] += w * d;
-                cell_weight[cell] += w;
-                cell_level[cell] += w * *m as f32;
-            }
-        }
-        let correction = up(&cell_correction);
-        if cfg.detail < 1.0 {
-            let (weight, level) = (up(&cell_weight), up(&cell_level));
-            costmap
-                .costs
-                .iter()
-                .zip(&correction)
-                .zip(weight.iter().zip(&level))
-                .map(|((c, d), (w, l))| c + d - flatten * (w * c - l))
-                .collect()
-        } else {
-            costmap
-                .costs
-                .iter()
-                .zip(&correction)
-                .map(|(c, d)| c + d)
-                .collect()
-        }
-    };
-    Ok(Costmap {
-        width: size.0,
-        height: size.1,
-        costs,
-    })
+        costmap
+            .costs
+            .iter()
+            .zip(&correction)
+            .map(|(c, d)| c + d)
+            .collect()
+    }
 }
 
 /// The refined pixel costs from per-pixel node weights (`pixel_weights[t][x]`): with `share`

@@ -15,7 +15,7 @@ use spacer_synth::Dataset;
 use crate::latent_cache::{LatentSet, SceneRecord};
 use crate::train::{evaluate_inner, loss_config, EVAL_BATCH};
 use crate::Result;
-/// What `--eval-only` measures: the checkpoint's metrics and, for the decoder head, the frozen
+/// What `cargo xtask score` measures: the checkpoint's metrics and, for the decoder head, the frozen
 /// decoder's own floor on the same scenes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointEval {
