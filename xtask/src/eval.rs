@@ -58,7 +58,7 @@ pub(crate) struct Args {
     max_side: Option<u32>,
     /// Settings of the "SPACER + context refinement" method.
     #[command(flatten)]
-    refine: crate::refine_args::RefineArgs,
+    refine: spacer_cli::RefineFlags,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
@@ -100,7 +100,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         flag("--random-orderings", args.random_orderings.to_string());
     }
     cfg.extra_flags.extend(args.refine.flags());
-    cfg.refine = args.refine.config();
+    cfg.refine = args.refine.settings();
     if let Some(c) = args.anchor {
         cfg.anchor = Some(abs(c));
     }

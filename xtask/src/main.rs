@@ -8,7 +8,6 @@ mod demo;
 mod eval;
 mod fetch_weights;
 mod plan;
-mod refine_args;
 mod score;
 mod synth;
 mod train;

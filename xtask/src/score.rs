@@ -25,11 +25,10 @@ pub(crate) struct Args {
     /// `spacer_model::View`), read from the images; 1 skips it.
     #[arg(long, default_value_t = 1)]
     views: usize,
-    /// Also score the costmaps after the context refinement (`spacer_model::refine_costmap`).
-    #[arg(long)]
-    refine: bool,
+    /// `--refine`: also score the costmaps after the context refinement
+    /// (`spacer_model::refine_costmap`), with the preset and settings of the other flags.
     #[command(flatten)]
-    refine_settings: crate::refine_args::RefineArgs,
+    refine: spacer_cli::RefineFlags,
     /// Latent cache folder (default: `<checkpoint>/../eval-cache`).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -53,7 +52,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
             .unwrap_or_else(|| PathBuf::from("eval-cache"))
     });
     let started = std::time::Instant::now();
-    let refine = args.refine.then(|| args.refine_settings.config());
+    let refine = args.refine.config();
     let ev = spacer_train::evaluate_checkpoint(
         &args.checkpoint,
         &args.val,

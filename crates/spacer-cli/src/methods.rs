@@ -25,42 +25,90 @@ pub enum MethodChoice {
     NearestPatch,
 }
 
-/// The context refinement's command-line flags, shared by `spacer` and `cargo xtask demo`.
+/// The context refinement's command-line flags: the one set shared by `spacer`, `cargo xtask
+/// demo`, `cargo xtask eval` and `cargo xtask score`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RefineFlags {
-    /// Refine SPACER's costmap so that the gaps between the context's terrains are the ones
-    /// its strengths ask for (training-free; docs/MODEL.md, "Context refinement").
+    /// Refine the paper network's costmap so that the gaps between the context's terrains are
+    /// the ones its strengths ask for (training-free; docs/MODEL.md, "Context refinement").
     #[arg(long)]
     pub refine: bool,
-    /// With --refine: the share of the network's variation inside each terrain that is kept,
-    /// in [0, 1]. 1 (default) only moves the terrains' levels; 0 paints each terrain with its
-    /// level, which removes the decoder's stray pixels (lower costmap error on the synthetic
-    /// and real test sets, worse planning regrets; docs/MODEL.md).
-    #[arg(long, requires = "refine", default_value_t = spacer_model::RefineConfig::default().detail)]
-    pub refine_detail: f32,
-    /// With --refine: assign the terrains per pixel, by how close the network's cost is to each
-    /// terrain's level, with this width as a share of the costmap's standard deviation (0.5
-    /// was chosen on training scenes; default: off, the 8-pixel latent grid; docs/MODEL.md,
-    /// "Pixel-level assignment").
+    /// The refinement's settings: `recommended` (each terrain painted with its level, borders
+    /// from the image's colours: the lowest costmap error) or `levels` (only the levels move:
+    /// better planning regrets). The flags below override single settings of the preset.
+    #[arg(long, requires = "refine", default_value = "recommended", value_parser = parse_preset)]
+    pub refine_preset: spacer_model::RefinePreset,
+    /// The share of the network's variation inside each terrain that is kept, in [0, 1]
+    /// (0 paints each terrain with its level; default: the preset's).
+    #[arg(long, requires = "refine")]
+    pub refine_detail: Option<f32>,
+    /// Assign the terrains per pixel, by how close the network's cost is to each terrain's
+    /// level, with this width as a share of the costmap's standard deviation (docs/MODEL.md,
+    /// "Pixel-level assignment"; default: the preset's).
     #[arg(long, requires = "refine")]
     pub refine_sharpen: Option<f32>,
-    /// With --refine: follow the image's own edges, with this width of the colour kernel on
-    /// RGB in [0, 1] (0.05 was chosen; default: off; docs/MODEL.md, "Colour-guided
-    /// assignment"). With --refine-detail 0 it gives the lowest costmap error on the synthetic
-    /// and the real test sets.
+    /// Follow the image's own edges, with this width of the colour kernel on RGB in [0, 1]
+    /// (docs/MODEL.md, "Colour-guided assignment"; default: the preset's).
     #[arg(long, requires = "refine")]
     pub refine_colour: Option<f32>,
+    /// Softmax scale of the cell-to-patch assignment (default: the preset's).
+    #[arg(long, requires = "refine")]
+    pub refine_scale: Option<f32>,
+    /// Weight of the network's own terrain levels (lambda; default: the preset's).
+    #[arg(long, requires = "refine")]
+    pub refine_prior: Option<f64>,
+    /// Cosine of the "none of these" option of the assignment (default: none).
+    #[arg(long, requires = "refine")]
+    pub refine_gate: Option<f32>,
+}
+
+fn parse_preset(s: &str) -> std::result::Result<spacer_model::RefinePreset, String> {
+    s.parse().map_err(|e: spacer_model::Error| e.to_string())
 }
 
 impl RefineFlags {
     /// The refinement's settings, or `None` without `--refine`.
     pub fn config(&self) -> Option<spacer_model::RefineConfig> {
-        self.refine.then(|| spacer_model::RefineConfig {
-            detail: self.refine_detail,
-            sharpen: self.refine_sharpen,
-            colour: self.refine_colour,
-            ..spacer_model::RefineConfig::default()
-        })
+        self.refine.then(|| self.settings())
+    }
+
+    /// The settings the flags name, whether or not `--refine` is given (for a method that
+    /// always refines, such as the evaluation's refined row).
+    pub fn settings(&self) -> spacer_model::RefineConfig {
+        let mut c = spacer_model::RefineConfig::preset(self.refine_preset);
+        c.detail = self.refine_detail.unwrap_or(c.detail);
+        c.sharpen = self.refine_sharpen.or(c.sharpen);
+        c.colour = self.refine_colour.or(c.colour);
+        c.scale = self.refine_scale.unwrap_or(c.scale);
+        c.prior_weight = self.refine_prior.unwrap_or(c.prior_weight);
+        c.gate = self.refine_gate.or(c.gate);
+        c
+    }
+
+    /// The flags that differ from the defaults, as they would be typed (for reports).
+    pub fn flags(&self) -> Vec<String> {
+        if !self.refine {
+            return Vec::new();
+        }
+        let mut out = vec!["--refine".to_string()];
+        if self.refine_preset != spacer_model::RefinePreset::default() {
+            out.extend([
+                "--refine-preset".to_string(),
+                self.refine_preset.name().to_string(),
+            ]);
+        }
+        let mut push = |name: &str, v: Option<String>| {
+            if let Some(v) = v {
+                out.extend([name.to_string(), v]);
+            }
+        };
+        push("--refine-detail", self.refine_detail.map(|v| v.to_string()));
+        push("--refine-sharpen", self.refine_sharpen.map(|v| v.to_string()));
+        push("--refine-colour", self.refine_colour.map(|v| v.to_string()));
+        push("--refine-scale", self.refine_scale.map(|v| v.to_string()));
+        push("--refine-prior", self.refine_prior.map(|v| v.to_string()));
+        push("--refine-gate", self.refine_gate.map(|v| v.to_string()));
+        out
     }
 }
 

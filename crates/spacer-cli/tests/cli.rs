@@ -264,7 +264,10 @@ fn spacer_checkpoint_is_the_default_method() {
     assert_ne!(anchored.costs(), grid.costs(), "two methods, two costmaps");
 
     // With the context refinement: the same size, different costs.
-    costmap(&["--method", "spacer-paper", "--refine"], "r.npy");
+    costmap(
+        &["--method", "spacer-paper", "--refine", "--refine-preset", "levels"],
+        "r.npy",
+    );
     // The refined costs may leave [0, 1] (the planner clamps them), which spacer-plan's reader
     // rejects; read the float32 payload, which is the file's tail.
     let payload = |name: &str| -> Vec<f32> {
@@ -296,6 +299,8 @@ fn spacer_checkpoint_is_the_default_method() {
             "--method",
             "spacer-paper",
             "--refine",
+            "--refine-preset",
+            "levels",
             "--refine-detail",
             "0",
         ],
@@ -327,6 +332,8 @@ fn spacer_checkpoint_is_the_default_method() {
                 "--method",
                 "spacer-paper",
                 "--refine",
+                "--refine-preset",
+                "levels",
                 "--refine-detail",
                 "0",
                 flag,
@@ -343,6 +350,10 @@ fn spacer_checkpoint_is_the_default_method() {
             .count();
         assert!(moved > 0, "{flag} {value} changed no cost");
     }
+
+    // `--refine` alone is the recommended preset: detail 0 with the colour guide.
+    costmap(&["--method", "spacer-paper", "--refine"], "d.npy");
+    assert_eq!(payload("d.npy"), payload("g.npy"));
 }
 
 /// `spacer costmap` on the example from `cwd` with no `SPACER_VAE_DIR`, no cache and no

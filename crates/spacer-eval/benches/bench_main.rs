@@ -3,7 +3,8 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use image::GrayImage;
-use spacer_eval::{gt_costmap, mae, normalise_to_gt, oracle_costmap, ClickConfig, ClickSites};
+use spacer_eval::{gt_costmap, mae_by_class, oracle_costmap, ClickConfig, ClickSites};
+use spacer_model::normalize_min_max;
 
 /// A 256x256 label map of five blob-shaped classes.
 fn labels() -> GrayImage {
@@ -34,10 +35,10 @@ fn bench(c: &mut Criterion) {
         .enumerate()
         .map(|(i, g)| g * 3.0 + (i % 7) as f32)
         .collect();
-    let m = mae(&normalise_to_gt(&gt, &gt), &gt, &labels);
+    let m = mae_by_class(&normalize_min_max(&gt, &gt), &gt, &labels);
     assert!(m.total < 1e-9, "a perfect prediction has zero error");
     c.bench_function("normalise_mae_256", |b| {
-        b.iter(|| mae(&normalise_to_gt(&pred, &gt), &gt, &labels))
+        b.iter(|| mae_by_class(&normalize_min_max(&pred, &gt), &gt, &labels))
     });
 }
 

@@ -7,25 +7,10 @@ use image::{Rgb, RgbImage};
 
 use crate::error::{Error, Result};
 
-/// Anchors of the colour map (approximately matplotlib's viridis), low cost first.
-const COLORMAP: [[f32; 3]; 5] = [
-    [68.0, 1.0, 84.0],
-    [59.0, 82.0, 139.0],
-    [33.0, 145.0, 140.0],
-    [94.0, 201.0, 98.0],
-    [253.0, 231.0, 37.0],
-];
-
-/// The colour of a cost in [0, 1] (clamped; `NaN` is grey).
+/// The colour of a cost in [0, 1] (clamped; `NaN` is grey): the project's one ramp,
+/// [`spacer_plan::cost_colour`].
 pub fn cost_color(v: f32) -> Rgb<u8> {
-    if !v.is_finite() {
-        return Rgb([128, 128, 128]);
-    }
-    let t = v.clamp(0.0, 1.0) * (COLORMAP.len() - 1) as f32;
-    let i = (t.floor() as usize).min(COLORMAP.len() - 2);
-    let f = t - i as f32;
-    let c = |k: usize| (COLORMAP[i][k] * (1.0 - f) + COLORMAP[i + 1][k] * f).round() as u8;
-    Rgb([c(0), c(1), c(2)])
+    Rgb(spacer_plan::cost_colour(v))
 }
 
 /// A costmap as a colour image.

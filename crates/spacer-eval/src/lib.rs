@@ -6,7 +6,7 @@
 //! [`random_settings`]) and their ground-truth costs with spacer-prefs' context-level inverse,
 //! simulates the operator's clicks ([`simulate_operator`]), runs the methods ([`MethodSet`]:
 //! SPACER, ordering-only SPACER, nearest patch, nearest colour, the segmentation baseline, the
-//! oracle), and measures Q1 (MAE after the paper's min/max normalisation, [`normalise_to_gt`],
+//! oracle), and measures Q1 (MAE after the paper's min/max normalisation, `spacer_model::normalize_min_max`,
 //! [`mae`]), Q2 (40-heading lattice A* of spacer-plan, Hausdorff distance and regrets) and the
 //! Q3 ablations. It writes `results.json`, `runtimes.json`, `RESULTS.md` and the figures. See
 //! `docs/EVAL.md`.
@@ -48,7 +48,7 @@ pub use figures::{
 };
 pub use legend::{ClassInfo, Legend, IGNORE_LABEL};
 pub use methods::{encode_for_methods, MethodId, MethodOutput, MethodSet, Query};
-pub use metrics::{gt_costmap, mae, normalise_to_gt, MaeResult};
+pub use metrics::{gt_costmap, mae_by_class, MaeResult};
 pub use planning::{
     evaluate_method, plan_ground_truth, planning_grid, sample_endpoints, DeploymentMetrics,
     PlanSetup, TimedPath,

@@ -1,5 +1,6 @@
-//! Costmap accuracy: the paper's min/max normalisation and total and per-class mean absolute
-//! error.
+//! Costmap accuracy on labelled images: the ground-truth costmap of a label image, and the
+//! total and per-class mean absolute error (after `spacer_model::normalize_min_max`, the
+//! project's one normalisation).
 
 use image::GrayImage;
 
@@ -15,39 +16,6 @@ pub fn gt_costmap(labels: &GrayImage, lut: &[f32; 256]) -> Vec<f32> {
                 f32::NAN
             } else {
                 lut[p.0[0] as usize]
-            }
-        })
-        .collect()
-}
-
-/// The paper's normalisation: maps the lowest and highest predicted cost (over the pixels where
-/// the ground truth is defined) onto the lowest and highest ground-truth cost. A constant
-/// prediction becomes the middle of the ground-truth range. Pixels where the ground truth is
-/// undefined are normalised with the same map.
-pub fn normalise_to_gt(pred: &[f32], gt: &[f32]) -> Vec<f32> {
-    assert_eq!(pred.len(), gt.len(), "costmaps of different sizes");
-    let mut pmin = f32::INFINITY;
-    let mut pmax = f32::NEG_INFINITY;
-    let mut gmin = f32::INFINITY;
-    let mut gmax = f32::NEG_INFINITY;
-    for (&p, &g) in pred.iter().zip(gt) {
-        if g.is_finite() && p.is_finite() {
-            pmin = pmin.min(p);
-            pmax = pmax.max(p);
-            gmin = gmin.min(g);
-            gmax = gmax.max(g);
-        }
-    }
-    if !gmin.is_finite() {
-        return pred.to_vec();
-    }
-    let prange = pmax - pmin;
-    pred.iter()
-        .map(|&p| {
-            if prange > 1e-12 && p.is_finite() {
-                gmin + (p - pmin) / prange * (gmax - gmin)
-            } else {
-                0.5 * (gmin + gmax)
             }
         })
         .collect()
@@ -73,7 +41,7 @@ impl MaeResult {
 }
 
 /// MAE between a (normalised) prediction and the ground truth, over pixels with a ground truth.
-pub fn mae(pred: &[f32], gt: &[f32], labels: &GrayImage) -> MaeResult {
+pub fn mae_by_class(pred: &[f32], gt: &[f32], labels: &GrayImage) -> MaeResult {
     assert_eq!(pred.len(), gt.len(), "costmaps of different sizes");
     let mut sum = [0f64; 256];
     let mut count = [0u64; 256];
@@ -107,15 +75,15 @@ mod tests {
     fn normalisation_matches_gt_range_and_is_affine_invariant() {
         let gt = vec![0.2, 0.8, f32::NAN, 0.5];
         let pred = vec![10.0, 30.0, 100.0, 20.0];
-        let n = normalise_to_gt(&pred, &gt);
+        let n = spacer_model::normalize_min_max(&pred, &gt);
         assert!((n[0] - 0.2).abs() < 1e-6 && (n[1] - 0.8).abs() < 1e-6);
         assert!((n[3] - 0.5).abs() < 1e-6);
         let scaled: Vec<f32> = pred.iter().map(|p| 3.0 * p - 7.0).collect();
-        let n2 = normalise_to_gt(&scaled, &gt);
+        let n2 = spacer_model::normalize_min_max(&scaled, &gt);
         for (a, b) in n.iter().zip(&n2) {
             assert!((a - b).abs() < 1e-5);
         }
-        let flat = normalise_to_gt(&[1.0; 4], &gt);
+        let flat = spacer_model::normalize_min_max(&[1.0; 4], &gt);
         assert!(flat.iter().all(|v| (v - 0.5).abs() < 1e-6));
     }
 
@@ -124,7 +92,7 @@ mod tests {
         let labels = GrayImage::from_raw(4, 1, vec![1, 1, 2, IGNORE_LABEL]).expect("size");
         let gt = vec![0.0, 0.0, 1.0, f32::NAN];
         let pred = vec![0.5, 0.0, 0.5, 9.0];
-        let m = mae(&pred, &gt, &labels);
+        let m = mae_by_class(&pred, &gt, &labels);
         assert!((m.total - 1.0 / 3.0).abs() < 1e-9);
         assert!((m.class(1).unwrap_or(f64::NAN) - 0.25).abs() < 1e-9);
         assert!((m.class(2).unwrap_or(f64::NAN) - 0.5).abs() < 1e-9);

@@ -19,7 +19,8 @@ use crate::error::{Error, Result};
 use crate::figures;
 use crate::legend::IGNORE_LABEL;
 use crate::methods::{encode_for_methods, MethodId, MethodOutput, MethodSet, Query};
-use crate::metrics::{gt_costmap, mae, normalise_to_gt};
+use crate::metrics::{gt_costmap, mae_by_class};
+use spacer_model::normalize_min_max;
 use crate::planning::{
     evaluate_method, plan_ground_truth, planning_grid, sample_endpoints, PlanSetup,
 };
@@ -673,7 +674,7 @@ fn q2_image(
     let grids: Vec<(MethodId, spacer_plan::CostGrid, Vec<f32>)> = outs
         .iter()
         .map(|o| {
-            let norm = normalise_to_gt(&o.costs, &gt);
+            let norm = normalize_min_max(&o.costs, &gt);
             planning_grid(&norm, w, h, pw, ph).map(|g| (o.method, g, norm))
         })
         .collect::<Result<_>>()?;
@@ -765,14 +766,14 @@ fn run_q3_context(inputs: &Inputs<'_>, timer: &mut Timer) -> Result<Vec<Q3Contex
                     continue;
                 };
                 for o in outs {
-                    let norm = normalise_to_gt(&o.costs, &gt);
+                    let norm = normalize_min_max(&o.costs, &gt);
                     q3_context.push(Q3ContextRecord {
                         set: set.name.clone(),
                         image: p.image.stem.clone(),
                         length: label.to_string(),
                         n_pairs: sim.pairs.len(),
                         method: o.method,
-                        total: mae(&norm, &gt, &p.image.labels).total,
+                        total: mae_by_class(&norm, &gt, &p.image.labels).total,
                     });
                 }
             }
@@ -1022,8 +1023,8 @@ fn q1_records(
     let gt = gt_costmap(&p.image.labels, &costs.lut());
     outs.into_iter()
         .map(|o| {
-            let norm = normalise_to_gt(&o.costs, &gt);
-            let m = mae(&norm, &gt, &p.image.labels);
+            let norm = normalize_min_max(&o.costs, &gt);
+            let m = mae_by_class(&norm, &gt, &p.image.labels);
             Q1Record {
                 set: set.name.clone(),
                 setting: setting.label.clone(),
@@ -1182,7 +1183,7 @@ fn checkpoint_ablations(
                     };
                     let gt = gt_costmap(&p.image.labels, &costs.lut());
                     for o in outs {
-                        let norm = normalise_to_gt(&o.costs, &gt);
+                        let norm = normalize_min_max(&o.costs, &gt);
                         records.push(Q3CheckpointRecord {
                             checkpoint: name.clone(),
                             loss: loss.clone(),
@@ -1190,7 +1191,7 @@ fn checkpoint_ablations(
                             set: set.name.clone(),
                             setting: setting.label.clone(),
                             image: p.image.stem.clone(),
-                            total: mae(&norm, &gt, &p.image.labels).total,
+                            total: mae_by_class(&norm, &gt, &p.image.labels).total,
                         });
                     }
                 }

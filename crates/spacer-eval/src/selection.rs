@@ -17,7 +17,8 @@ use crate::clicks::{simulate_operator, ClickConfig, ClickSites, ContextLength};
 use crate::dataset::{discover_sets, load_set, EvalImage, LoadConfig};
 use crate::error::{Error, Result};
 use crate::methods::encode_for_methods;
-use crate::metrics::{gt_costmap, mae, normalise_to_gt};
+use crate::metrics::{gt_costmap, mae_by_class};
+use spacer_model::normalize_min_max;
 use crate::settings::{present_classes, random_settings, PreferenceSetting, RANDOM_MIN_SHARE};
 
 /// How the selection cases are drawn.
@@ -257,8 +258,8 @@ impl SelectionData {
                         image: img.stem.clone(),
                         reason: e,
                     })?;
-                let norm = normalise_to_gt(&pred, &case.gt);
-                let m = mae(&norm, &case.gt, &img.labels).total;
+                let norm = normalize_min_max(&pred, &case.gt);
+                let m = mae_by_class(&norm, &case.gt, &img.labels).total;
                 let class_mean = class_means(&pred, &img.labels);
                 for p in case.context.iter() {
                     let (Some(a), Some(b)) = (p.preferred_terrain, p.other_terrain) else {

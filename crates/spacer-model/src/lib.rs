@@ -72,6 +72,6 @@ pub use nearest_patch::{
     upsample_latent_grid, PatchCosts,
 };
 pub use params::ParamStore;
-pub use refine::{refine_costmap, refine_costmap_guided, RefineConfig};
+pub use refine::{refine_costmap, refine_costmap_guided, RefineConfig, RefinePreset};
 pub use unet::{LatentUnet, LightHead, ResBlock};
 pub use views::View;

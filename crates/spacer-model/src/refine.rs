@@ -86,7 +86,56 @@ impl Default for RefineConfig {
     }
 }
 
+/// Named settings of the refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RefinePreset {
+    /// Each terrain painted with its corrected level, its borders following the image's
+    /// colours (detail 0, colour 0.05): the lowest costmap error on the synthetic and the real
+    /// test sets (`docs/MODEL.md`, "Context refinement"). What `--refine` gives.
+    #[default]
+    Recommended,
+    /// Only the terrains' levels move; the network's variation inside each terrain stays
+    /// (detail 1, the latent grid's weights): better planning regrets, higher costmap error.
+    Levels,
+}
+
+impl RefinePreset {
+    /// The preset's name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Recommended => "recommended",
+            Self::Levels => "levels",
+        }
+    }
+}
+
+impl std::str::FromStr for RefinePreset {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "recommended" => Ok(Self::Recommended),
+            "levels" => Ok(Self::Levels),
+            other => Err(Error::Config(format!(
+                "unknown refinement preset {other:?}; expected recommended or levels"
+            ))),
+        }
+    }
+}
+
 impl RefineConfig {
+    /// The settings of a preset.
+    pub fn preset(preset: RefinePreset) -> Self {
+        match preset {
+            RefinePreset::Recommended => Self {
+                detail: 0.0,
+                colour: Some(0.05),
+                ..Self::default()
+            },
+            RefinePreset::Levels => Self::default(),
+        }
+    }
+
     /// Checks that every setting is in range, with an error that names the one that is not.
     pub fn validate(&self) -> Result<()> {
         if !(self.scale.is_finite() && self.scale > 0.0) {
