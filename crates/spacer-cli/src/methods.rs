@@ -103,7 +103,10 @@ impl RefineFlags {
             }
         };
         push("--refine-detail", self.refine_detail.map(|v| v.to_string()));
-        push("--refine-sharpen", self.refine_sharpen.map(|v| v.to_string()));
+        push(
+            "--refine-sharpen",
+            self.refine_sharpen.map(|v| v.to_string()),
+        );
         push("--refine-colour", self.refine_colour.map(|v| v.to_string()));
         push("--refine-scale", self.refine_scale.map(|v| v.to_string()));
         push("--refine-prior", self.refine_prior.map(|v| v.to_string()));

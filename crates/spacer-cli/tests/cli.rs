@@ -265,7 +265,13 @@ fn spacer_checkpoint_is_the_default_method() {
 
     // With the context refinement: the same size, different costs.
     costmap(
-        &["--method", "spacer-paper", "--refine", "--refine-preset", "levels"],
+        &[
+            "--method",
+            "spacer-paper",
+            "--refine",
+            "--refine-preset",
+            "levels",
+        ],
         "r.npy",
     );
     // The refined costs may leave [0, 1] (the planner clamps them), which spacer-plan's reader

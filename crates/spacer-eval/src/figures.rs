@@ -232,8 +232,8 @@ mod tests {
 
     #[test]
     fn colormap_ends_and_nan() {
-        assert_eq!(cost_color(0.0), Rgb([68, 1, 84]));
-        assert_eq!(cost_color(1.0), Rgb([253, 231, 37]));
+        assert_eq!(cost_color(0.0), Rgb([12, 7, 60]));
+        assert_eq!(cost_color(1.0), Rgb([252, 250, 164]));
         assert_eq!(cost_color(f32::NAN), Rgb([128, 128, 128]));
         assert_eq!(cost_color(-3.0), cost_color(0.0));
     }

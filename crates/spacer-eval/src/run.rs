@@ -20,7 +20,6 @@ use crate::figures;
 use crate::legend::IGNORE_LABEL;
 use crate::methods::{encode_for_methods, MethodId, MethodOutput, MethodSet, Query};
 use crate::metrics::{gt_costmap, mae_by_class};
-use spacer_model::normalize_min_max;
 use crate::planning::{
     evaluate_method, plan_ground_truth, planning_grid, sample_endpoints, PlanSetup,
 };
@@ -36,6 +35,7 @@ use crate::segmentation::{write_atomic, SegConfig, SegmentationBaseline};
 use crate::settings::{
     random_settings, ClassCosts, PreferenceSetting, FIGURE_SWEEP_STRENGTHS, Q2_SWEEP_STRENGTHS,
 };
+use spacer_model::normalize_min_max;
 
 /// Where a run writes when no output directory is given: the committed `docs/results` only for
 /// the full run (every question and method on the default sets, not `--quick`);

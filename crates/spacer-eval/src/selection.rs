@@ -18,8 +18,8 @@ use crate::dataset::{discover_sets, load_set, EvalImage, LoadConfig};
 use crate::error::{Error, Result};
 use crate::methods::encode_for_methods;
 use crate::metrics::{gt_costmap, mae_by_class};
-use spacer_model::normalize_min_max;
 use crate::settings::{present_classes, random_settings, PreferenceSetting, RANDOM_MIN_SHARE};
+use spacer_model::normalize_min_max;
 
 /// How the selection cases are drawn.
 #[derive(Debug, Clone)]

@@ -137,8 +137,8 @@ mod tests {
         assert_eq!(*img.get_pixel(260, 260), PATH_COLOUR);
         assert_eq!(*img.get_pixel(26, 26), START_COLOUR);
         assert_eq!(*img.get_pixel(494, 494), GOAL_COLOUR);
-        // Off the path the costmap shows through.
-        assert_eq!(*img.get_pixel(500, 20), Rgb([0, 0, 0]));
+        // Off the path the costmap shows through (a uniform map is its cheapest colour).
+        assert_eq!(*img.get_pixel(500, 20), Rgb(crate::cost_colour(0.0)));
         let bg = RgbImage::from_pixel(40, 20, Rgb([7, 7, 7]));
         let on_bg = render_overlay(&grid, &[(0, 5), (9, 5)], Some(&bg));
         assert_eq!(on_bg.dimensions(), (40, 20));
