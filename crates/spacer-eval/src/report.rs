@@ -466,7 +466,7 @@ pub fn spacer_losses(r: &EvalResults) -> Vec<String> {
 fn runtimes_section(md: &mut String, r: &EvalResults, rt: &Runtimes) {
     let _ = writeln!(
         md,
-        "## Runtimes (this machine, {} threads, working resolution; not deterministic)\n",
+        "## Runtimes (the machine that ran it, {} threads, working resolution; not deterministic)\n",
         rt.threads
     );
     let _ = writeln!(md, "| Method | seconds per image | images timed |");
