@@ -7,7 +7,7 @@
 //! simulates the operator's clicks ([`simulate_operator`]), runs the methods ([`MethodSet`]:
 //! SPACER, ordering-only SPACER, nearest patch, nearest colour, the segmentation baseline, the
 //! oracle), and measures Q1 (MAE after the paper's min/max normalisation, `spacer_model::normalize_min_max`,
-//! [`mae`]), Q2 (40-heading lattice A* of spacer-plan, Hausdorff distance and regrets) and the
+//! [`mae_by_class`]), Q2 (40-heading lattice A* of spacer-plan, Hausdorff distance and regrets) and the
 //! Q3 ablations. It writes `results.json`, `runtimes.json`, `RESULTS.md` and the figures. See
 //! `docs/EVAL.md`.
 #![deny(missing_docs)]

@@ -53,7 +53,7 @@ pub struct SceneRecord {
 
 impl SceneRecord {
     /// `(preferred label, other label, strength)` of each pair, as
-    /// [`crate::MetricAccumulator::add_scene`] takes them.
+    /// [`spacer_model::MetricAccumulator::add_scene`] takes them.
     pub fn metric_pairs(&self) -> Vec<(u32, u32, f32)> {
         self.pairs
             .iter()
