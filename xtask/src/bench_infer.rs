@@ -287,7 +287,7 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
             print!("{row}");
             md.push_str(&row);
         }
-        if side <= a.whole_max && side > EncodeTiles::default().cells * 8 {
+        if side <= a.whole_max && side > EncodeTiles::default().whole_cells * 8 {
             let r = measure(Workload::Deviation, side, &a)?;
             let row = format!(
                 "| {side} | {:.4} | {:.5} | {:.4} | {:.5} |\n",
