@@ -47,8 +47,8 @@ mod unet;
 mod views;
 
 pub use anchor::{
-    AnchorConfig, AnchorNet, AnchorSample, FeatureConfig, FeatureLayout, PixelFeatures,
-    ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+    AnchorConfig, AnchorNet, AnchorSample, EdgeSmoothing, FeatureConfig, FeatureLayout,
+    PixelFeatures, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
 pub use attention::{ContextTokens, CrossAttention, SelfAttention};
 pub use checkpoint::{

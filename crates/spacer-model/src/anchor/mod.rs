@@ -6,9 +6,11 @@
 mod features;
 mod net;
 mod sample;
+mod smooth;
 
 pub use features::{FeatureConfig, FeatureLayout, PixelFeatures};
 pub use net::{
     AnchorConfig, AnchorNet, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
 pub use sample::AnchorSample;
+pub use smooth::EdgeSmoothing;

@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
 
 use super::features::{box_mean, describe, FeatureConfig, FeatureLayout, PixelFeatures};
+use super::smooth::EdgeSmoothing;
 use crate::checkpoint::read_json;
 use crate::checkpoint::save_safetensors_atomic;
 use crate::nearest_patch::{encode_image, read_rgb, unit_costs, ContextNodes, LatentGrid};
@@ -55,6 +56,10 @@ pub struct AnchorConfig {
     /// assignment concentrates on its nearest terrain).
     #[serde(default = "default_sharpness")]
     pub sharpness: f32,
+    /// Edge-aware smoothing of the final costmap (`None`, and a config without the field:
+    /// none). New configs get [`EdgeSmoothing::RECOMMENDED`].
+    #[serde(default)]
+    pub edge_smoothing: Option<EdgeSmoothing>,
 }
 
 fn default_sharpness() -> f32 {
@@ -75,6 +80,7 @@ impl Default for AnchorConfig {
             init_chroma_scale: default_chroma_scale(),
             smooth_radius_px: 0,
             sharpness: default_sharpness(),
+            edge_smoothing: Some(EdgeSmoothing::RECOMMENDED),
         }
     }
 }
@@ -93,6 +99,13 @@ impl AnchorConfig {
                 "anchor sharpness {} must be a positive number",
                 self.sharpness
             )));
+        }
+        if let Some(e) = &self.edge_smoothing {
+            if !e.is_valid() {
+                return Err(Error::Config(format!(
+                    "anchor edge_smoothing {e:?}: radius_px at most 16, both sigmas positive"
+                )));
+            }
         }
         if self.latent_dim == 0 {
             return Err(Error::Config("anchor latent_dim must be at least 1".into()));
@@ -321,6 +334,10 @@ impl AnchorNet {
             height as usize,
             self.config.smooth_radius_px,
         );
+        let costs = match &self.config.edge_smoothing {
+            Some(e) => e.apply(&costs, image),
+            None => costs,
+        };
         Ok(Costmap {
             width,
             height,
@@ -473,6 +490,37 @@ mod tests {
             .expect("terrain logits");
         let want = ((1.0f32 + (-2.0f32).exp()) / 2.0).ln();
         assert!((t[0][0] - want).abs() < 1e-5 && (t[0][1] + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn an_edge_smoothing_out_of_range_is_a_config_error_and_absent_means_none() {
+        let bad = AnchorConfig {
+            edge_smoothing: Some(EdgeSmoothing {
+                radius_px: 17,
+                ..EdgeSmoothing::RECOMMENDED
+            }),
+            ..AnchorConfig::default()
+        };
+        let err = bad.validate().expect_err("radius 17").to_string();
+        assert!(err.contains("edge_smoothing"), "{err}");
+        let zero_sigma = AnchorConfig {
+            edge_smoothing: Some(EdgeSmoothing {
+                sigma_colour: 0.0,
+                ..EdgeSmoothing::RECOMMENDED
+            }),
+            ..AnchorConfig::default()
+        };
+        assert!(zero_sigma.validate().is_err());
+        let mut json = serde_json::to_value(AnchorConfig::default()).expect("json");
+        json.as_object_mut()
+            .expect("object")
+            .remove("edge_smoothing");
+        let old: AnchorConfig = serde_json::from_value(json).expect("an older config");
+        assert_eq!(old.edge_smoothing, None);
+        assert_eq!(
+            AnchorConfig::default().edge_smoothing,
+            Some(EdgeSmoothing::RECOMMENDED)
+        );
     }
 
     #[test]
