@@ -32,9 +32,12 @@ pub(crate) struct Args {
     vae_dir: Option<PathBuf>,
     #[command(flatten)]
     refine: spacer_cli::RefineFlags,
+    #[command(flatten)]
+    precision: spacer_cli::PrecisionFlag,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
+    args.precision.apply();
     let root = crate::project_root();
     let out = args.out.unwrap_or_else(|| root.join("data/runs/demo"));
     let example = args

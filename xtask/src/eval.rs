@@ -59,9 +59,13 @@ pub(crate) struct Args {
     /// Settings of the "SPACER + context refinement" method.
     #[command(flatten)]
     refine: spacer_cli::RefineFlags,
+    #[command(flatten)]
+    precision: spacer_cli::PrecisionFlag,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<()> {
+    let precision = args.precision.apply();
+    tracing::info!(?precision, "frozen layers' precision");
     let root = crate::project_root();
     let eval_dir = resolve_eval_dir(args.eval_dir.as_deref(), &root);
     let mut cfg = if args.quick {

@@ -12,6 +12,7 @@ mod export;
 mod imageio;
 mod methods;
 mod planner;
+mod precision;
 mod raster;
 mod render;
 mod server;
@@ -43,6 +44,7 @@ pub use methods::{
     NearestPatchMethod, RefineFlags, SpacerMethod, ANCHOR_TRAIN_CONFIG, MULTISCALE_ABOVE_PX,
 };
 pub use planner::{cost_grid, LatticePlanner, DEFAULT_COST_PER_M};
+pub use precision::{PrecisionChoice, PrecisionFlag};
 pub use raster::CostRaster;
 pub use render::{
     blend_costmap, colorize, cost_color, draw_polyline, fill_disc, png_bytes_rgb, png_bytes_rgba,

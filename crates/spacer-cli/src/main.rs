@@ -24,6 +24,8 @@ use spacer_prefs::PreferenceContext;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    #[command(flatten)]
+    precision: spacer_cli::PrecisionFlag,
 }
 
 #[derive(Subcommand)]
@@ -538,7 +540,9 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    cli.precision.apply();
+    match cli.command {
         Command::Costmap(args) => costmap(args),
         Command::Plan(args) => plan(args),
         Command::Serve(args) => serve(args),

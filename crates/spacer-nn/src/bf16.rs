@@ -74,6 +74,23 @@ pub fn frozen_precision() -> FrozenPrecision {
     frozen_precision()
 }
 
+/// The precision inference runs the frozen layers in: `choice` when given, else
+/// `SPACER_FROZEN_BF16` (`1`: bf16, `0`: f32), else bf16 where the CPU has the AVX-512 BF16 dot
+/// product (the taef2 encoder runs about 4x faster, and the costmaps move by well under the
+/// evaluation's resolution: `docs/KERNELS.md`, "bf16 at inference"), else f32. Training does not
+/// use this: its config's `frozen_precision` (default f32) decides.
+pub fn inference_precision(choice: Option<FrozenPrecision>) -> FrozenPrecision {
+    if let Some(p) = choice {
+        return p;
+    }
+    match std::env::var(FROZEN_BF16_ENV).as_deref() {
+        Ok("1") => FrozenPrecision::Bf16,
+        Ok("0") => FrozenPrecision::F32,
+        _ if bf16_supported() => FrozenPrecision::Bf16,
+        _ => FrozenPrecision::F32,
+    }
+}
+
 /// Selects the frozen convolutions' precision for the whole process from now on.
 pub fn set_frozen_precision(p: FrozenPrecision) {
     PRECISION.store(code(p), Ordering::Relaxed);

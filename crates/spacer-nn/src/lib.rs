@@ -24,8 +24,8 @@ mod weights;
 pub use autoencoder::{EncodeTiles, TinyAutoencoder, LATENT_SCALE};
 pub use backend::{ops_backend, set_ops_backend, with_ops_backend, OpsBackend, STOCK_OPS_ENV};
 pub use bf16::{
-    bf16_supported, frozen_precision, set_frozen_precision, with_frozen_precision, FrozenPrecision,
-    FROZEN_BF16_ENV,
+    bf16_supported, frozen_precision, inference_precision, set_frozen_precision,
+    with_frozen_precision, FrozenPrecision, FROZEN_BF16_ENV,
 };
 pub use error::{Error, Result};
 pub use frozen_net::{FrozenNet, FrozenStep};
