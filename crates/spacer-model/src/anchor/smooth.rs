@@ -43,49 +43,54 @@ impl EdgeSmoothing {
     pub(crate) fn apply(&self, costs: &[f32], image: &RgbImage) -> Vec<f32> {
         let (w, h) = (image.width() as usize, image.height() as usize);
         debug_assert_eq!(costs.len(), w * h);
-        let r = self.radius_px as isize;
+        let r = self.radius_px;
         if r == 0 {
             return costs.to_vec();
         }
-        let spatial: Vec<f32> = (-r..=r)
-            .flat_map(|dy| (-r..=r).map(move |dx| (dx, dy)))
-            .map(|(dx, dy)| {
-                let d2 = (dx * dx + dy * dy) as f32;
-                (-d2 / (2.0 * self.sigma_px * self.sigma_px)).exp()
+        let r = r as usize;
+        let side = 2 * r + 1;
+        let spatial: Vec<f32> = (0..side * side)
+            .map(|k| {
+                let (dx, dy) = ((k % side) as f32 - r as f32, (k / side) as f32 - r as f32);
+                (-(dx * dx + dy * dy) / (2.0 * self.sigma_px * self.sigma_px)).exp()
             })
             .collect();
         // On 8-bit differences, so that no float copy of the image is made, and through a table
-        // of the colour weight for every squared difference (at most 3 x 255^2), so that no tap
-        // evaluates an exponential.
+        // of the colour weight for each squared difference, so that no tap evaluates an
+        // exponential. The table ends where the weight falls below 1e-7 of the centre's, so that
+        // it stays in cache; a tap beyond it weighs nothing.
         let inv_colour = 1.0 / (2.0 * (self.sigma_colour * 255.0).powi(2));
         let colour_weight: Vec<f32> = (0..=3 * 255 * 255)
             .map(|d2: i32| (-(d2 as f32) * inv_colour).exp())
+            .take_while(|&v| v >= 1e-7)
             .collect();
         let rgb = image.as_raw();
-        let side = 2 * r + 1;
         let mut out = vec![0f32; w * h];
         out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let (y0, y1) = (y.saturating_sub(r), (y + r).min(h - 1));
             for (x, o) in row.iter_mut().enumerate() {
+                let (x0, x1) = (x.saturating_sub(r), (x + r).min(w - 1));
                 let centre = &rgb[(y * w + x) * 3..(y * w + x) * 3 + 3];
+                let (cr, cg, cb) = (
+                    i32::from(centre[0]),
+                    i32::from(centre[1]),
+                    i32::from(centre[2]),
+                );
                 let (mut sum, mut norm) = (0f32, 0f32);
-                for dy in -r..=r {
-                    let yy = y as isize + dy;
-                    if yy < 0 || yy >= h as isize {
-                        continue;
-                    }
-                    for dx in -r..=r {
-                        let xx = x as isize + dx;
-                        if xx < 0 || xx >= w as isize {
-                            continue;
-                        }
-                        let j = yy as usize * w + xx as usize;
-                        let c = &rgb[j * 3..j * 3 + 3];
-                        let d2: i32 = (0..3)
-                            .map(|ch| (i32::from(c[ch]) - i32::from(centre[ch])).pow(2))
-                            .sum();
-                        let k = ((dy + r) * side + dx + r) as usize;
-                        let wgt = spatial[k] * colour_weight[d2 as usize];
-                        sum += wgt * costs[j];
+                for yy in y0..=y1 {
+                    let k0 = (yy + r - y) * side + (x0 + r - x);
+                    let taps = x1 - x0 + 1;
+                    let window = spatial[k0..k0 + taps]
+                        .iter()
+                        .zip(rgb[(yy * w + x0) * 3..(yy * w + x1 + 1) * 3].chunks_exact(3))
+                        .zip(&costs[yy * w + x0..=yy * w + x1]);
+                    for ((s, c), cost) in window {
+                        let d2 = (i32::from(c[0]) - cr).pow(2)
+                            + (i32::from(c[1]) - cg).pow(2)
+                            + (i32::from(c[2]) - cb).pow(2);
+                        let cw = colour_weight.get(d2 as usize).copied().unwrap_or(0.0);
+                        let wgt = s * cw;
+                        sum += wgt * cost;
                         norm += wgt;
                     }
                 }
