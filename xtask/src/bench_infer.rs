@@ -190,13 +190,13 @@ fn deviation(
     let a = net.costmap_from_latents(vae, image, &whole, context, &bt)?;
     let b = net.costmap_from_latents(vae, image, &tiled, context, &bt)?;
     let (mut max, mut sum) = (0f32, 0f64);
-    for (p, q) in a.costs.iter().zip(&b.costs) {
+    for (p, q) in a.costs().iter().zip(b.costs()) {
         max = max.max((p - q).abs());
         sum += f64::from((p - q).abs());
     }
     Ok(format!(
         ", \"latent_max\": {latent_max}, \"latent_mean\": {latent_mean}, \"costmap_max\": {max}, \"costmap_mae\": {}",
-        sum / a.costs.len().max(1) as f64
+        sum / a.costs().len().max(1) as f64
     ))
 }
 

@@ -165,7 +165,7 @@ fn score(
 ) -> anyhow::Result<SelectionScore> {
     Ok(data.score(&|image, latents, context| {
         net.costmap_from_latents(vae, image, latents, context, bt)
-            .map(|c| c.costs)
+            .map(|c| c.into_costs())
             .map_err(|e| e.to_string())
     })?)
 }
@@ -183,7 +183,7 @@ fn nearest_patch_score(
             context,
             bt,
         )
-        .map(|c| c.costs)
+        .map(|c| c.into_costs())
         .map_err(|e| e.to_string())
     })?)
 }

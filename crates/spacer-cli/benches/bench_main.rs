@@ -1,16 +1,15 @@
 //! Benchmarks of the operator tool: exports and overlay rendering of a 512 x 512 costmap.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use spacer_cli::{
-    nav2_costs, png16_bytes, render_overlay, CostRaster, ExportConfig, OverlayConfig,
-};
+use spacer_cli::{nav2_costs, png16_bytes, render_overlay, ExportConfig, OverlayConfig};
+use spacer_model::Costmap;
 
-fn raster_512() -> CostRaster {
+fn raster_512() -> Costmap {
     let (w, h) = (512u32, 512u32);
     let costs = (0..w * h)
         .map(|i| ((i % w) as f32 / w as f32 + (i / w) as f32 / h as f32) / 2.0)
         .collect();
-    CostRaster::new(w, h, costs).expect("raster")
+    Costmap::new(w, h, costs).expect("raster")
 }
 
 fn bench_exports(c: &mut Criterion) {

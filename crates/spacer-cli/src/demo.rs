@@ -10,7 +10,8 @@ use crate::engine::{cell_to_pixel, pixel_to_cell, Engine, PlannedPath, Progress}
 use crate::export::write_atomic;
 use crate::imageio::{load_context, load_image};
 use crate::render::{colorize, png_bytes_rgb, png_bytes_rgba, render_overlay, OverlayConfig};
-use crate::{build_example, CostRaster, Error, ExampleConfig, Result};
+use crate::{build_example, Error, ExampleConfig, Result};
+use spacer_model::Costmap;
 
 /// The example's description file, `example.json`, beside its image and context.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -112,7 +113,7 @@ pub struct PathFile {
 #[derive(Debug, Clone)]
 pub struct PlanRun {
     /// The costmap.
-    pub raster: CostRaster,
+    pub raster: Costmap,
     /// The path in costmap cells.
     pub path: PlannedPath,
     /// The path file.
@@ -162,7 +163,7 @@ pub fn plan_on_image(
     context.validate(Some((w, h)))?;
     let raster = engine.method.costmap(image, context, progress)?;
     progress.set(0.8, "planning");
-    let cell_size_m = resolution_m * f64::from(w) / f64::from(raster.width);
+    let cell_size_m = resolution_m * f64::from(w) / f64::from(raster.width());
     let path = engine.planner.plan(
         &raster,
         cell_size_m,
@@ -197,7 +198,7 @@ pub fn plan_on_image(
         version: 1,
         image: image_name.to_owned(),
         image_size: [w, h],
-        costmap_size: [raster.width, raster.height],
+        costmap_size: [raster.width(), raster.height()],
         method: engine.method.name().to_owned(),
         resolution_m,
         start_px: [start_px.0, start_px.1],

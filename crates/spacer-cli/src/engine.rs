@@ -7,7 +7,8 @@ use std::sync::{Arc, Mutex};
 use image::RgbImage;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
-use crate::{CostRaster, Error, Result};
+use crate::{Error, Result};
+use spacer_model::Costmap;
 
 /// Largest image side accepted, in pixels.
 pub const MAX_IMAGE_SIDE: u32 = 4096;
@@ -62,7 +63,7 @@ pub trait CostmapMethod: Send + Sync {
         image: &RgbImage,
         context: &PreferenceContext,
         progress: &Progress,
-    ) -> Result<CostRaster>;
+    ) -> Result<Costmap>;
 }
 
 /// A planned path, in the costmap's cell coordinates.
@@ -87,7 +88,7 @@ pub trait PathPlanner: Send + Sync {
     /// `cell_size_m` metres wide.
     fn plan(
         &self,
-        raster: &CostRaster,
+        raster: &Costmap,
         cell_size_m: f64,
         start: (u32, u32),
         goal: (u32, u32),
@@ -135,22 +136,22 @@ pub fn check_dimensions(width: u32, height: u32) -> Result<()> {
 }
 
 /// Image pixel `(x, y)` to the costmap cell that covers it.
-pub fn pixel_to_cell(px: (u32, u32), image_size: (u32, u32), raster: &CostRaster) -> (u32, u32) {
+pub fn pixel_to_cell(px: (u32, u32), image_size: (u32, u32), raster: &Costmap) -> (u32, u32) {
     let scale = |p: u32, img: u32, cells: u32| {
         ((u64::from(p) * u64::from(cells) / u64::from(img.max(1))) as u32)
             .min(cells.saturating_sub(1))
     };
     (
-        scale(px.0, image_size.0, raster.width),
-        scale(px.1, image_size.1, raster.height),
+        scale(px.0, image_size.0, raster.width()),
+        scale(px.1, image_size.1, raster.height()),
     )
 }
 
 /// Costmap cell coordinates `(x, y)` (fractional) to image pixel coordinates.
-pub fn cell_to_pixel(cell: (f32, f32), image_size: (u32, u32), raster: &CostRaster) -> (f32, f32) {
+pub fn cell_to_pixel(cell: (f32, f32), image_size: (u32, u32), raster: &Costmap) -> (f32, f32) {
     (
-        cell.0 * image_size.0 as f32 / raster.width as f32,
-        cell.1 * image_size.1 as f32 / raster.height as f32,
+        cell.0 * image_size.0 as f32 / raster.width() as f32,
+        cell.1 * image_size.1 as f32 / raster.height() as f32,
     )
 }
 
@@ -204,7 +205,7 @@ mod tests {
 
     #[test]
     fn pixel_cell_mapping_round_trips_at_equal_size() {
-        let r = CostRaster::new(100, 50, vec![0.0; 5000]).expect("raster");
+        let r = Costmap::new(100, 50, vec![0.0; 5000]).expect("raster");
         assert_eq!(pixel_to_cell((99, 49), (100, 50), &r), (99, 49));
         assert_eq!(pixel_to_cell((199, 99), (200, 100), &r), (99, 49));
         assert_eq!(cell_to_pixel((50.0, 25.0), (200, 100), &r), (100.0, 50.0));

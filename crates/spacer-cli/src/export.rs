@@ -3,7 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::{CostRaster, Error, Result};
+use crate::{Error, Result};
+use spacer_model::Costmap;
 
 /// Nav2 `costmap_2d` cost of free space.
 pub const NAV2_FREE: u8 = 0;
@@ -118,11 +119,11 @@ impl ExportConfig {
 
 /// Nav2 `costmap_2d` values for each cell: unknown (non-finite) 255, lethal 254, within the
 /// inscribed radius of a lethal cell 253, otherwise `round(clamp(cost, 0, 1) * 252)`.
-pub fn nav2_costs(raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<u8>> {
+pub fn nav2_costs(raster: &Costmap, cfg: &ExportConfig) -> Result<Vec<u8>> {
     cfg.check()?;
-    let (w, h) = (raster.width as usize, raster.height as usize);
+    let (w, h) = (raster.width() as usize, raster.height() as usize);
     let mut out: Vec<u8> = raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if !c.is_finite() {
@@ -163,9 +164,9 @@ pub fn nav2_costs(raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<u8>> {
 
 /// ROS `map_server` occupancy in percent for each cell (`None` = unknown): lethal 100,
 /// otherwise `round(clamp(cost, 0, 1) * 100)`.
-pub fn occupancy_percent(raster: &CostRaster, cfg: &ExportConfig) -> Vec<Option<u8>> {
+pub fn occupancy_percent(raster: &Costmap, cfg: &ExportConfig) -> Vec<Option<u8>> {
     raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if !c.is_finite() {
@@ -214,9 +215,9 @@ fn encode_gray_png(
 }
 
 /// A 16-bit grayscale PNG of the costs: `round(clamp(cost, 0, 1) * 65535)`; unknown cells 65535.
-pub fn png16_bytes(raster: &CostRaster) -> Result<Vec<u8>> {
+pub fn png16_bytes(raster: &Costmap) -> Result<Vec<u8>> {
     let samples: Vec<u16> = raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if c.is_finite() {
@@ -226,7 +227,7 @@ pub fn png16_bytes(raster: &CostRaster) -> Result<Vec<u8>> {
             }
         })
         .collect();
-    encode_gray_png(raster.width, raster.height, None, Some(&samples))
+    encode_gray_png(raster.width(), raster.height(), None, Some(&samples))
 }
 
 /// NumPy `.npy` (format 1.0) bytes of a C-order array of shape `(height, width)`.
@@ -246,9 +247,13 @@ fn npy_bytes(descr: &str, height: u32, width: u32, data: &[u8]) -> Vec<u8> {
 }
 
 /// `.npy` bytes of the costs as little-endian `float32`, shape `(height, width)`.
-pub fn npy_f32_bytes(raster: &CostRaster) -> Vec<u8> {
-    let data: Vec<u8> = raster.costs.iter().flat_map(|c| c.to_le_bytes()).collect();
-    npy_bytes("<f4", raster.height, raster.width, &data)
+pub fn npy_f32_bytes(raster: &Costmap) -> Vec<u8> {
+    let data: Vec<u8> = raster
+        .costs()
+        .iter()
+        .flat_map(|c| c.to_le_bytes())
+        .collect();
+    npy_bytes("<f4", raster.height(), raster.width(), &data)
 }
 
 /// `.npy` bytes of `uint8` values, shape `(height, width)`.
@@ -285,11 +290,11 @@ pub fn map_server_yaml(image_file_name: &str, cfg: &ExportConfig) -> String {
 fn encode_costmap(
     format: ExportFormat,
     file_name: &str,
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<Vec<(&'static str, Vec<u8>)>> {
     cfg.check()?;
-    let (w, h) = (raster.width, raster.height);
+    let (w, h) = (raster.width(), raster.height());
     Ok(match (format, cfg.nav2) {
         (ExportFormat::Png, false) => vec![("png", png16_bytes(raster)?)],
         (ExportFormat::Png, true) => {
@@ -323,20 +328,20 @@ fn encode_costmap(
 /// writes them.
 pub fn costmap_files(
     path: &Path,
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<Vec<(PathBuf, Vec<u8>)>> {
     let format = ExportFormat::from_path(path)?;
     cfg.check()?;
     if format == ExportFormat::Npy
         && !cfg.nav2
-        && raster.costs.iter().all(|c| c.is_finite() && *c >= 0.0)
+        && raster.costs().iter().all(|c| c.is_finite() && *c >= 0.0)
     {
         // spacer-plan's writer, so that its reader and this file always agree.
         let grid = spacer_plan::CostGrid::new(
-            raster.width as usize,
-            raster.height as usize,
-            raster.costs.clone(),
+            raster.width() as usize,
+            raster.height() as usize,
+            raster.costs().to_vec(),
             cfg.resolution_m,
         )
         .map_err(|e| Error::invalid("costmap", e.to_string()))?;
@@ -386,7 +391,7 @@ pub fn check_outputs(paths: &[PathBuf]) -> Result<()> {
 /// Writes the costmap to `path` in the format its extension names (see [`ExportFormat`]),
 /// atomically; returns every file written (a `.pgm` also writes a `.yaml` beside it unless
 /// `cfg.nav2`).
-pub fn write_costmap(path: &Path, raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<PathBuf>> {
+pub fn write_costmap(path: &Path, raster: &Costmap, cfg: &ExportConfig) -> Result<Vec<PathBuf>> {
     write_costmaps(std::slice::from_ref(&path.to_path_buf()), raster, cfg)
 }
 
@@ -395,7 +400,7 @@ pub fn write_costmap(path: &Path, raster: &CostRaster, cfg: &ExportConfig) -> Re
 /// of them succeeded are they renamed into place.
 pub fn write_costmaps(
     paths: &[PathBuf],
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<Vec<PathBuf>> {
     check_outputs(paths)?;
@@ -429,7 +434,7 @@ pub fn write_all_atomic(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
 /// the bytes.
 pub fn write_costmap_bytes(
     file_name: &str,
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<(&'static str, Vec<u8>)> {
     let path = Path::new(file_name);
@@ -469,9 +474,9 @@ pub fn write_costmap_bytes(
 mod tests {
     use super::*;
 
-    fn raster(costs: Vec<f32>, w: u32) -> CostRaster {
+    fn raster(costs: Vec<f32>, w: u32) -> Costmap {
         let h = costs.len() as u32 / w;
-        CostRaster::new(w, h, costs).expect("raster")
+        Costmap::new(w, h, costs).expect("raster")
     }
 
     #[test]

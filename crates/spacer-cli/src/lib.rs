@@ -12,7 +12,6 @@ mod export;
 mod imageio;
 mod methods;
 mod planner;
-mod raster;
 mod render;
 mod server;
 
@@ -43,7 +42,6 @@ pub use methods::{
     NearestPatchMethod, RefineFlags, SpacerMethod, ANCHOR_TRAIN_CONFIG, MULTISCALE_ABOVE_PX,
 };
 pub use planner::{cost_grid, LatticePlanner, DEFAULT_COST_PER_M};
-pub use raster::CostRaster;
 pub use render::{
     blend_costmap, colorize, cost_color, draw_polyline, fill_disc, png_bytes_rgb, png_bytes_rgba,
     render_overlay, OverlayConfig,

@@ -305,7 +305,7 @@ fn costmap(args: CostmapArgs) -> anyhow::Result<()> {
     let engine = args.engine.engine()?;
     let raster = engine.method.costmap(&image, &context, &Progress::new())?;
     let cfg = ExportConfig {
-        resolution_m: cfg.resolution_m * f64::from(image.width()) / f64::from(raster.width),
+        resolution_m: cfg.resolution_m * f64::from(image.width()) / f64::from(raster.width()),
         ..cfg
     };
     let mut written = write_costmaps(&args.out, &raster, &cfg)?;
@@ -351,7 +351,7 @@ fn plan(args: PlanArgs) -> anyhow::Result<()> {
     if let Some(out) = &args.costmap_out {
         let cfg = ExportConfig {
             resolution_m: args.input.resolution * f64::from(image.width())
-                / f64::from(run.raster.width),
+                / f64::from(run.raster.width()),
             ..ExportConfig::default()
         };
         files.extend(costmap_files(out, &run.raster, &cfg)?);

@@ -11,7 +11,8 @@ use spacer_prefs::{BradleyTerry, PreferenceContext};
 use crate::engine::{
     find_default_anchor, find_default_checkpoint, CostmapMethod, Engine, Progress,
 };
-use crate::{CostRaster, Error, LatticePlanner, Result};
+use crate::{Error, LatticePlanner, Result};
+use spacer_model::Costmap;
 
 /// Which costmap method to use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -185,12 +186,12 @@ impl CostmapMethod for NearestPatchMethod {
         image: &RgbImage,
         context: &PreferenceContext,
         progress: &Progress,
-    ) -> Result<CostRaster> {
+    ) -> Result<Costmap> {
         progress.set(0.05, "nearest-patch: encoding the image");
         let costmap = spacer_model::nearest_patch_costmap(&self.vae, image, context, &self.bt)
             .map_err(|e| costmap_error("nearest-patch", e))?;
         progress.set(0.95, "nearest-patch: done");
-        raster_from(costmap, "nearest-patch")
+        Ok(costmap)
     }
 }
 
@@ -242,14 +243,14 @@ impl CostmapMethod for AnchorMethod {
         image: &RgbImage,
         context: &PreferenceContext,
         progress: &Progress,
-    ) -> Result<CostRaster> {
+    ) -> Result<Costmap> {
         progress.set(0.05, "spacer: encoding the image");
         let costmap = self
             .net
             .costmap(&self.vae, image, context, &self.bt)
             .map_err(|e| costmap_error("spacer", e))?;
         progress.set(0.95, "spacer: done");
-        raster_from(costmap, "spacer")
+        Ok(costmap)
     }
 }
 
@@ -358,7 +359,7 @@ impl CostmapMethod for SpacerMethod {
         image: &RgbImage,
         context: &PreferenceContext,
         progress: &Progress,
-    ) -> Result<CostRaster> {
+    ) -> Result<Costmap> {
         let (w, h) = image.dimensions();
         let costmap = if w.max(h) > MULTISCALE_ABOVE_PX {
             progress.set(0.05, "spacer: multiscale tiles");
@@ -384,7 +385,7 @@ impl CostmapMethod for SpacerMethod {
         }
         .map_err(|e| costmap_error("spacer", e))?;
         progress.set(0.95, "spacer: done");
-        raster_from(costmap, self.name())
+        Ok(costmap)
     }
 }
 
@@ -393,11 +394,6 @@ fn spacer_method(dir: &Path, opts: &EngineOptions) -> Result<SpacerMethod> {
         cfg.validate().map_err(|e| costmap_error("spacer", e))?;
     }
     Ok(SpacerMethod::load(dir, opts.vae_dir.as_deref())?.with_refinement(opts.refine))
-}
-
-fn raster_from(costmap: spacer_model::Costmap, method: &'static str) -> Result<CostRaster> {
-    CostRaster::new(costmap.width, costmap.height, costmap.costs)
-        .map_err(|e| costmap_error(method, e))
 }
 
 /// The folder given by `flag`, else by the environment variable `env` (when set and not

@@ -3,7 +3,8 @@
 use spacer_plan::{CostGrid, PlanOutcome, PlannerConfig};
 
 use crate::engine::{PathPlanner, PlannedPath};
-use crate::{CostRaster, Error, Result};
+use crate::{Error, Result};
+use spacer_model::Costmap;
 
 /// spacer-plan's lattice A* (position mode by default), with a small cost per metre so that
 /// among equally cheap paths the shorter one wins (see `docs/CLI.md`).
@@ -39,9 +40,9 @@ impl LatticePlanner {
 
 /// The spacer-plan grid of a raster: unknown (non-finite) cells are impassable, negative costs
 /// are clamped to 0.
-pub fn cost_grid(raster: &CostRaster, cell_size_m: f64) -> Result<CostGrid> {
+pub fn cost_grid(raster: &Costmap, cell_size_m: f64) -> Result<CostGrid> {
     let costs = raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if c.is_finite() {
@@ -52,8 +53,8 @@ pub fn cost_grid(raster: &CostRaster, cell_size_m: f64) -> Result<CostGrid> {
         })
         .collect();
     CostGrid::new(
-        raster.width as usize,
-        raster.height as usize,
+        raster.width() as usize,
+        raster.height() as usize,
         costs,
         cell_size_m,
     )
@@ -69,7 +70,7 @@ impl PathPlanner for LatticePlanner {
 
     fn plan(
         &self,
-        raster: &CostRaster,
+        raster: &Costmap,
         cell_size_m: f64,
         start: (u32, u32),
         goal: (u32, u32),
@@ -137,7 +138,7 @@ mod tests {
                 }
             })
             .collect();
-        let raster = CostRaster::new(w, h, costs).expect("raster");
+        let raster = Costmap::new(w, h, costs).expect("raster");
         let path = LatticePlanner::default()
             .plan(&raster, 0.1, (5, 35), (35, 35))
             .expect("path");
@@ -153,7 +154,7 @@ mod tests {
 
     #[test]
     fn unknown_cells_are_impassable() {
-        let raster = CostRaster::new(3, 1, vec![0.0, f32::NAN, 0.0]).expect("raster");
+        let raster = Costmap::new(3, 1, vec![0.0, f32::NAN, 0.0]).expect("raster");
         let err = LatticePlanner::default()
             .plan(&raster, 0.1, (0, 0), (2, 0))
             .expect_err("blocked");

@@ -3,7 +3,7 @@
 
 use image::{Rgb, RgbImage, Rgba, RgbaImage};
 
-use crate::CostRaster;
+use spacer_model::Costmap;
 
 /// The ramp colour of `cost` (clamped to [0, 1]): the project's one ramp,
 /// [`spacer_plan::cost_colour`].
@@ -12,8 +12,8 @@ pub fn cost_color(cost: f32) -> [u8; 3] {
 }
 
 /// The costmap as an RGBA picture (opaque), one pixel per cell.
-pub fn colorize(raster: &CostRaster) -> RgbaImage {
-    RgbaImage::from_fn(raster.width, raster.height, |x, y| {
+pub fn colorize(raster: &Costmap) -> RgbaImage {
+    RgbaImage::from_fn(raster.width(), raster.height(), |x, y| {
         let [r, g, b] = cost_color(raster.get(x, y).unwrap_or(f32::NAN));
         Rgba([r, g, b, 255])
     })
@@ -41,12 +41,12 @@ impl Default for OverlayConfig {
 }
 
 /// The image with the costmap blended over it (scaled to the image's size, nearest cell).
-pub fn blend_costmap(image: &RgbImage, raster: &CostRaster, alpha: f32) -> RgbImage {
+pub fn blend_costmap(image: &RgbImage, raster: &Costmap, alpha: f32) -> RgbImage {
     let alpha = alpha.clamp(0.0, 1.0);
     let (w, h) = image.dimensions();
     RgbImage::from_fn(w, h, |x, y| {
-        let cx = (u64::from(x) * u64::from(raster.width) / u64::from(w.max(1))) as u32;
-        let cy = (u64::from(y) * u64::from(raster.height) / u64::from(h.max(1))) as u32;
+        let cx = (u64::from(x) * u64::from(raster.width()) / u64::from(w.max(1))) as u32;
+        let cy = (u64::from(y) * u64::from(raster.height()) / u64::from(h.max(1))) as u32;
         let c = cost_color(raster.get(cx, cy).unwrap_or(f32::NAN));
         let p = image.get_pixel(x, y).0;
         let mix =
@@ -93,7 +93,7 @@ pub fn draw_polyline(img: &mut RgbImage, points: &[(f32, f32)], width_px: f32, c
 /// drawn with a dark outline, a green start disc and a red goal disc.
 pub fn render_overlay(
     image: &RgbImage,
-    raster: &CostRaster,
+    raster: &Costmap,
     path_px: Option<&[(f32, f32)]>,
     start_goal_px: Option<((f32, f32), (f32, f32))>,
     cfg: &OverlayConfig,
@@ -152,7 +152,7 @@ mod tests {
     #[test]
     fn overlay_draws_the_path() {
         let img = RgbImage::from_pixel(20, 20, Rgb([0, 0, 0]));
-        let raster = CostRaster::new(10, 10, vec![0.0; 100]).expect("raster");
+        let raster = Costmap::new(10, 10, vec![0.0; 100]).expect("raster");
         let cfg = OverlayConfig::default();
         let out = render_overlay(
             &img,

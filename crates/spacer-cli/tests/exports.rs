@@ -1,14 +1,13 @@
 //! Export files, written to disk and read back as a robot stack would read them.
 
-use spacer_cli::{
-    write_costmap, CostRaster, ExportConfig, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_UNKNOWN,
-};
+use spacer_cli::{write_costmap, ExportConfig, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_UNKNOWN};
+use spacer_model::Costmap;
 
-fn ramp() -> CostRaster {
+fn ramp() -> Costmap {
     // 4 x 3: costs 0, 0.1, ..., 1.1 (the last clamps to 1), one unknown cell.
     let mut costs: Vec<f32> = (0..12).map(|i| i as f32 / 10.0).collect();
     costs[5] = f32::NAN;
-    CostRaster::new(4, 3, costs).expect("raster")
+    Costmap::new(4, 3, costs).expect("raster")
 }
 
 fn parse_pgm(bytes: &[u8]) -> (usize, usize, Vec<u8>) {
@@ -111,7 +110,7 @@ fn nav2_values_in_pgm_png_and_npy() {
 #[test]
 fn png16_and_float_npy() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let raster = CostRaster::new(3, 2, vec![0.0, 0.25, 0.5, 0.75, 1.0, 0.125]).expect("raster");
+    let raster = Costmap::new(3, 2, vec![0.0, 0.25, 0.5, 0.75, 1.0, 0.125]).expect("raster");
     let png = dir.path().join("c.png");
     write_costmap(&png, &raster, &ExportConfig::default()).expect("png");
     let img = image::open(&png).expect("decode").into_luma16();
@@ -122,7 +121,7 @@ fn png16_and_float_npy() {
     // spacer-plan reads it back as the same grid.
     let grid = spacer_plan::CostGrid::load_npy(&npy).expect("spacer-plan reads the npy");
     assert_eq!((grid.width(), grid.height()), (3, 2));
-    assert_eq!(grid.costs(), &raster.costs[..]);
+    assert_eq!(grid.costs(), raster.costs());
 }
 
 #[test]

@@ -208,30 +208,28 @@ impl MethodSet<'_> {
                     spacer
                         .costmap(&q.image.image, &ctx)
                         .map_err(|e| fail(m, e.to_string()))?
-                        .costs
+                        .into_costs()
                 }
                 MethodId::Spacer => {
                     let Some(anchor) = self.anchor else { continue };
                     anchor
                         .costmap_from_latents(self.vae, &q.image.image, q.latents, &ctx, &self.bt)
                         .map_err(|e| fail(m, e.to_string()))?
-                        .costs
+                        .into_costs()
                 }
                 MethodId::SpacerPaper | MethodId::SpacerRefined => {
                     out.extend(self.paper_output(m, q, &ctx, t0, &mut spacer_cache)?);
                     continue;
                 }
-                MethodId::NearestPatch => {
-                    spacer_model::nearest_patch_costmap_from_latents(
-                        self.vae,
-                        q.latents,
-                        (w, h),
-                        &ctx,
-                        &self.bt,
-                    )
-                    .map_err(|e| fail(m, e.to_string()))?
-                    .costs
-                }
+                MethodId::NearestPatch => spacer_model::nearest_patch_costmap_from_latents(
+                    self.vae,
+                    q.latents,
+                    (w, h),
+                    &ctx,
+                    &self.bt,
+                )
+                .map_err(|e| fail(m, e.to_string()))?
+                .into_costs(),
                 MethodId::NearestColour => {
                     crate::baselines::nearest_colour_costmap(&q.image.image, &ctx, &self.bt)
                         .map_err(|e| fail(m, e.to_string()))?
@@ -282,7 +280,7 @@ impl MethodSet<'_> {
         if m == MethodId::SpacerPaper {
             return Ok(Some(MethodOutput {
                 method: m,
-                costs: costmap.costs.clone(),
+                costs: costmap.costs().to_vec(),
                 seconds: *spacer_s,
             }));
         }
@@ -299,7 +297,7 @@ impl MethodSet<'_> {
         .map_err(|e| fail(m, e.to_string()))?;
         Ok(Some(MethodOutput {
             method: m,
-            costs: refined.costs,
+            costs: refined.into_costs(),
             seconds: spacer_s + t1.elapsed().as_secs_f64(),
         }))
     }

@@ -231,7 +231,7 @@ fn selection_scores_methods_on_fixed_and_random_orderings() {
                 context,
                 &bt,
             )
-            .map(|c| c.costs)
+            .map(|c| c.into_costs())
             .map_err(|e| e.to_string())
         })
         .expect("nearest patch");

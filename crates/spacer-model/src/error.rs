@@ -50,6 +50,16 @@ pub enum Error {
     /// A preference context is invalid.
     #[error("preference context: {0}")]
     Prefs(#[from] spacer_prefs::Error),
+    /// A costmap's grid has no cell, or its costs do not fill it exactly.
+    #[error("costmap: {}", size_problem(*width, *height, *len))]
+    CostmapSize {
+        /// Width in cells.
+        width: u32,
+        /// Height in cells.
+        height: u32,
+        /// How many costs were given.
+        len: usize,
+    },
     /// An image could not be decoded or encoded.
     #[error("image {}: {source}", path.display())]
     Image {
@@ -81,5 +91,15 @@ impl Error {
             path: path.into(),
             source,
         }
+    }
+}
+
+/// The message of [`Error::CostmapSize`]: what is wrong with the grid.
+fn size_problem(width: u32, height: u32, len: usize) -> String {
+    if width == 0 || height == 0 {
+        format!("is {width} x {height} cells; a costmap needs at least one cell")
+    } else {
+        let cells = width as usize * height as usize;
+        format!("holds {len} values for {width} x {height} = {cells} cells")
     }
 }

@@ -12,27 +12,9 @@ use crate::config::HeadKind;
 use crate::context_encoder::ContextBatch;
 use crate::imaging::{encode_images, image_to_tensor, patch_image};
 use crate::model::SpacerNet;
-use crate::{Error, Result};
+use crate::{Costmap, Error, Result};
 use spacer_nn::VaeWeights;
 use spacer_nn::{TaesdVariant, TinyAutoencoder};
-
-/// A costmap: `width * height` costs, row-major.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Costmap {
-    /// Width in pixels.
-    pub width: u32,
-    /// Height in pixels.
-    pub height: u32,
-    /// Costs, row-major (`y * width + x`).
-    pub costs: Vec<f32>,
-}
-
-impl Costmap {
-    /// The cost at `(x, y)`.
-    pub fn get(&self, x: u32, y: u32) -> f32 {
-        self.costs[(y * self.width + x) as usize]
-    }
-}
 
 /// Tiling of [`Spacer::costmap_multiscale`].
 #[derive(Debug, Clone, PartialEq)]
@@ -231,14 +213,7 @@ impl Spacer {
         let lat =
             lat.narrow(1, 0, (h as usize).div_ceil(8))?
                 .narrow(2, 0, (w as usize).div_ceil(8))?;
-        Ok((
-            Costmap {
-                width: w,
-                height: h,
-                costs,
-            },
-            lat,
-        ))
+        Ok((Costmap::new(w, h, costs)?, lat))
     }
 
     /// The costmap of a large map by tiling at several scales (the paper's draft section
@@ -273,11 +248,7 @@ impl Spacer {
             }
         }
         let k = cfg.scales.len() as f64;
-        Ok(Costmap {
-            width: w,
-            height: h,
-            costs: total.into_iter().map(|v| (v / k) as f32).collect(),
-        })
+        Costmap::new(w, h, total.into_iter().map(|v| (v / k) as f32).collect())
     }
 
     /// One scale: `n x n` overlapping tiles, blended.
@@ -342,7 +313,7 @@ impl Spacer {
                         let wx = ramp(x0 + tx, x0, x1, cx0, cx1, w);
                         let wgt = wx * wy;
                         let i = ((y0 + ty) * w + x0 + tx) as usize;
-                        acc[i] += wgt * f64::from(c.costs[(ty * tw + tx) as usize]);
+                        acc[i] += wgt * f64::from(c.costs()[(ty * tw + tx) as usize]);
                         wsum[i] += wgt;
                     }
                 }
@@ -358,21 +329,17 @@ impl Spacer {
 
 /// Bilinear resize of a costmap.
 pub fn resize_costmap(c: &Costmap, width: u32, height: u32) -> Result<Costmap> {
-    if (c.width, c.height) == (width, height) {
+    if (c.width(), c.height()) == (width, height) {
         return Ok(c.clone());
     }
     let img = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
-        c.width,
-        c.height,
-        c.costs.clone(),
+        c.width(),
+        c.height(),
+        c.costs().to_vec(),
     )
     .ok_or_else(|| Error::Input("costmap buffer does not match its size".into()))?;
     let r = image::imageops::resize(&img, width, height, image::imageops::FilterType::Triangle);
-    Ok(Costmap {
-        width,
-        height,
-        costs: r.into_raw(),
-    })
+    Costmap::new(width, height, r.into_raw())
 }
 
 /// Loads the frozen taef2 autoencoder on the CPU.

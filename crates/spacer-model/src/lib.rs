@@ -25,7 +25,7 @@
 //!     0.6,
 //! )])?;
 //! let costmap = model.costmap(&vae, &image, &context, &BradleyTerry::default())?;
-//! assert_eq!(costmap.costs.len(), (image.width() * image.height()) as usize);
+//! assert_eq!(costmap.costs().len(), (image.width() * image.height()) as usize);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 #![deny(missing_docs)]
@@ -35,6 +35,7 @@ mod attention;
 mod checkpoint;
 mod config;
 mod context_encoder;
+mod costmap;
 mod error;
 mod imaging;
 mod infer;
@@ -60,9 +61,10 @@ pub use config::{
     MATCH_SCALE_INIT, MODEL_CONFIG_VERSION, TRAIN_CONFIG_VERSION,
 };
 pub use context_encoder::{ContextBatch, ContextEncoder};
+pub use costmap::Costmap;
 pub use error::{Error, Result};
 pub use imaging::{encode_images, image_to_tensor, patch_image};
-pub use infer::{load_taef2, resize_costmap, Costmap, MultiscaleConfig, Spacer};
+pub use infer::{load_taef2, resize_costmap, MultiscaleConfig, Spacer};
 pub use metrics::{
     context_oracle, mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator,
 };

@@ -83,11 +83,8 @@ pub fn nearest_patch_costmap_from_latents(
         }
         *cost = patch_cost[best.1];
     }
-    Ok(Costmap {
-        width,
-        height,
-        costs: upsample_latent_grid(&cell_cost, grid.w, grid.h, width as usize, height as usize),
-    })
+    let costs = upsample_latent_grid(&cell_cost, grid.w, grid.h, width as usize, height as usize);
+    Costmap::new(width, height, costs)
 }
 
 /// The distinct patches of a context and the [0, 1] cost of each one's terrain: the

@@ -225,18 +225,14 @@ fn refine(
     cfg: &RefineConfig,
 ) -> Result<Costmap> {
     let guide = check_inputs(image, costmap, context, bt, cfg)?;
-    let size = (costmap.width, costmap.height);
+    let size = (costmap.width(), costmap.height());
     let grid = LatentGrid::covering(latents, size)?;
     let nodes = ContextNodes::of(context);
     let weights = soft_assignment(vae, &grid, &nodes, cfg)?;
     let levels = NodeLevels::of(costmap, &grid, &nodes, &weights);
     let delta = solve_levels(&nodes, &levels, bt, cfg)?;
     let costs = spread(costmap, &grid, &levels, &delta, guide, cfg);
-    Ok(Costmap {
-        width: size.0,
-        height: size.1,
-        costs,
-    })
+    Costmap::new(size.0, size.1, costs)
 }
 
 /// Checks the inputs; returns the colour guide (the image and the kernel width) when the
@@ -259,28 +255,20 @@ fn check_inputs<'a>(
             ))
         }
         (Some(sigma), Some(image)) => {
-            if image.dimensions() != (costmap.width, costmap.height) {
+            if image.dimensions() != (costmap.width(), costmap.height()) {
                 return Err(Error::Input(format!(
                     "the image is {}x{} but the costmap is {}x{}; refine a costmap of this image",
                     image.width(),
                     image.height(),
-                    costmap.width,
-                    costmap.height
+                    costmap.width(),
+                    costmap.height()
                 )));
             }
             Some((image, sigma))
         }
     };
     bt.validate()?;
-    let size = (costmap.width, costmap.height);
-    if costmap.costs.len() != (size.0 as usize) * (size.1 as usize) {
-        return Err(Error::Input(format!(
-            "the costmap has {} costs for {}x{} pixels",
-            costmap.costs.len(),
-            size.0,
-            size.1
-        )));
-    }
+    let size = (costmap.width(), costmap.height());
     if context.is_empty() {
         return Err(Error::Input(
             "the preference context is empty; give at least one pair".into(),
@@ -442,7 +430,7 @@ fn spread(
 ) -> Vec<f32> {
     let (n_cells, k) = (grid.w * grid.h, levels.levels.len());
     let node_weights = &levels.weights;
-    let (iw, ih) = (costmap.width as usize, costmap.height as usize);
+    let (iw, ih) = (costmap.width() as usize, costmap.height() as usize);
     let up = |f: &[f32]| upsample_latent_grid(f, grid.w, grid.h, iw, ih);
     let flatten = 1.0 - cfg.detail;
     if cfg.sharpen.is_some() || guide.is_some() {
@@ -461,7 +449,7 @@ fn spread(
         };
         let m: Vec<f32> = levels.levels.iter().map(|&v| v as f32).collect();
         return pixel_costs(
-            &costmap.costs,
+            costmap.costs(),
             &pixel_weights,
             &m,
             delta,
@@ -487,7 +475,7 @@ fn spread(
     if cfg.detail < 1.0 {
         let (weight, level) = (up(&cell_weight), up(&cell_level));
         costmap
-            .costs
+            .costs()
             .iter()
             .zip(&correction)
             .zip(weight.iter().zip(&level))
@@ -495,7 +483,7 @@ fn spread(
             .collect()
     } else {
         costmap
-            .costs
+            .costs()
             .iter()
             .zip(&correction)
             .map(|(c, d)| c + d)
@@ -666,13 +654,13 @@ fn distinct(v: &[u32]) -> Vec<u32> {
 
 /// Mean cost of each latent cell's pixels (cells at the border cover what the image has).
 fn cell_means(costmap: &Costmap, w: usize, h: usize) -> Vec<f32> {
-    let (iw, ih) = (costmap.width as usize, costmap.height as usize);
+    let (iw, ih) = (costmap.width() as usize, costmap.height() as usize);
     let mut sum = vec![0f64; w * h];
     let mut n = vec![0u32; w * h];
     for y in 0..ih {
         for x in 0..iw {
             let cell = (y / LATENT_STRIDE).min(h - 1) * w + (x / LATENT_STRIDE).min(w - 1);
-            sum[cell] += f64::from(costmap.costs[y * iw + x]);
+            sum[cell] += f64::from(costmap.costs()[y * iw + x]);
             n[cell] += 1;
         }
     }
@@ -727,6 +715,11 @@ mod tests {
     use candle_core::Device;
     use spacer_prefs::{Patch, ScaledPreference};
 
+    /// The cost at `(x, y)`, which the test knows is inside the costmap.
+    fn at(c: &Costmap, x: u32, y: u32) -> f32 {
+        c.get(x, y).expect("a cell of the costmap")
+    }
+
     #[test]
     fn cholesky_solves_a_small_system() {
         // [[4, 2], [2, 3]] x = [2, 5] -> x = [-0.5, 2].
@@ -758,11 +751,7 @@ mod tests {
         let costs = (0..16 * 32)
             .map(|i| if i % 32 < 16 { 0.4 } else { 0.5 })
             .collect();
-        let costmap = Costmap {
-            width: 32,
-            height: 16,
-            costs,
-        };
+        let costmap = Costmap::new(32, 16, costs).expect("costmap");
         (latents, costmap)
     }
 
@@ -792,7 +781,7 @@ mod tests {
         let g = bt.gap_from_strength_f64(0.8);
         // Two nodes: (2 + lambda) gap = 2 g + lambda * 0.1, and the sum of levels is kept.
         let want_gap = (2.0 * g + 0.1 * 0.1) / 2.1;
-        let (left, right) = (f64::from(out.get(2, 2)), f64::from(out.get(29, 13)));
+        let (left, right) = (f64::from(at(&out, 2, 2)), f64::from(at(&out, 29, 13)));
         assert!(
             (right - left - want_gap).abs() < 1e-4,
             "{left} {right} {want_gap}"
@@ -802,19 +791,20 @@ mod tests {
         let same = bt.strength_from_gap(0.1);
         let out =
             refine_costmap(None, &latents, &costmap, &context(same), &bt, &cfg).expect("valid");
-        for (a, b) in out.costs.iter().zip(&costmap.costs) {
+        for (a, b) in out.costs().iter().zip(costmap.costs()) {
             assert!((a - b).abs() < 1e-4, "{a} vs {b}");
         }
     }
 
     #[test]
     fn detail_zero_paints_the_levels_and_detail_one_keeps_the_variation() {
-        let (latents, mut costmap) = two_terrains(false);
+        let (latents, costmap) = two_terrains(false);
         // Stray pixels inside each half: +-0.2 on a checkerboard of 4x4 blocks.
-        for (i, c) in costmap.costs.iter_mut().enumerate() {
+        let costs = costmap.into_costs().into_iter().enumerate().map(|(i, c)| {
             let (x, y) = (i % 32, i / 32);
-            *c += if (x / 4 + y / 4) % 2 == 0 { 0.2 } else { -0.2 };
-        }
+            c + if (x / 4 + y / 4) % 2 == 0 { 0.2 } else { -0.2 }
+        });
+        let costmap = Costmap::new(32, 16, costs.collect()).expect("costmap");
         let bt = BradleyTerry::new(5.0).expect("valid");
         let open = RefineConfig {
             scale: 50.0,
@@ -839,12 +829,12 @@ mod tests {
         for y in 0..16 {
             for x in (0..10).chain(22..32) {
                 let want = if x < 16 { lo } else { hi };
-                let got = f64::from(painted.get(x, y));
+                let got = f64::from(at(&painted, x, y));
                 assert!((got - want).abs() < 1e-3, "({x}, {y}): {got} vs {want}");
             }
         }
         // ... while detail 1 keeps the checkerboard on top of the same levels.
-        let (a, b) = (f64::from(kept.get(2, 2)), f64::from(kept.get(6, 2)));
+        let (a, b) = (f64::from(at(&kept, 2, 2)), f64::from(at(&kept, 6, 2)));
         assert!(
             (a - lo - 0.2).abs() < 1e-3 && (b - lo + 0.2).abs() < 1e-3,
             "{a} {b}"
@@ -879,11 +869,11 @@ mod tests {
         for y in 0..16 {
             for x in 0..32 {
                 let want = if x < 16 { lo } else { hi };
-                let got = f64::from(painted.get(x, y));
+                let got = f64::from(at(&painted, x, y));
                 assert!((got - want).abs() < 1e-3, "({x}, {y}): {got} vs {want}");
             }
         }
-        let near = f64::from(blurred.get(15, 4));
+        let near = f64::from(at(&blurred, 15, 4));
         assert!(
             (near - lo).abs() > 0.02,
             "the grid's border pixel: {near} vs {lo}"
@@ -896,7 +886,7 @@ mod tests {
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(same), &bt, &kept).expect("valid");
-        for (a, b) in out.costs.iter().zip(&costmap.costs) {
+        for (a, b) in out.costs().iter().zip(costmap.costs()) {
             assert!((a - b).abs() < 1e-4, "{a} vs {b}");
         }
     }
@@ -914,12 +904,13 @@ mod tests {
 
     #[test]
     fn the_colour_guide_moves_the_painted_border_to_the_image_edge() {
-        let (latents, mut costmap) = two_terrains(false);
+        let (latents, _) = two_terrains(false);
         // The network's own border is blurred over 8 pixels, so the cost cannot place it.
-        for (i, c) in costmap.costs.iter_mut().enumerate() {
+        let costs = (0..32 * 16).map(|i| {
             let x = (i % 32) as f32;
-            *c = 0.4 + 0.1 * ((x - 12.0) / 8.0).clamp(0.0, 1.0);
-        }
+            0.4 + 0.1 * ((x - 12.0) / 8.0).clamp(0.0, 1.0)
+        });
+        let costmap = Costmap::new(32, 16, costs.collect()).expect("costmap");
         let bt = BradleyTerry::new(5.0).expect("valid");
         let guided = RefineConfig {
             scale: 50.0,
@@ -942,12 +933,12 @@ mod tests {
         .expect("valid");
         let g = bt.gap_from_strength_f64(0.8);
         // The gap is the asked one, pulled a little towards the network's own by lambda.
-        let (lo, hi) = (f64::from(out.get(0, 0)), f64::from(out.get(31, 15)));
+        let (lo, hi) = (f64::from(at(&out, 0, 0)), f64::from(at(&out, 31, 15)));
         assert!((hi - lo - g).abs() < 0.03, "{lo} {hi} {g}");
         for y in 0..16 {
             for x in 0..32 {
                 let want = if x < 16 { lo } else { hi };
-                let got = f64::from(out.get(x, y));
+                let got = f64::from(at(&out, x, y));
                 assert!((got - want).abs() < 1e-3, "({x}, {y}): {got} vs {want}");
             }
         }
@@ -958,7 +949,7 @@ mod tests {
         };
         let blurred =
             refine_costmap(None, &latents, &costmap, &context(0.8), &bt, &plain).expect("valid");
-        let near = f64::from(blurred.get(15, 4));
+        let near = f64::from(at(&blurred, 15, 4));
         assert!(
             (near - lo).abs() > 0.02,
             "the grid's border pixel: {near} vs {lo}"
@@ -996,15 +987,23 @@ mod tests {
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.9), &bt, &gated).expect("valid");
         // The third terrain's cell (bottom right, pixels 24..32 x 8..16) keeps its cost.
-        assert!((out.get(28, 12) - 0.5).abs() < 1e-3, "{}", out.get(28, 12));
-        assert!((out.get(20, 2) - 0.5).abs() > 0.05, "{}", out.get(20, 2));
+        assert!(
+            (at(&out, 28, 12) - 0.5).abs() < 1e-3,
+            "{}",
+            at(&out, 28, 12)
+        );
+        assert!((at(&out, 20, 2) - 0.5).abs() > 0.05, "{}", at(&out, 20, 2));
         let open = RefineConfig {
             gate: None,
             ..gated
         };
         let out =
             refine_costmap(None, &latents, &costmap, &context(0.9), &bt, &open).expect("valid");
-        assert!((out.get(28, 12) - 0.5).abs() > 0.01, "{}", out.get(28, 12));
+        assert!(
+            (at(&out, 28, 12) - 0.5).abs() > 0.01,
+            "{}",
+            at(&out, 28, 12)
+        );
     }
 
     #[test]
@@ -1035,11 +1034,7 @@ mod tests {
         for cfg in bad {
             assert!(refine_costmap(None, &latents, &costmap, &context(0.5), &bt, &cfg).is_err());
         }
-        let small = Costmap {
-            width: 16,
-            height: 16,
-            costs: vec![0.0; 256],
-        };
+        let small = Costmap::new(16, 16, vec![0.0; 256]).expect("costmap");
         let inside = PreferenceContext::new(vec![ScaledPreference::new(
             Patch::rect(0, 0, 8, 8),
             Patch::rect(8, 8, 8, 8),

@@ -10,7 +10,8 @@
 use image::RgbImage;
 use spacer_prefs::PreferenceContext;
 
-use crate::infer::{Costmap, Spacer};
+use crate::infer::Spacer;
+use crate::Costmap;
 use crate::{Error, Result};
 
 /// One element of the dihedral group of the square, as a pixel mapping.
@@ -132,16 +133,12 @@ impl Spacer {
         for &view in views {
             let batch = self.encode_context_viewed(image, ctx, view)?;
             let c = self.costmap_encoded(&view.apply(image), &batch)?;
-            for (s, v) in sum.iter_mut().zip(view.restore(&c.costs, w, h)) {
+            for (s, v) in sum.iter_mut().zip(view.restore(c.costs(), w, h)) {
                 *s += f64::from(v);
             }
         }
         let k = views.len() as f64;
-        Ok(Costmap {
-            width: w,
-            height: h,
-            costs: sum.into_iter().map(|s| (s / k) as f32).collect(),
-        })
+        Costmap::new(w, h, sum.into_iter().map(|s| (s / k) as f32).collect())
     }
 }
 

@@ -40,7 +40,7 @@ fn raising_a_strength_of_the_default_never_shrinks_that_gap() {
             // costmap's spread.
             let spread = |c: &Costmap| {
                 let (lo, hi) = c
-                    .costs
+                    .costs()
                     .iter()
                     .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
                         (a.min(v), b.max(v))

@@ -43,8 +43,8 @@ pub(crate) fn gap(c: &Costmap, labels: &[u32], p: &ScaledPreference) -> f64 {
     let (Some(a), Some(b)) = (p.preferred_terrain, p.other_terrain) else {
         panic!("held-out pairs carry terrain ids")
     };
-    let mp = mask_mean(&c.costs, labels, a).expect("preferred mask present");
-    let mo = mask_mean(&c.costs, labels, b).expect("other mask present");
+    let mp = mask_mean(c.costs(), labels, a).expect("preferred mask present");
+    let mo = mask_mean(c.costs(), labels, b).expect("other mask present");
     mo - mp
 }
 
@@ -165,7 +165,7 @@ fn the_context_refinement_brings_the_gaps_to_the_strengths() {
                 .expect("refined costmap")
         });
         for c in &outs {
-            assert_eq!((c.width, c.height), (raw.width, raw.height));
+            assert_eq!((c.width(), c.height()), (raw.width(), raw.height()));
         }
         for p in &scene.context.pairs {
             let want = bt.gap_from_strength_f64(f64::from(p.strength));
@@ -178,7 +178,7 @@ fn the_context_refinement_brings_the_gaps_to_the_strengths() {
             n += 1;
         }
         for (m, c) in maes.iter_mut().zip([&raw, &outs[1], &outs[2], &outs[3]]) {
-            let normalised = spacer_model::normalize_min_max(&c.costs, &scene.costmap);
+            let normalised = spacer_model::normalize_min_max(c.costs(), &scene.costmap);
             *m += spacer_model::mae(&normalised, &scene.costmap) / scenes.len() as f64;
         }
     }

@@ -547,7 +547,7 @@ pub fn evaluate_anchor(
             .iter()
             .filter_map(|p| Some((p.preferred_terrain?, p.other_terrain?, p.strength)))
             .collect();
-        acc.add_scene(&costmap.costs, &s.costmap, &labels, &pairs);
+        acc.add_scene(costmap.costs(), &s.costmap, &labels, &pairs);
     }
     Ok(acc.finish())
 }

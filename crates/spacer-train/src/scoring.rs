@@ -138,7 +138,7 @@ pub fn nearest_patch_reference(
             &bt,
         )?;
         acc.add_scene(
-            &costmap.costs,
+            costmap.costs(),
             &rec.costmap,
             &rec.labels,
             &rec.metric_pairs(),
@@ -205,7 +205,7 @@ pub fn evaluate_views(
         let s = dataset.get(i)?;
         let c = spacer.costmap_views(&s.image, &s.context, views)?;
         let rec = crate::latent_cache::scene_record(i, &s, 0);
-        acc.add_scene(&c.costs, &rec.costmap, &rec.labels, &rec.metric_pairs());
+        acc.add_scene(c.costs(), &rec.costmap, &rec.labels, &rec.metric_pairs());
     }
     Ok(acc.finish())
 }

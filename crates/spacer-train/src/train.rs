@@ -278,11 +278,7 @@ pub(crate) fn evaluate_inner(
             let pairs = rec.metric_pairs();
             acc.add_scene(&pred, &rec.costmap, &rec.labels, &pairs);
             if let (Some(cfg), Some(bt)) = (refine, &bt) {
-                let costmap = spacer_model::Costmap {
-                    width: rec.size.0,
-                    height: rec.size.1,
-                    costs: pred,
-                };
+                let costmap = spacer_model::Costmap::new(rec.size.0, rec.size.1, pred)?;
                 let latents = set.image_latents.get(i)?.unsqueeze(0)?;
                 let out = match (cfg.colour, images) {
                     (Some(_), Some(ds)) => {
@@ -306,7 +302,7 @@ pub(crate) fn evaluate_inner(
                         cfg,
                     )?,
                 };
-                refined.add_scene(&out.costs, &rec.costmap, &rec.labels, &pairs);
+                refined.add_scene(out.costs(), &rec.costmap, &rec.labels, &pairs);
             }
         }
     }

@@ -34,6 +34,11 @@ fn texture(name: &str, w: u32, h: u32) -> RgbImage {
     image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
 }
 
+/// The cost at `(x, y)`, which the test knows is inside the costmap.
+fn at(c: &Costmap, x: u32, y: u32) -> f32 {
+    c.get(x, y).expect("a cell of the costmap")
+}
+
 /// Left half one texture, right half another.
 fn two_terrain_image(w: u32, h: u32) -> RgbImage {
     let a = texture("grass_05.jpg", w, h);
@@ -64,21 +69,21 @@ fn costmaps_for_any_size_and_both_patch_kinds() {
     for (w, h) in [(45, 37), (64, 64), (100, 20)] {
         let img = two_terrain_image(w, h);
         let c = spacer.costmap(&img, &context(w, h)).expect("costmap");
-        assert_eq!((c.width, c.height), (w, h));
-        assert_eq!(c.costs.len(), (w * h) as usize);
-        assert!(c.costs.iter().all(|v| v.is_finite()));
+        assert_eq!((c.width(), c.height()), (w, h));
+        assert_eq!(c.costs().len(), (w * h) as usize);
+        assert!(c.costs().iter().all(|v| v.is_finite()));
         // The refined costmap: the same size, and the two halves' gap closer to the asked one.
         let r = spacer
             .costmap_refined(&img, &context(w, h), &RefineConfig::default())
             .expect("refined costmap");
-        assert_eq!((r.width, r.height), (w, h));
-        assert!(r.costs.iter().all(|v| v.is_finite()));
+        assert_eq!((r.width(), r.height()), (w, h));
+        assert!(r.costs().iter().all(|v| v.is_finite()));
         let halves = |c: &Costmap| {
             let mean = |left: bool| {
                 let v: Vec<f32> = (0..h)
                     .flat_map(|y| (0..w).map(move |x| (x, y)))
                     .filter(|&(x, _)| (x < w / 2) == left)
-                    .map(|(x, y)| c.get(x, y))
+                    .filter_map(|(x, y)| c.get(x, y))
                     .collect();
                 f64::from(v.iter().sum::<f32>()) / v.len() as f64
             };
@@ -121,13 +126,13 @@ fn costmaps_for_any_size_and_both_patch_kinds() {
     let refined = spacer
         .costmap_refined(&img, &files, &RefineConfig::default())
         .expect("refined with file patches");
-    assert!(refined.costs.iter().all(|v| v.is_finite()));
+    assert!(refined.costs().iter().all(|v| v.is_finite()));
     let a = spacer.costmap(&img, &files).expect("file patches");
     let b = spacer.costmap(&img, &rects).expect("rect patches");
     let worst = a
-        .costs
+        .costs()
         .iter()
-        .zip(&b.costs)
+        .zip(b.costs())
         .map(|(p, q)| (p - q).abs())
         .fold(0f32, f32::max);
     assert!(
@@ -156,19 +161,20 @@ fn costmaps_for_any_size_and_both_patch_kinds() {
     let all = spacer
         .costmap_views(&img, &ctx, View::first(8).expect("8 views"))
         .expect("eight views");
-    assert_eq!((all.width, all.height), (64, 32));
-    assert!(all.costs.iter().all(|v| v.is_finite()));
+    assert_eq!((all.width(), all.height()), (64, 32));
+    assert!(all.costs().iter().all(|v| v.is_finite()));
     let rot = spacer
         .costmap_views(&img, &ctx, &[View::Rot90])
         .expect("rotated view");
     let both = spacer
         .costmap_views(&img, &ctx, &[View::Identity, View::Rot90])
         .expect("two views");
-    for ((b, p), r) in both.costs.iter().zip(&plain.costs).zip(&rot.costs) {
+    for ((b, p), r) in both.costs().iter().zip(plain.costs()).zip(rot.costs()) {
         assert!((b - (p + r) / 2.0).abs() < 1e-5);
     }
     assert_ne!(
-        rot.costs, plain.costs,
+        rot.costs(),
+        plain.costs(),
         "a rotated view is a different input"
     );
     assert!(spacer.costmap_views(&img, &ctx, &[]).is_err());
@@ -189,13 +195,13 @@ fn multiscale_tiles_leave_no_seams() {
     let c = spacer
         .costmap_multiscale(&img, &ctx, &cfg)
         .expect("multiscale");
-    assert_eq!((c.width, c.height), (w, h));
+    assert_eq!((c.width(), c.height()), (w, h));
     // Jump between neighbouring rows, averaged along the row, excluding the terrain boundary
     // column band: at the tile boundaries of the 1/3 and 1/5 grids it must look like anywhere else.
     let row_jump = |y: u32| -> f64 {
         (0..w)
             .filter(|x| x.abs_diff(w / 2) > 8)
-            .map(|x| f64::from((c.get(x, y + 1) - c.get(x, y)).abs()))
+            .map(|x| f64::from((at(&c, x, y + 1) - at(&c, x, y)).abs()))
             .sum::<f64>()
             / f64::from(w - 17)
     };

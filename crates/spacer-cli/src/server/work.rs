@@ -16,7 +16,8 @@ use super::{lock, App};
 use crate::elicit::Elicitation;
 use crate::engine::{cell_to_pixel, pixel_to_cell, PlannedPath, Progress};
 use crate::render::{colorize, png_bytes_rgb, png_bytes_rgba, render_overlay, OverlayConfig};
-use crate::{CostRaster, Result};
+use crate::Result;
+use spacer_model::Costmap;
 
 pub(super) struct StoredImage {
     pub(super) image: RgbImage,
@@ -30,14 +31,14 @@ impl Weigh for StoredImage {
 }
 
 pub(super) struct StoredCostmap {
-    pub(super) raster: CostRaster,
+    pub(super) raster: Costmap,
     pub(super) image_id: u64,
     pub(super) png: Vec<u8>,
 }
 
 impl Weigh for StoredCostmap {
     fn bytes(&self) -> usize {
-        self.raster.costs.len() * std::mem::size_of::<f32>() + self.png.len()
+        std::mem::size_of_val(self.raster.costs()) + self.png.len()
     }
 }
 
@@ -79,7 +80,7 @@ fn gone(what: &str) -> JobError {
 /// under `bt`, the Bradley-Terry model of the method that made the costmap, so the operator
 /// sees how well the costmap follows the context on its own scale.
 pub(super) fn pair_report(
-    raster: &CostRaster,
+    raster: &Costmap,
     image_size: (u32, u32),
     context: &PreferenceContext,
     bt: &BradleyTerry,
@@ -138,8 +139,8 @@ fn compute_costmap(
     let id = app.new_id();
     let summary = json!({
         "costmap_id": id,
-        "width": raster.width,
-        "height": raster.height,
+        "width": raster.width(),
+        "height": raster.height(),
         "min_cost": lo,
         "max_cost": hi,
         "method": method.name(),
@@ -182,7 +183,7 @@ pub(super) fn spawn_costmap_job(
 
 fn plan_px(
     app: &App,
-    raster: &CostRaster,
+    raster: &Costmap,
     image_size: (u32, u32),
     start: (u32, u32),
     goal: (u32, u32),

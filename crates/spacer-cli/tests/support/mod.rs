@@ -269,11 +269,11 @@ impl spacer_cli::CostmapMethod for RampMethod {
         image: &image::RgbImage,
         _context: &spacer_prefs::PreferenceContext,
         _progress: &spacer_cli::Progress,
-    ) -> spacer_cli::Result<spacer_cli::CostRaster> {
+    ) -> spacer_cli::Result<spacer_model::Costmap> {
         std::thread::sleep(self.delay);
         let (w, h) = image.dimensions();
         let costs = (0..w * h).map(|i| (i % w) as f32 / w as f32).collect();
-        spacer_cli::CostRaster::new(w, h, costs)
+        Ok(spacer_model::Costmap::new(w, h, costs).expect("a ramp fills its grid"))
     }
 }
 

@@ -321,11 +321,7 @@ impl AnchorNet {
             height as usize,
             self.config.smooth_radius_px,
         );
-        Ok(Costmap {
-            width,
-            height,
-            costs,
-        })
+        Costmap::new(width, height, costs)
     }
 
     /// A patch's prototype: its mean feature over its rectangle, or over a patch file (encoded
