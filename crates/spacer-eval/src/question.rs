@@ -53,3 +53,19 @@ impl Question {
             .collect())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn questions_parse_in_run_order() {
+        assert_eq!(
+            Question::parse_list("runtimes,q1").expect("list"),
+            vec![Question::Q1, Question::Runtimes]
+        );
+        let e = Question::parse_list("q1,q4").expect_err("unknown");
+        assert!(e.to_string().contains("`q4`"));
+        assert!(Question::parse_list("").is_err());
+    }
+}
