@@ -166,7 +166,6 @@ fn score(
     Ok(data.score(&|image, latents, context| {
         net.costmap_from_latents(vae, image, latents, context, bt)
             .map(|c| c.into_costs())
-            .map_err(|e| e.to_string())
     })?)
 }
 
@@ -184,7 +183,6 @@ fn nearest_patch_score(
             bt,
         )
         .map(|c| c.into_costs())
-        .map_err(|e| e.to_string())
     })?)
 }
 

@@ -53,8 +53,10 @@ pub fn write_example(dir: &Path, cfg: &ExampleConfig) -> Result<Vec<PathBuf>> {
             cfg.seed, cfg.width, cfg.height
         ),
     };
-    let text = serde_json::to_string_pretty(&manifest)
-        .map_err(|e| Error::invalid("example.json", e.to_string()))?;
+    let text = serde_json::to_string_pretty(&manifest).map_err(|source| Error::Json {
+        what: "example.json",
+        source,
+    })?;
     write_atomic(&manifest_path, format!("{text}\n").as_bytes())?;
     Ok(vec![image_path, prefs_path, manifest_path])
 }
@@ -232,8 +234,10 @@ pub fn overlay_of(image: &image::RgbImage, run: &PlanRun) -> image::RgbImage {
 
 /// The path JSON's bytes, as [`write_path_json`] writes them.
 pub fn path_json_bytes(file: &PathFile) -> Result<Vec<u8>> {
-    let text = serde_json::to_string_pretty(file)
-        .map_err(|e| Error::invalid("path JSON", e.to_string()))?;
+    let text = serde_json::to_string_pretty(file).map_err(|source| Error::Json {
+        what: "path JSON",
+        source,
+    })?;
     Ok(format!("{text}\n").into_bytes())
 }
 

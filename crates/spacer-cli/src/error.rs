@@ -69,11 +69,46 @@ pub enum Error {
         /// What went wrong.
         message: String,
     },
-    /// The planner found no path or refused its input.
+    /// The planner found no path.
     #[error("planning: {message}")]
     Plan {
         /// What went wrong.
         message: String,
+    },
+    /// The planner refused the grid or the endpoints it was asked to plan on.
+    #[error("planning: {source}")]
+    Planner {
+        /// The underlying error.
+        #[from]
+        source: spacer_plan::Error,
+    },
+    /// spacer-plan refused an argument: the planner's settings, or a costmap's grid.
+    #[error("{field}: {source}")]
+    PlanSettings {
+        /// The argument or field.
+        field: &'static str,
+        /// The underlying error.
+        source: spacer_plan::Error,
+    },
+    /// A file's JSON could not be written.
+    #[error("{what}: {source}")]
+    Json {
+        /// Which file.
+        what: &'static str,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+    /// `spacer serve` could not start its runtime, its socket or its thread.
+    #[error("{field}: cannot {action}: {source}{hint}")]
+    Serve {
+        /// The argument or command the failure is about (`serve`, `--port`, `--bind`).
+        field: &'static str,
+        /// What could not be done.
+        action: String,
+        /// What to do about it (empty, or starting with `; `).
+        hint: &'static str,
+        /// The underlying error.
+        source: std::io::Error,
     },
 }
 

@@ -344,7 +344,10 @@ pub fn costmap_files(
             raster.costs().to_vec(),
             cfg.resolution_m,
         )
-        .map_err(|e| Error::invalid("costmap", e.to_string()))?;
+        .map_err(|source| Error::PlanSettings {
+            field: "costmap",
+            source,
+        })?;
         return Ok(vec![(path.to_path_buf(), grid.npy_bytes())]);
     }
     let name = path

@@ -34,7 +34,10 @@ impl LatticePlanner {
     pub fn check(&self) -> Result<()> {
         spacer_plan::Planner::new(&self.cfg)
             .map(|_| ())
-            .map_err(|e| Error::invalid("--headings / --cost-per-m", e.to_string()))
+            .map_err(|source| Error::PlanSettings {
+                field: "--headings / --cost-per-m",
+                source,
+            })
     }
 }
 
@@ -52,15 +55,12 @@ pub fn cost_grid(raster: &Costmap, cell_size_m: f64) -> Result<CostGrid> {
             }
         })
         .collect();
-    CostGrid::new(
+    Ok(CostGrid::new(
         raster.width() as usize,
         raster.height() as usize,
         costs,
         cell_size_m,
-    )
-    .map_err(|e| Error::Plan {
-        message: e.to_string(),
-    })
+    )?)
 }
 
 impl PathPlanner for LatticePlanner {
@@ -81,10 +81,7 @@ impl PathPlanner for LatticePlanner {
             (start.0 as usize, start.1 as usize),
             (goal.0 as usize, goal.1 as usize),
             &self.cfg,
-        )
-        .map_err(|e| Error::Plan {
-            message: e.to_string(),
-        })?;
+        )?;
         let path = match outcome {
             PlanOutcome::Found(path) => path,
             PlanOutcome::Unreachable(_) => {

@@ -24,11 +24,16 @@ pub fn nearest_colour_costmap(
     context: &PreferenceContext,
     bt: &BradleyTerry,
 ) -> Result<Vec<f32>> {
-    let fail = |reason: String| Error::Config(format!("nearest colour: {reason}"));
     context
         .validate(Some(image.dimensions()))
-        .map_err(|e| fail(e.to_string()))?;
-    let costs = spacer_model::patch_costs(context, bt).map_err(|e| fail(e.to_string()))?;
+        .map_err(|source| Error::Prefs {
+            what: "nearest colour",
+            source,
+        })?;
+    let costs = spacer_model::patch_costs(context, bt).map_err(|source| Error::Model {
+        what: "nearest colour",
+        source,
+    })?;
     let mut means = Vec::with_capacity(costs.patches.len());
     for patch in &costs.patches {
         means.push(patch_mean_rgb(image, patch)?);

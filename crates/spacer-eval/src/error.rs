@@ -71,18 +71,42 @@ pub enum Error {
         reason: String,
     },
     /// A costmap method failed.
-    #[error("method {method} failed on {image}: {reason}")]
+    #[error("method {method} failed on {image}: {source}")]
     Method {
         /// The method's name.
         method: String,
         /// The image it ran on.
         image: String,
         /// What went wrong.
-        reason: String,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// A preference setting's class costs could not be inferred.
+    #[error("preference setting {setting}: {source}")]
+    SettingCosts {
+        /// Which setting.
+        setting: String,
+        /// What went wrong.
+        source: Box<Error>,
+    },
+    /// spacer-prefs refused a context or a scale.
+    #[error("{what}: {source}")]
+    Prefs {
+        /// What was being checked.
+        what: &'static str,
+        /// The underlying error.
+        source: spacer_prefs::Error,
+    },
+    /// A costmap model of spacer-model failed.
+    #[error("{what}: {source}")]
+    Model {
+        /// What was being done.
+        what: &'static str,
+        /// The underlying error.
+        source: spacer_model::Error,
     },
     /// The planner failed.
     #[error("planning failed: {0}")]
-    Plan(String),
+    Plan(#[from] spacer_plan::Error),
     /// A tensor operation failed.
     #[error("tensor operation failed: {0}")]
     Candle(#[from] candle_core::Error),

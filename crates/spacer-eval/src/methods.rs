@@ -192,7 +192,6 @@ impl MethodSet<'_> {
     /// network pass; each is charged the full time.
     pub fn run(&self, q: &Query<'_>, methods: &[MethodId]) -> Result<Vec<MethodOutput>> {
         let (w, h) = q.image.image.dimensions();
-        let fail = |m: MethodId, e: String| method_error(m, q, e);
         let ctx = to_preference_context(q.context)?;
         let mut out = Vec::with_capacity(methods.len());
         let mut seg_cache: Option<(Vec<f32>, Vec<f32>, f64)> = None;
@@ -207,14 +206,14 @@ impl MethodSet<'_> {
                     let ctx = to_preference_context(&q.context.with_uniform_strength(1.0))?;
                     spacer
                         .costmap(&q.image.image, &ctx)
-                        .map_err(|e| fail(m, e.to_string()))?
+                        .map_err(|e| method_error(m, q, e))?
                         .into_costs()
                 }
                 MethodId::Spacer => {
                     let Some(anchor) = self.anchor else { continue };
                     anchor
                         .costmap_from_latents(self.vae, &q.image.image, q.latents, &ctx, &self.bt)
-                        .map_err(|e| fail(m, e.to_string()))?
+                        .map_err(|e| method_error(m, q, e))?
                         .into_costs()
                 }
                 MethodId::SpacerPaper | MethodId::SpacerRefined => {
@@ -228,11 +227,11 @@ impl MethodSet<'_> {
                     &ctx,
                     &self.bt,
                 )
-                .map_err(|e| fail(m, e.to_string()))?
+                .map_err(|e| method_error(m, q, e))?
                 .into_costs(),
                 MethodId::NearestColour => {
                     crate::baselines::nearest_colour_costmap(&q.image.image, &ctx, &self.bt)
-                        .map_err(|e| fail(m, e.to_string()))?
+                        .map_err(|e| method_error(m, q, e))?
                 }
                 MethodId::SegWeighted | MethodId::SegArgmax => {
                     out.extend(self.seg_output(m, q, t0, &mut seg_cache)?);
@@ -240,8 +239,9 @@ impl MethodSet<'_> {
                 }
             };
             if costs.len() != (w * h) as usize {
-                return Err(fail(
+                return Err(method_error(
                     m,
+                    q,
                     format!("costmap has {} values for a {w}x{h} image", costs.len()),
                 ));
             }
@@ -264,14 +264,13 @@ impl MethodSet<'_> {
         t0: Instant,
         cache: &mut Option<(spacer_model::Costmap, f64)>,
     ) -> Result<Option<MethodOutput>> {
-        let fail = |m: MethodId, e: String| method_error(m, q, e);
         let Some(spacer) = self.spacer else {
             return Ok(None);
         };
         if cache.is_none() {
             let c = spacer
                 .costmap(&q.image.image, ctx)
-                .map_err(|e| fail(m, e.to_string()))?;
+                .map_err(|e| method_error(m, q, e))?;
             *cache = Some((c, t0.elapsed().as_secs_f64()));
         }
         let Some((costmap, spacer_s)) = cache.as_ref() else {
@@ -294,7 +293,7 @@ impl MethodSet<'_> {
             &self.bt,
             &self.refine,
         )
-        .map_err(|e| fail(m, e.to_string()))?;
+        .map_err(|e| method_error(m, q, e))?;
         Ok(Some(MethodOutput {
             method: m,
             costs: refined.into_costs(),
@@ -344,11 +343,15 @@ impl MethodSet<'_> {
 }
 
 /// The error of method `m` on query `q`.
-fn method_error(m: MethodId, q: &Query<'_>, reason: String) -> Error {
+fn method_error(
+    m: MethodId,
+    q: &Query<'_>,
+    source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+) -> Error {
     Error::Method {
         method: m.label().to_string(),
         image: q.image.stem.clone(),
-        reason,
+        source: source.into(),
     }
 }
 

@@ -7,7 +7,7 @@ use spacer_plan::{
     hausdorff, rasterize_path, regrets, CostGrid, PlanOutcome, Planner, PlannerConfig,
 };
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::raster::downsample_mean;
 
 /// How deployments are set up.
@@ -67,7 +67,7 @@ impl PlanSetup {
 pub fn planning_grid(costs: &[f32], w: usize, h: usize, pw: usize, ph: usize) -> Result<CostGrid> {
     let small = downsample_mean(costs, w, h, pw, ph);
     let small: Vec<f32> = small.into_iter().map(|c| c.max(0.0)).collect();
-    CostGrid::new(pw, ph, small, 1.0).map_err(|e| Error::Plan(e.to_string()))
+    Ok(CostGrid::new(pw, ph, small, 1.0)?)
 }
 
 /// Seeded start/goal pairs among `valid` planning cells, at least `min_dist` cells apart. Fewer
@@ -125,9 +125,7 @@ pub fn plan_ground_truth(
     goal: (usize, usize),
 ) -> Result<Option<TimedPath>> {
     let t0 = std::time::Instant::now();
-    let outcome = planner
-        .plan(gt, start, goal)
-        .map_err(|e| Error::Plan(e.to_string()))?;
+    let outcome = planner.plan(gt, start, goal)?;
     Ok(match outcome {
         PlanOutcome::Found(p) => Some((p.cells, t0.elapsed().as_secs_f64())),
         PlanOutcome::Unreachable(_) => None,
@@ -145,17 +143,13 @@ pub fn evaluate_method(
     cost_per_cell: f64,
 ) -> Result<Option<DeploymentMetrics>> {
     let t0 = std::time::Instant::now();
-    let outcome = planner
-        .plan(predicted, start, goal)
-        .map_err(|e| Error::Plan(e.to_string()))?;
+    let outcome = planner.plan(predicted, start, goal)?;
     let plan_seconds = t0.elapsed().as_secs_f64();
     let PlanOutcome::Found(path) = outcome else {
         return Ok(None);
     };
-    let h = hausdorff(&rasterize_path(&path.cells), &rasterize_path(gt_path))
-        .map_err(|e| Error::Plan(e.to_string()))?;
-    let r = regrets(gt, predicted, gt_path, &path.cells, cost_per_cell)
-        .map_err(|e| Error::Plan(e.to_string()))?;
+    let h = hausdorff(&rasterize_path(&path.cells), &rasterize_path(gt_path))?;
+    let r = regrets(gt, predicted, gt_path, &path.cells, cost_per_cell)?;
     Ok(Some(DeploymentMetrics {
         hausdorff_cells: h.symmetric,
         rho_star: r.rho_star,

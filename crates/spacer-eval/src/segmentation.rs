@@ -165,7 +165,7 @@ pub(crate) fn encode_image(vae: &TinyAutoencoder, image: &image::RgbImage) -> Re
     spacer_model::encode_image(vae, image).map_err(|e| Error::Method {
         method: "frozen encoder".into(),
         image: format!("{}x{}", image.width(), image.height()),
-        reason: e.to_string(),
+        source: Box::new(e),
     })
 }
 

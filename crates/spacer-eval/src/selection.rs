@@ -170,7 +170,7 @@ impl SelectionScore {
 /// A costmap method as selection calls it: image, its frozen latents, the context; returns the
 /// raw costmap at the image's size, row-major.
 pub type SelectionMethod<'a> =
-    dyn Fn(&RgbImage, &Tensor, &PreferenceContext) -> std::result::Result<Vec<f32>, String> + 'a;
+    dyn Fn(&RgbImage, &Tensor, &PreferenceContext) -> spacer_model::Result<Vec<f32>> + 'a;
 
 impl SelectionData {
     /// Loads every set under `root` (each with its `preferences.json`), encodes each image once
@@ -256,7 +256,7 @@ impl SelectionData {
                     method(&img.image, latents, &case.context).map_err(|e| Error::Method {
                         method: "selection".into(),
                         image: img.stem.clone(),
-                        reason: e,
+                        source: Box::new(e),
                     })?;
                 let norm = normalize_min_max(&pred, &case.gt);
                 let m = mae_by_class(&norm, &case.gt, &img.labels).total;

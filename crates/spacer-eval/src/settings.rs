@@ -146,8 +146,12 @@ impl PreferenceSetting {
             .enumerate()
             .map(|(i, &s)| (i as u32, i as u32 + 1, s))
             .collect();
-        let raw = prefs_bridge::infer_terrain_costs(&pairs, class_ids.len(), bt)
-            .map_err(|e| bad(e.to_string()))?;
+        let raw = prefs_bridge::infer_terrain_costs(&pairs, class_ids.len(), bt).map_err(|e| {
+            Error::SettingCosts {
+                setting: self.label.clone(),
+                source: Box::new(e),
+            }
+        })?;
         let min = raw.iter().cloned().fold(f64::INFINITY, f64::min);
         let max = raw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let range = max - min;

@@ -232,7 +232,6 @@ fn selection_scores_methods_on_fixed_and_random_orderings() {
                 &bt,
             )
             .map(|c| c.into_costs())
-            .map_err(|e| e.to_string())
         })
         .expect("nearest patch");
     let constant = data

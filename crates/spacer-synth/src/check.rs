@@ -99,8 +99,13 @@ fn check_sample(dir: &Path, index: usize, bt: BradleyTerry) -> std::result::Resu
         .zip(&area)
         .map(|(s, &a)| (s / a as f64) as f32)
         .collect();
-    let context = PreferenceContext::load(sample_path(dir, index, "context.json"), Some((w, h)))
-        .map_err(|e| fail("context.json", e.to_string()))?;
+    let context_path = sample_path(dir, index, "context.json");
+    let context =
+        PreferenceContext::load(&context_path, Some((w, h))).map_err(|e| Error::CorruptFile {
+            index,
+            path: context_path.clone(),
+            source: Box::new(e),
+        })?;
     let mut one = One {
         pairs: context.len(),
         len: context.len(),

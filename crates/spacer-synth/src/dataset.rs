@@ -253,11 +253,25 @@ impl Dataset {
         }
     }
 
+    /// Sample `index`'s file `part` cannot be read or parsed: `source` says why.
+    fn corrupt_file(
+        &self,
+        index: usize,
+        part: &str,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Error {
+        Error::CorruptFile {
+            index,
+            path: sample_path(&self.dir, index, part),
+            source: Box::new(source),
+        }
+    }
+
     /// Sample `index`'s meta file, checked against its index and its region count.
     fn read_meta(&self, index: usize) -> Result<SampleMeta> {
         let meta_path = sample_path(&self.dir, index, "meta.json");
         let meta: SampleMeta =
-            read_json(&meta_path).map_err(|e| self.corrupt(index, "meta.json", e.to_string()))?;
+            read_json(&meta_path).map_err(|e| self.corrupt_file(index, "meta.json", e))?;
         let k = meta.costs_by_label.len();
         if meta.index != index || k == 0 || meta.kinds_by_label.len() != k {
             return Err(self.corrupt(
@@ -352,7 +366,7 @@ impl Dataset {
         let text = std::fs::read_to_string(&context_path)
             .map_err(|e| corrupt(format!("cannot read: {e}")))?;
         let mut context = PreferenceContext::from_json_str(&text, Some((size, size)))
-            .map_err(|e| corrupt(e.to_string()))?;
+            .map_err(|e| self.corrupt_file(index, "context.json", e))?;
         for (p, pair) in context.pairs.iter_mut().enumerate() {
             for terrain in [pair.preferred_terrain, pair.other_terrain] {
                 match terrain {

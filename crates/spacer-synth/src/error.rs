@@ -146,6 +146,16 @@ pub enum Error {
         /// What is wrong.
         reason: String,
     },
+    /// A sample's file on disk cannot be read or parsed.
+    #[error("sample {index} is corrupt ({}): {source}; regenerate it by deleting its files and rerunning `cargo xtask synth`", path.display())]
+    CorruptFile {
+        /// The sample index.
+        index: usize,
+        /// The offending file.
+        path: PathBuf,
+        /// Why it cannot be read: the reader's or spacer-prefs' error.
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }
 
 /// The crate's result type.

@@ -120,9 +120,7 @@ impl AnchorTrainConfig {
             )));
         }
         self.anchor.validate()?;
-        self.synth
-            .validate()
-            .map_err(|e| Error::Config(e.to_string()))?;
+        self.synth.validate()?;
         let positive = [
             ("scenes", self.scenes),
             ("pixels_per_scene", self.pixels_per_scene),

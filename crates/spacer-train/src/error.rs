@@ -40,6 +40,9 @@ pub enum Error {
     /// A configuration value is invalid.
     #[error("invalid config: {0}")]
     Config(String),
+    /// The Bradley-Terry scale of a training config is invalid.
+    #[error("invalid config: {0}")]
+    Scale(#[source] spacer_prefs::Error),
     /// A SPACER checkpoint directory is incomplete or inconsistent.
     #[error("bad checkpoint {}: {reason}", path.display())]
     Checkpoint {

@@ -321,7 +321,7 @@ pub(crate) fn loss_config(cfg: &TrainConfig, beta: f32, lambda: f64) -> Result<L
         mode: cfg.loss,
         lambda,
         delta: cfg.huber_delta,
-        bradley_terry: BradleyTerry::new(beta).map_err(|e| Error::Config(e.to_string()))?,
+        bradley_terry: BradleyTerry::new(beta).map_err(Error::Scale)?,
         latent_weight: cfg.latent_weight,
         normalised_weight: cfg.normalised_weight,
     })

@@ -52,8 +52,8 @@ impl From<Error> for HttpError {
             Error::Io { .. } => 404,
             Error::ImageTooLarge { .. } => 413,
             Error::Image { .. } => 415,
-            Error::Prefs { .. } | Error::Invalid { .. } => 400,
-            Error::Costmap { .. } | Error::Plan { .. } => 422,
+            Error::Prefs { .. } | Error::Invalid { .. } | Error::PlanSettings { .. } => 400,
+            Error::Costmap { .. } | Error::Plan { .. } | Error::Planner { .. } => 422,
             // The server's own installation lacks something: not the request's fault.
             _ => 500,
         };

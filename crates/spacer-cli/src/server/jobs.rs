@@ -16,12 +16,14 @@ pub(super) enum JobError {
     /// The job's inputs are gone: it was not run.
     Cancelled(String),
     /// The work failed.
-    Failed(String),
+    Failed(crate::Error),
+    /// The job did not run to its end: the server shut down, or the work panicked.
+    Aborted(&'static str),
 }
 
 impl From<crate::Error> for JobError {
     fn from(e: crate::Error) -> Self {
-        Self::Failed(e.to_string())
+        Self::Failed(e)
     }
 }
 
@@ -59,7 +61,8 @@ impl Job {
     fn finish(&self, outcome: Result<Value, JobError>) {
         let state = match outcome {
             Ok(value) => JobState::Done(value),
-            Err(JobError::Failed(e)) => JobState::Failed(e),
+            Err(JobError::Failed(e)) => JobState::Failed(e.to_string()),
+            Err(JobError::Aborted(why)) => JobState::Failed(why.to_string()),
             Err(JobError::Cancelled(why)) => {
                 JobState::Failed(format!("cancelled before it ran: {why}"))
             }
@@ -140,7 +143,7 @@ impl JobQueue {
         let waiting: Vec<u64> = q.waiting.drain(..).map(|(id, _)| id).collect();
         for id in waiting {
             if let Some(job) = q.jobs.get(&id) {
-                job.finish(Err(JobError::Failed("the server is shutting down".into())));
+                job.finish(Err(JobError::Aborted("the server is shutting down")));
             }
         }
         ready.notify_all();
@@ -197,8 +200,8 @@ pub(super) fn spawn_worker(jobs: &JobQueue) {
                 let outcome =
                     std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(&job.progress)))
                         .unwrap_or_else(|_| {
-                            Err(JobError::Failed(
-                                "internal error in the job; try again or report it".into(),
+                            Err(JobError::Aborted(
+                                "internal error in the job; try again or report it",
                             ))
                         });
                 job.finish(outcome);

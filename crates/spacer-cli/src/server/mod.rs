@@ -234,19 +234,27 @@ pub fn start_server(cfg: ServeConfig, engine: Engine) -> Result<ServerHandle> {
         .thread_name("spacer-http")
         .enable_all()
         .build()
-        .map_err(|e| Error::invalid("serve", format!("cannot start the HTTP runtime: {e}")))?;
+        .map_err(|source| Error::Serve {
+            field: "serve",
+            action: "start the HTTP runtime".into(),
+            hint: "",
+            source,
+        })?;
     let requested = SocketAddr::new(cfg.bind, cfg.port);
     let listener = runtime
         .block_on(tokio::net::TcpListener::bind(requested))
-        .map_err(|e| {
-            Error::invalid(
-                "--port",
-                format!("cannot listen on {requested}: {e}; pick another port with --port"),
-            )
+        .map_err(|source| Error::Serve {
+            field: "--port",
+            action: format!("listen on {requested}"),
+            hint: "; pick another port with --port",
+            source,
         })?;
-    let addr = listener
-        .local_addr()
-        .map_err(|e| Error::invalid("--bind", format!("the server has no address: {e}")))?;
+    let addr = listener.local_addr().map_err(|source| Error::Serve {
+        field: "--bind",
+        action: "read the server's address".into(),
+        hint: "",
+        source,
+    })?;
     let hosts = AllowedHosts::new(addr, &cfg.allow_hosts)?;
     let jobs = JobQueue::new(cfg.limits.job_queue_depth, cfg.limits.finished_jobs_kept);
     let app = Arc::new(App {
@@ -266,7 +274,12 @@ pub fn start_server(cfg: ServeConfig, engine: Engine) -> Result<ServerHandle> {
     let thread = std::thread::Builder::new()
         .name("spacer-serve".into())
         .spawn(move || runtime.block_on(http::serve(listener, app_http, stop_rx)))
-        .map_err(|e| Error::invalid("serve", format!("cannot start the server thread: {e}")))?;
+        .map_err(|source| Error::Serve {
+            field: "serve",
+            action: "start the server thread".into(),
+            hint: "",
+            source,
+        })?;
     tracing::info!("spacer serve: listening on http://{addr}");
     Ok(ServerHandle {
         addr,

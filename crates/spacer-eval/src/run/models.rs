@@ -62,7 +62,10 @@ pub(super) fn load_models(cfg: &EvalConfig, requested: &[MethodId]) -> Result<Mo
         Some(s) => s.config().beta,
         None => synth_beta(&cfg.synth_data),
     };
-    let bt = BradleyTerry::new(beta).map_err(|e| Error::Config(e.to_string()))?;
+    let bt = BradleyTerry::new(beta).map_err(|source| Error::Prefs {
+        what: "the run's Bradley-Terry scale (the checkpoint's beta, else the synthetic data's)",
+        source,
+    })?;
 
     let t_seg = Instant::now();
     let seg_wanted = requested.iter().any(|m| m.needs_segmentation())

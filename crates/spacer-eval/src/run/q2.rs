@@ -6,7 +6,7 @@ use spacer_model::normalize_min_max;
 
 use super::shared::{rng_for, run_methods, Inputs, Prepared, Timer};
 use crate::clicks::ContextLength;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::methods::MethodId;
 use crate::metrics::gt_costmap;
 use crate::planning::{evaluate_method, plan_ground_truth, planning_grid, sample_endpoints};
@@ -53,8 +53,7 @@ pub(super) fn run_q2(
     let mut q2 = Vec::new();
     let mut cases: Vec<QualitativeCase> = Vec::new();
     let planner_cfg = cfg.plan.planner_config();
-    let mut planner =
-        spacer_plan::Planner::new(&planner_cfg).map_err(|e| Error::Plan(e.to_string()))?;
+    let mut planner = spacer_plan::Planner::new(&planner_cfg)?;
     let q2_envs: Vec<_> = inputs
         .sets
         .iter()
