@@ -16,7 +16,7 @@ use spacer_model::Costmap;
 /// The example's description file, `example.json`, beside its image and context.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct ExampleManifest {
+pub(crate) struct ExampleManifest {
     /// Format version (1).
     pub version: u32,
     /// The image, relative to the manifest.
@@ -62,7 +62,7 @@ pub fn write_example(dir: &Path, cfg: &ExampleConfig) -> Result<Vec<PathBuf>> {
 }
 
 /// Reads an `example.json`.
-pub fn load_manifest(path: &Path) -> Result<ExampleManifest> {
+pub(crate) fn load_manifest(path: &Path) -> Result<ExampleManifest> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
     let manifest: ExampleManifest = serde_json::from_str(&text).map_err(|e| {
         Error::invalid(
@@ -232,7 +232,7 @@ pub fn overlay_of(image: &image::RgbImage, run: &PlanRun) -> image::RgbImage {
     )
 }
 
-/// The path JSON's bytes, as [`write_path_json`] writes them.
+/// The path JSON's bytes (format version 1, `docs/CLI.md`), pretty-printed with a final newline.
 pub fn path_json_bytes(file: &PathFile) -> Result<Vec<u8>> {
     let text = serde_json::to_string_pretty(file).map_err(|source| Error::Json {
         what: "path JSON",
@@ -242,7 +242,7 @@ pub fn path_json_bytes(file: &PathFile) -> Result<Vec<u8>> {
 }
 
 /// Writes the path JSON atomically.
-pub fn write_path_json(path: &Path, file: &PathFile) -> Result<()> {
+pub(crate) fn write_path_json(path: &Path, file: &PathFile) -> Result<()> {
     write_atomic(path, &path_json_bytes(file)?)
 }
 

@@ -88,7 +88,7 @@ impl Elicitation {
     }
 
     /// Whether every round has been answered.
-    pub fn is_done(&self) -> bool {
+    pub(crate) fn is_done(&self) -> bool {
         self.round >= self.total_rounds()
     }
 
@@ -98,12 +98,12 @@ impl Elicitation {
     }
 
     /// The strength interval of each pair.
-    pub fn intervals(&self) -> &[(f32, f32)] {
+    pub(crate) fn intervals(&self) -> &[(f32, f32)] {
         &self.intervals
     }
 
     /// The answered rounds.
-    pub fn history(&self) -> &[Pick] {
+    pub(crate) fn history(&self) -> &[Pick] {
         &self.history
     }
 

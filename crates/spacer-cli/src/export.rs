@@ -6,10 +6,8 @@ use std::path::{Path, PathBuf};
 use crate::{Error, Result};
 use spacer_model::Costmap;
 
-/// Nav2 `costmap_2d` cost of free space.
-pub const NAV2_FREE: u8 = 0;
 /// Largest Nav2 cost a graded (non-obstacle) cell gets.
-pub const NAV2_MAX_GRADED: u8 = 252;
+pub(crate) const NAV2_MAX_GRADED: u8 = 252;
 /// Nav2 cost of a cell inside the robot's inscribed radius of an obstacle.
 pub const NAV2_INSCRIBED: u8 = 253;
 /// Nav2 cost of an obstacle.
@@ -19,7 +17,7 @@ pub const NAV2_UNKNOWN: u8 = 255;
 
 /// The file formats a costmap can be written in, chosen by the output's extension.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ExportFormat {
+pub(crate) enum ExportFormat {
     /// `.png`: 16-bit grayscale PNG (cost 0 -> 0, cost 1 -> 65535), or 8-bit with `--nav2`.
     Png,
     /// `.npy`: NumPy array, `float32` (height, width), or `uint8` with `--nav2`.
@@ -30,7 +28,7 @@ pub enum ExportFormat {
 
 impl ExportFormat {
     /// The format for `path`'s extension.
-    pub fn from_path(path: &Path) -> Result<Self> {
+    pub(crate) fn from_path(path: &Path) -> Result<Self> {
         let ext = path
             .extension()
             .and_then(|e| e.to_str())
@@ -164,7 +162,7 @@ pub fn nav2_costs(raster: &Costmap, cfg: &ExportConfig) -> Result<Vec<u8>> {
 
 /// ROS `map_server` occupancy in percent for each cell (`None` = unknown): lethal 100,
 /// otherwise `round(clamp(cost, 0, 1) * 100)`.
-pub fn occupancy_percent(raster: &Costmap, cfg: &ExportConfig) -> Vec<Option<u8>> {
+pub(crate) fn occupancy_percent(raster: &Costmap, cfg: &ExportConfig) -> Vec<Option<u8>> {
     raster
         .costs()
         .iter()
@@ -247,7 +245,7 @@ fn npy_bytes(descr: &str, height: u32, width: u32, data: &[u8]) -> Vec<u8> {
 }
 
 /// `.npy` bytes of the costs as little-endian `float32`, shape `(height, width)`.
-pub fn npy_f32_bytes(raster: &Costmap) -> Vec<u8> {
+pub(crate) fn npy_f32_bytes(raster: &Costmap) -> Vec<u8> {
     let data: Vec<u8> = raster
         .costs()
         .iter()
@@ -257,19 +255,19 @@ pub fn npy_f32_bytes(raster: &Costmap) -> Vec<u8> {
 }
 
 /// `.npy` bytes of `uint8` values, shape `(height, width)`.
-pub fn npy_u8_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
+pub(crate) fn npy_u8_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
     npy_bytes("|u1", height, width, values)
 }
 
 /// Binary PGM (P5, maxval 255) bytes; row 0 is the top row, as map_server expects.
-pub fn pgm_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
+pub(crate) fn pgm_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
     let mut out = format!("P5\n{width} {height}\n255\n").into_bytes();
     out.extend_from_slice(values);
     out
 }
 
 /// The map_server YAML for a PGM written by [`write_costmap`] (mode `scale`, see `docs/CLI.md`).
-pub fn map_server_yaml(image_file_name: &str, cfg: &ExportConfig) -> String {
+pub(crate) fn map_server_yaml(image_file_name: &str, cfg: &ExportConfig) -> String {
     format!(
         "# ROS map_server map written by `spacer costmap`.\n\
          # Occupancy = 100 * cost (costs clamped to [0, 1]); see docs/CLI.md.\n\
@@ -369,8 +367,8 @@ pub fn costmap_files(
         .collect())
 }
 
-/// Checks output paths before any work: each names a known format ([`ExportFormat`]) and no
-/// two name the same file.
+/// Checks output paths before any work: each names a known format (`.png`, `.npy` or `.pgm`)
+/// and no two name the same file.
 pub fn check_outputs(paths: &[PathBuf]) -> Result<()> {
     let mut seen = std::collections::BTreeSet::new();
     for path in paths {
@@ -391,7 +389,7 @@ pub fn check_outputs(paths: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
-/// Writes the costmap to `path` in the format its extension names (see [`ExportFormat`]),
+/// Writes the costmap to `path` in the format its extension names (`.png`, `.npy`, `.pgm`),
 /// atomically; returns every file written (a `.pgm` also writes a `.yaml` beside it unless
 /// `cfg.nav2`).
 pub fn write_costmap(path: &Path, raster: &Costmap, cfg: &ExportConfig) -> Result<Vec<PathBuf>> {
@@ -435,7 +433,7 @@ pub fn write_all_atomic(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
 /// One export file in memory, for a download: `file_name` is `NAME.png`, `NAME.npy`, `NAME.pgm`
 /// or `NAME.yaml` (the map_server YAML that goes with `NAME.pgm`). Returns the content type and
 /// the bytes.
-pub fn write_costmap_bytes(
+pub(crate) fn write_costmap_bytes(
     file_name: &str,
     raster: &Costmap,
     cfg: &ExportConfig,

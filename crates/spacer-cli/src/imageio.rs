@@ -12,13 +12,13 @@ use crate::engine::{check_dimensions, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE};
 use crate::{Error, Result};
 
 /// Largest image file read from disk (`--image`, `open` in the server), in bytes (64 MiB).
-pub const MAX_IMAGE_FILE_BYTES: u64 = 64 * 1024 * 1024;
+pub(crate) const MAX_IMAGE_FILE_BYTES: u64 = 64 * 1024 * 1024;
 /// Largest preference context file read from disk (`--prefs`), in bytes (1 MiB).
-pub const MAX_PREFS_FILE_BYTES: u64 = 1024 * 1024;
+pub(crate) const MAX_PREFS_FILE_BYTES: u64 = 1024 * 1024;
 
 /// Reads a whole file of at most `limit` bytes; a larger one (or an endless one such as
 /// `/dev/zero`) is an error that says so, read no further than the limit.
-pub fn read_file_limited(path: &Path, limit: u64, what: &str) -> Result<Vec<u8>> {
+pub(crate) fn read_file_limited(path: &Path, limit: u64, what: &str) -> Result<Vec<u8>> {
     let file = std::fs::File::open(path).map_err(|e| Error::io("open", path, e))?;
     let mut bytes = Vec::new();
     file.take(limit.saturating_add(1))
@@ -37,8 +37,8 @@ pub fn read_file_limited(path: &Path, limit: u64, what: &str) -> Result<Vec<u8>>
     Ok(bytes)
 }
 
-/// Reads and validates a preference context file (at most [`MAX_PREFS_FILE_BYTES`]) for an
-/// image of `image_size` pixels.
+/// Reads and validates a preference context file (at most 1 MiB) for an image of `image_size`
+/// pixels.
 pub fn load_context(path: &Path, image_size: Option<(u32, u32)>) -> Result<PreferenceContext> {
     let bytes = read_file_limited(path, MAX_PREFS_FILE_BYTES, "the preference context")?;
     let text = std::str::from_utf8(&bytes).map_err(|_| {
@@ -50,7 +50,7 @@ pub fn load_context(path: &Path, image_size: Option<(u32, u32)>) -> Result<Prefe
     Ok(PreferenceContext::from_json_str(text, image_size)?)
 }
 
-/// Reads and decodes an image file of at most [`MAX_IMAGE_FILE_BYTES`] (see [`decode_image`]).
+/// Reads and decodes an image file of at most 64 MiB (see [`decode_image`]).
 pub fn load_image(path: &Path) -> Result<RgbImage> {
     let bytes = read_file_limited(path, MAX_IMAGE_FILE_BYTES, "the image")?;
     decode_image(&bytes, &path.display().to_string())

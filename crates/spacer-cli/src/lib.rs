@@ -16,8 +16,8 @@ mod render;
 mod server;
 
 pub use demo::{
-    default_example_manifest, load_manifest, overlay_of, path_json_bytes, plan_on_image, run_demo,
-    write_example, write_path_json, DemoOutputs, ExampleManifest, PathFile, PlanRequest, PlanRun,
+    default_example_manifest, overlay_of, path_json_bytes, plan_on_image, run_demo, write_example,
+    DemoOutputs, PathFile, PlanRequest, PlanRun,
 };
 pub use elicit::{ElicitConfig, Elicitation, Pick};
 pub use engine::{
@@ -28,25 +28,21 @@ pub use engine::{
 pub use error::{Error, Result};
 pub use example::{build_example, Example, ExampleConfig, ExampleTerrain};
 pub use export::{
-    check_outputs, costmap_files, map_server_yaml, nav2_costs, npy_f32_bytes, npy_u8_bytes,
-    occupancy_percent, pgm_bytes, png16_bytes, write_all_atomic, write_atomic, write_costmap,
-    write_costmap_bytes, write_costmaps, ExportConfig, ExportFormat, NAV2_FREE, NAV2_INSCRIBED,
-    NAV2_LETHAL, NAV2_MAX_GRADED, NAV2_UNKNOWN,
+    check_outputs, costmap_files, nav2_costs, png16_bytes, write_all_atomic, write_atomic,
+    write_costmap, write_costmaps, ExportConfig, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_UNKNOWN,
 };
-pub use imageio::{
-    check_jpeg_structure, decode_image, load_context, load_image, read_file_limited,
-    MAX_IMAGE_FILE_BYTES, MAX_PREFS_FILE_BYTES,
-};
+pub use imageio::{check_jpeg_structure, decode_image, load_context, load_image};
 pub use methods::{
     anchor_beta, build_engine, parse_anchor_beta, AnchorMethod, EngineOptions, MethodChoice,
     NearestPatchMethod, RefineFlags, SpacerMethod, ANCHOR_TRAIN_CONFIG, MULTISCALE_ABOVE_PX,
 };
-pub use planner::{cost_grid, LatticePlanner, DEFAULT_COST_PER_M};
-pub use render::{
-    blend_costmap, colorize, cost_color, draw_polyline, fill_disc, png_bytes_rgb, png_bytes_rgba,
-    render_overlay, OverlayConfig,
-};
+pub use planner::{LatticePlanner, DEFAULT_COST_PER_M};
+pub use render::{png_bytes_rgb, render_overlay, OverlayConfig};
 pub use server::{
     start_server, ServeConfig, ServeLimits, ServerHandle, StoreLimits, MAX_JSON_BYTES,
     MAX_UPLOAD_BYTES,
 };
+
+// Named through the crate root inside the crate.
+pub(crate) use export::write_costmap_bytes;
+pub(crate) use imageio::read_file_limited;

@@ -43,7 +43,7 @@ impl LatticePlanner {
 
 /// The spacer-plan grid of a raster: unknown (non-finite) cells are impassable, negative costs
 /// are clamped to 0.
-pub fn cost_grid(raster: &Costmap, cell_size_m: f64) -> Result<CostGrid> {
+pub(crate) fn cost_grid(raster: &Costmap, cell_size_m: f64) -> Result<CostGrid> {
     let costs = raster
         .costs()
         .iter()

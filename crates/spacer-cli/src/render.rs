@@ -7,12 +7,12 @@ use spacer_model::Costmap;
 
 /// The ramp colour of `cost` (clamped to [0, 1]): the project's one ramp,
 /// [`spacer_plan::cost_colour`].
-pub fn cost_color(cost: f32) -> [u8; 3] {
+pub(crate) fn cost_color(cost: f32) -> [u8; 3] {
     spacer_plan::cost_colour(cost)
 }
 
 /// The costmap as an RGBA picture (opaque), one pixel per cell.
-pub fn colorize(raster: &Costmap) -> RgbaImage {
+pub(crate) fn colorize(raster: &Costmap) -> RgbaImage {
     RgbaImage::from_fn(raster.width(), raster.height(), |x, y| {
         let [r, g, b] = cost_color(raster.get(x, y).unwrap_or(f32::NAN));
         Rgba([r, g, b, 255])
@@ -41,7 +41,7 @@ impl Default for OverlayConfig {
 }
 
 /// The image with the costmap blended over it (scaled to the image's size, nearest cell).
-pub fn blend_costmap(image: &RgbImage, raster: &Costmap, alpha: f32) -> RgbImage {
+pub(crate) fn blend_costmap(image: &RgbImage, raster: &Costmap, alpha: f32) -> RgbImage {
     let alpha = alpha.clamp(0.0, 1.0);
     let (w, h) = image.dimensions();
     RgbImage::from_fn(w, h, |x, y| {
@@ -56,7 +56,7 @@ pub fn blend_costmap(image: &RgbImage, raster: &Costmap, alpha: f32) -> RgbImage
 }
 
 /// Paints a filled disc of radius `r` (pixels) at `(cx, cy)`.
-pub fn fill_disc(img: &mut RgbImage, cx: f32, cy: f32, r: f32, color: [u8; 3]) {
+pub(crate) fn fill_disc(img: &mut RgbImage, cx: f32, cy: f32, r: f32, color: [u8; 3]) {
     let (w, h) = img.dimensions();
     let x0 = (cx - r).floor().max(0.0) as u32;
     let y0 = (cy - r).floor().max(0.0) as u32;
@@ -73,7 +73,12 @@ pub fn fill_disc(img: &mut RgbImage, cx: f32, cy: f32, r: f32, color: [u8; 3]) {
 }
 
 /// Draws a polyline through `points` (image pixel coordinates) of the given width.
-pub fn draw_polyline(img: &mut RgbImage, points: &[(f32, f32)], width_px: f32, color: [u8; 3]) {
+pub(crate) fn draw_polyline(
+    img: &mut RgbImage,
+    points: &[(f32, f32)],
+    width_px: f32,
+    color: [u8; 3],
+) {
     let r = (width_px / 2.0).max(0.5);
     if let [only] = points {
         fill_disc(img, only.0, only.1, r, color);
@@ -124,7 +129,7 @@ pub fn png_bytes_rgb(img: &RgbImage) -> crate::Result<Vec<u8>> {
 }
 
 /// Encodes an RGBA image as PNG bytes.
-pub fn png_bytes_rgba(img: &RgbaImage) -> crate::Result<Vec<u8>> {
+pub(crate) fn png_bytes_rgba(img: &RgbaImage) -> crate::Result<Vec<u8>> {
     encode(
         img.as_raw(),
         img.width(),

@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 ///
 /// Errors when the context is invalid for this image, a file patch cannot be read, or the
 /// inverse fails.
-pub fn nearest_colour_costmap(
+pub(crate) fn nearest_colour_costmap(
     image: &RgbImage,
     context: &PreferenceContext,
     bt: &BradleyTerry,

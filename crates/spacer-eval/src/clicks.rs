@@ -36,7 +36,7 @@ impl Default for ClickConfig {
 
 /// One clicked patch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Click {
+pub(crate) struct Click {
     /// The class the operator meant (read from the labels; never shown to a method except as
     /// the terrain id of the context and, for the methods given more information, its cost).
     pub class_id: u8,
@@ -50,7 +50,7 @@ pub struct Click {
 
 /// How many pairs the operator gives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ContextLength {
+pub(crate) enum ContextLength {
     /// One pair per adjacent couple of the present ordering (n - 1 pairs for n classes).
     Chain,
     /// Exactly this many pairs: the chain first (truncated if longer), then pairs two, three, ...
@@ -61,7 +61,7 @@ pub enum ContextLength {
 
 /// A pair as the simulated operator states it.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ClickedPair {
+pub(crate) struct ClickedPair {
     /// The patch of the preferred (cheaper) class.
     pub preferred: Click,
     /// The patch of the other class.
@@ -72,7 +72,7 @@ pub struct ClickedPair {
 
 /// A simulated operator's context.
 #[derive(Debug, Clone, PartialEq)]
-pub struct SimulatedContext {
+pub(crate) struct SimulatedContext {
     /// The classes the operator could click, most preferred first.
     pub present: Vec<u8>,
     /// The pairs.
@@ -81,7 +81,7 @@ pub struct SimulatedContext {
 
 impl SimulatedContext {
     /// The same pairs with every strength set to `strength` (1 for the ordering-only baseline).
-    pub fn with_uniform_strength(&self, strength: f32) -> SimulatedContext {
+    pub(crate) fn with_uniform_strength(&self, strength: f32) -> SimulatedContext {
         SimulatedContext {
             present: self.present.clone(),
             pairs: self
@@ -93,7 +93,7 @@ impl SimulatedContext {
     }
 
     /// Every distinct click of the context with its class.
-    pub fn clicks(&self) -> Vec<Click> {
+    pub(crate) fn clicks(&self) -> Vec<Click> {
         let mut out: Vec<Click> = Vec::new();
         for p in &self.pairs {
             for c in [p.preferred, p.other] {
@@ -227,7 +227,7 @@ impl ClickSites {
 
 /// Simulates an operator who knows the setting's costs and clicks patches of the classes visible
 /// in the image. Returns `None` when fewer than two classes can be clicked.
-pub fn simulate_operator(
+pub(crate) fn simulate_operator(
     sites: &ClickSites,
     costs: &ClassCosts,
     length: ContextLength,
@@ -283,7 +283,7 @@ pub fn simulate_operator(
 
 /// The operator's context as spacer-prefs sees it: rectangle patches in the image, with the
 /// clicked class ids as terrain ids.
-pub fn to_preference_context(sim: &SimulatedContext) -> Result<PreferenceContext> {
+pub(crate) fn to_preference_context(sim: &SimulatedContext) -> Result<PreferenceContext> {
     let pairs = sim
         .pairs
         .iter()

@@ -11,23 +11,18 @@ use crate::preferences::{Environment, SetPreferences};
 
 /// One labelled image at the working resolution.
 #[derive(Debug, Clone)]
-pub struct EvalImage {
+pub(crate) struct EvalImage {
     /// The file stem (`Tile1_image_part_001`).
     pub stem: String,
-    /// The group the image belongs to: the first Q2 environment of the set whose prefix its stem
-    /// starts with (`E1`), else the set name.
-    pub group: String,
     /// The RGB image at the working resolution.
     pub image: RgbImage,
     /// Class ids per pixel at the working resolution, [`IGNORE_LABEL`] where unlabelled.
     pub labels: GrayImage,
-    /// The size of the original file (width, height) before cropping and downscaling.
-    pub original_size: (u32, u32),
 }
 
 /// One evaluation set.
 #[derive(Debug, Clone)]
-pub struct EvalSet {
+pub(crate) struct EvalSet {
     /// The directory name (`aerial-dubai`).
     pub name: String,
     /// Its legend.
@@ -40,7 +35,7 @@ pub struct EvalSet {
 
 /// How to load a set.
 #[derive(Debug, Clone)]
-pub struct LoadConfig {
+pub(crate) struct LoadConfig {
     /// Longest side of the working resolution in pixels (images are only ever downscaled);
     /// both sides are then rounded down to a multiple of 8 (the autoencoder's stride).
     pub max_side: u32,
@@ -59,7 +54,7 @@ impl Default for LoadConfig {
 
 /// The names of the subdirectories of `root` that hold `images/`, `labels/` and `legend.tsv`,
 /// sorted. (Each must also hold a `preferences.json`; [`load_set`] says so when it does not.)
-pub fn discover_sets(root: &Path) -> Result<Vec<String>> {
+pub(crate) fn discover_sets(root: &Path) -> Result<Vec<String>> {
     let entries = std::fs::read_dir(root).map_err(|e| Error::io(root, e))?;
     let mut names = Vec::new();
     for entry in entries {
@@ -85,7 +80,7 @@ pub fn discover_sets(root: &Path) -> Result<Vec<String>> {
 
 /// The group of an image: the first of the set's environments whose prefix its stem starts
 /// with, else the set name.
-pub fn group_of(set: &str, environments: &[Environment], stem: &str) -> String {
+pub(crate) fn group_of(set: &str, environments: &[Environment], stem: &str) -> String {
     environments
         .iter()
         .find(|e| e.contains(stem))
@@ -94,7 +89,7 @@ pub fn group_of(set: &str, environments: &[Environment], stem: &str) -> String {
 
 /// Loads one set from `root/name`: its legend, its `preferences.json` (which classes are
 /// ignored and which is cropped from the top), and its images and labels.
-pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
+pub(crate) fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
     if cfg.max_side < 16 {
         return Err(Error::Config(format!(
             "working resolution {} is too small: use at least 16 pixels",
@@ -176,7 +171,6 @@ pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
                 ),
             });
         }
-        let original_size = image.dimensions();
         let mut labels = labels;
         for p in labels.pixels_mut() {
             let id = p.0[0];
@@ -197,11 +191,9 @@ pub fn load_set(root: &Path, name: &str, cfg: &LoadConfig) -> Result<EvalSet> {
             }
         }
         images.push(EvalImage {
-            group: group_of(name, &preferences.environments, &stem),
             stem,
             image,
             labels,
-            original_size,
         });
     }
     Ok(EvalSet {
@@ -275,7 +267,7 @@ fn crop_top_rows(image: RgbImage, labels: GrayImage, class_id: u8) -> (RgbImage,
 
 /// The working size for an image of `(w, h)`: the long side at most `max_side`, both sides
 /// multiples of 8.
-pub fn working_size(w: u32, h: u32, max_side: u32) -> (u32, u32) {
+pub(crate) fn working_size(w: u32, h: u32, max_side: u32) -> (u32, u32) {
     let long = w.max(h) as f64;
     let scale = if long > max_side as f64 {
         max_side as f64 / long
@@ -288,7 +280,7 @@ pub fn working_size(w: u32, h: u32, max_side: u32) -> (u32, u32) {
 
 /// Resizes an image (triangle filter, area-aware when downscaling) and its labels (nearest
 /// neighbour) to the working size.
-pub fn to_working_resolution(
+pub(crate) fn to_working_resolution(
     image: &RgbImage,
     labels: &GrayImage,
     max_side: u32,
@@ -304,7 +296,7 @@ pub fn to_working_resolution(
 }
 
 /// Nearest-neighbour resize of a label image, sampling at pixel centres.
-pub fn resize_labels_nearest(labels: &GrayImage, nw: u32, nh: u32) -> GrayImage {
+pub(crate) fn resize_labels_nearest(labels: &GrayImage, nw: u32, nh: u32) -> GrayImage {
     let (w, h) = labels.dimensions();
     GrayImage::from_fn(nw, nh, |x, y| {
         let sx = (((x as f64 + 0.5) * w as f64 / nw as f64) as u32).min(w - 1);
@@ -400,7 +392,11 @@ mod tests {
             set.preferences.ordering_list()[0].classes,
             vec!["road", "grass"]
         );
-        let groups: Vec<&str> = set.images.iter().map(|i| i.group.as_str()).collect();
+        let groups: Vec<String> = set
+            .images
+            .iter()
+            .map(|i| group_of("mine", &set.preferences.environments, &i.stem))
+            .collect();
         assert_eq!(groups, vec!["mine", "V1"]);
         // The sky is ignored.
         assert!(set.images[0].labels.pixels().all(|p| p.0[0] != 2));

@@ -9,18 +9,18 @@ use crate::error::{Error, Result};
 
 /// The colour of a cost in [0, 1] (clamped; `NaN` is grey): the project's one ramp,
 /// [`spacer_plan::cost_colour`].
-pub fn cost_color(v: f32) -> Rgb<u8> {
+pub(crate) fn cost_color(v: f32) -> Rgb<u8> {
     Rgb(spacer_plan::cost_colour(v))
 }
 
 /// A costmap as a colour image.
-pub fn costmap_image(costs: &[f32], w: u32, h: u32) -> RgbImage {
+pub(crate) fn costmap_image(costs: &[f32], w: u32, h: u32) -> RgbImage {
     assert_eq!(costs.len(), (w * h) as usize, "costmap size mismatch");
     RgbImage::from_fn(w, h, |x, y| cost_color(costs[(y * w + x) as usize]))
 }
 
 /// Draws a filled disc.
-pub fn draw_disc(img: &mut RgbImage, cx: f32, cy: f32, r: f32, color: Rgb<u8>) {
+pub(crate) fn draw_disc(img: &mut RgbImage, cx: f32, cy: f32, r: f32, color: Rgb<u8>) {
     let (w, h) = img.dimensions();
     let x0 = (cx - r).floor().max(0.0) as u32;
     let y0 = (cy - r).floor().max(0.0) as u32;
@@ -37,7 +37,7 @@ pub fn draw_disc(img: &mut RgbImage, cx: f32, cy: f32, r: f32, color: Rgb<u8>) {
 }
 
 /// Draws a polyline through points given in pixel coordinates, `thickness` pixels wide.
-pub fn draw_path(img: &mut RgbImage, points: &[(f32, f32)], thickness: f32, color: Rgb<u8>) {
+pub(crate) fn draw_path(img: &mut RgbImage, points: &[(f32, f32)], thickness: f32, color: Rgb<u8>) {
     let r = (thickness * 0.5).max(0.5);
     for pair in points.windows(2) {
         let (a, b) = (pair[0], pair[1]);
@@ -54,7 +54,7 @@ pub fn draw_path(img: &mut RgbImage, points: &[(f32, f32)], thickness: f32, colo
 }
 
 /// Start (green) and goal (red) markers with a white rim.
-pub fn draw_endpoints(img: &mut RgbImage, start: (f32, f32), goal: (f32, f32), r: f32) {
+pub(crate) fn draw_endpoints(img: &mut RgbImage, start: (f32, f32), goal: (f32, f32), r: f32) {
     for (p, c) in [(start, Rgb([0, 200, 0])), (goal, Rgb([230, 0, 0]))] {
         draw_disc(img, p.0, p.1, r + 1.5, Rgb([255, 255, 255]));
         draw_disc(img, p.0, p.1, r, c);
@@ -118,12 +118,19 @@ fn glyph(c: char) -> [u8; 7] {
 }
 
 /// Width in pixels of `text` drawn at `scale`.
-pub fn text_width(text: &str, scale: u32) -> u32 {
+pub(crate) fn text_width(text: &str, scale: u32) -> u32 {
     text.chars().count() as u32 * 6 * scale
 }
 
 /// Draws `text` with its top-left corner at `(x, y)`, each font pixel `scale` pixels wide.
-pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, scale: u32, color: Rgb<u8>) {
+pub(crate) fn draw_text(
+    img: &mut RgbImage,
+    x: u32,
+    y: u32,
+    text: &str,
+    scale: u32,
+    color: Rgb<u8>,
+) {
     let (w, h) = img.dimensions();
     for (i, c) in text.chars().enumerate() {
         let g = glyph(c);
@@ -147,7 +154,7 @@ pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, scale: u32, col
 
 /// A grid of equally sized tiles with row labels on the left and column labels on top.
 #[derive(Debug, Clone)]
-pub struct Grid {
+pub(crate) struct Grid {
     /// Rows of tiles (each resized to `tile_w x tile_h`, nearest neighbour).
     pub rows: Vec<Vec<RgbImage>>,
     /// One label per row.
@@ -164,7 +171,7 @@ pub struct Grid {
 
 impl Grid {
     /// Renders the grid on a white background.
-    pub fn render(&self) -> RgbImage {
+    pub(crate) fn render(&self) -> RgbImage {
         let scale = 2;
         let pad = 6;
         let label_w = self
@@ -219,7 +226,7 @@ impl Grid {
 }
 
 /// Writes a PNG atomically ([`spacer_io::save_png_atomic`]), creating the folder first.
-pub fn save_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
+pub(crate) fn save_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
     if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }

@@ -5,11 +5,11 @@ use std::path::Path;
 use crate::error::{Error, Result};
 
 /// The label value that marks pixels without a class.
-pub const IGNORE_LABEL: u8 = 255;
+pub(crate) const IGNORE_LABEL: u8 = 255;
 
 /// One class of a set's legend.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ClassInfo {
+pub(crate) struct ClassInfo {
     /// The class id as stored in the label images.
     pub id: u8,
     /// The class name (`road`, `low_vegetation`, ...).
@@ -20,14 +20,14 @@ pub struct ClassInfo {
 
 /// The classes of one evaluation set.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
-pub struct Legend {
+pub(crate) struct Legend {
     /// Classes in the order of the file.
     pub classes: Vec<ClassInfo>,
 }
 
 impl Legend {
     /// Parses a `legend.tsv` (header `id name r g b`, tab separated).
-    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+    pub(crate) fn parse(text: &str, path: &Path) -> Result<Self> {
         let bad = |reason: String| Error::BadDataset {
             path: path.to_path_buf(),
             reason,
@@ -81,12 +81,12 @@ impl Legend {
     }
 
     /// The class with this id.
-    pub fn by_id(&self, id: u8) -> Option<&ClassInfo> {
+    pub(crate) fn by_id(&self, id: u8) -> Option<&ClassInfo> {
         self.classes.iter().find(|c| c.id == id)
     }
 
     /// The class with this name.
-    pub fn by_name(&self, name: &str) -> Option<&ClassInfo> {
+    pub(crate) fn by_name(&self, name: &str) -> Option<&ClassInfo> {
         self.classes.iter().find(|c| c.name == name)
     }
 }

@@ -36,7 +36,7 @@ pub enum MethodId {
     /// Training-free nearest patch in the frozen encoder's latent space.
     NearestPatch,
     /// Training-free nearest colour: each pixel takes the cost of the clicked patch of nearest
-    /// mean RGB ([`crate::nearest_colour_costmap`]).
+    /// mean RGB.
     NearestColour,
     /// Segmentation baseline, probability-weighted cost assignment.
     SegWeighted,
@@ -46,7 +46,7 @@ pub enum MethodId {
 
 impl MethodId {
     /// Every method, in table order.
-    pub const ALL: [MethodId; 9] = [
+    pub(crate) const ALL: [MethodId; 9] = [
         MethodId::Oracle,
         MethodId::Spacer,
         MethodId::SpacerPaper,
@@ -74,7 +74,7 @@ impl MethodId {
     }
 
     /// A short name for files and figures.
-    pub fn short(self) -> &'static str {
+    pub(crate) fn short(self) -> &'static str {
         match self {
             MethodId::Oracle => "oracle",
             MethodId::Spacer => "spacer",
@@ -89,7 +89,7 @@ impl MethodId {
     }
 
     /// The method of a [`MethodId::short`] name.
-    pub fn from_short(name: &str) -> Option<MethodId> {
+    pub(crate) fn from_short(name: &str) -> Option<MethodId> {
         MethodId::ALL.into_iter().find(|m| m.short() == name)
     }
 
@@ -117,7 +117,7 @@ impl MethodId {
     }
 
     /// Whether the method needs the paper network's checkpoint.
-    pub fn needs_spacer(self) -> bool {
+    pub(crate) fn needs_spacer(self) -> bool {
         matches!(
             self,
             MethodId::SpacerPaper | MethodId::SpacerRefined | MethodId::OrderingOnly
@@ -125,18 +125,18 @@ impl MethodId {
     }
 
     /// Whether the method needs the context-anchored checkpoint.
-    pub fn needs_anchor(self) -> bool {
+    pub(crate) fn needs_anchor(self) -> bool {
         self == MethodId::Spacer
     }
 
     /// Whether the method needs the trained segmentation baseline.
-    pub fn needs_segmentation(self) -> bool {
+    pub(crate) fn needs_segmentation(self) -> bool {
         matches!(self, MethodId::SegWeighted | MethodId::SegArgmax)
     }
 }
 
 /// Everything the methods need, loaded once.
-pub struct MethodSet<'a> {
+pub(crate) struct MethodSet<'a> {
     /// The frozen autoencoder (nearest patch, segmentation).
     pub vae: &'a TinyAutoencoder,
     /// The paper's network, if its checkpoint exists.
@@ -152,7 +152,7 @@ pub struct MethodSet<'a> {
 }
 
 /// The inputs of one costmap query.
-pub struct Query<'a> {
+pub(crate) struct Query<'a> {
     /// The labelled image (labels only reach the oracle).
     pub image: &'a EvalImage,
     /// The image's frozen-encoder latents `(1, h/8, w/8, c)`.
@@ -166,7 +166,7 @@ pub struct Query<'a> {
 
 /// One method's costmap and how long it took.
 #[derive(Debug, Clone)]
-pub struct MethodOutput {
+pub(crate) struct MethodOutput {
     /// Which method.
     pub method: MethodId,
     /// The costmap at the image's size, row-major (raw: not yet normalised).
@@ -177,7 +177,7 @@ pub struct MethodOutput {
 
 impl MethodSet<'_> {
     /// Which methods can run (the others are reported missing).
-    pub fn available(&self) -> Vec<MethodId> {
+    pub(crate) fn available(&self) -> Vec<MethodId> {
         MethodId::ALL
             .into_iter()
             .filter(|m| {
@@ -190,7 +190,7 @@ impl MethodSet<'_> {
 
     /// Runs the requested methods on one query. The two segmentation variants share one
     /// network pass; each is charged the full time.
-    pub fn run(&self, q: &Query<'_>, methods: &[MethodId]) -> Result<Vec<MethodOutput>> {
+    pub(crate) fn run(&self, q: &Query<'_>, methods: &[MethodId]) -> Result<Vec<MethodOutput>> {
         let (w, h) = q.image.image.dimensions();
         let ctx = to_preference_context(q.context)?;
         let mut out = Vec::with_capacity(methods.len());
@@ -356,7 +356,7 @@ fn method_error(
 }
 
 /// Encodes an evaluation image once for the methods that work on latents.
-pub fn encode_for_methods(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
+pub(crate) fn encode_for_methods(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
     crate::segmentation::encode_image(vae, image)
 }
 

@@ -30,16 +30,6 @@ pub struct MaeResult {
     pub per_class: Vec<(u8, f64, u64)>,
 }
 
-impl MaeResult {
-    /// The MAE of one class, if present.
-    pub fn class(&self, class_id: u8) -> Option<f64> {
-        self.per_class
-            .iter()
-            .find(|(c, _, _)| *c == class_id)
-            .map(|(_, m, _)| *m)
-    }
-}
-
 /// MAE between a (normalised) prediction and the ground truth, over pixels with a ground truth.
 pub fn mae_by_class(pred: &[f32], gt: &[f32], labels: &GrayImage) -> MaeResult {
     assert_eq!(pred.len(), gt.len(), "costmaps of different sizes");
@@ -94,8 +84,13 @@ mod tests {
         let pred = vec![0.5, 0.0, 0.5, 9.0];
         let m = mae_by_class(&pred, &gt, &labels);
         assert!((m.total - 1.0 / 3.0).abs() < 1e-9);
-        assert!((m.class(1).unwrap_or(f64::NAN) - 0.25).abs() < 1e-9);
-        assert!((m.class(2).unwrap_or(f64::NAN) - 0.5).abs() < 1e-9);
-        assert_eq!(m.class(255), None);
+        let classes: Vec<(u8, u64)> = m.per_class.iter().map(|&(c, _, n)| (c, n)).collect();
+        assert_eq!(
+            classes,
+            vec![(1, 2), (2, 1)],
+            "the ignored pixel has no class"
+        );
+        assert!((m.per_class[0].1 - 0.25).abs() < 1e-9);
+        assert!((m.per_class[1].1 - 0.5).abs() < 1e-9);
     }
 }

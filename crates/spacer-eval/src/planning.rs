@@ -40,7 +40,7 @@ impl Default for PlanSetup {
 
 impl PlanSetup {
     /// The planner's configuration.
-    pub fn planner_config(&self) -> PlannerConfig {
+    pub(crate) fn planner_config(&self) -> PlannerConfig {
         PlannerConfig {
             n_headings: self.n_headings,
             cost_per_m: self.cost_per_cell,
@@ -49,7 +49,7 @@ impl PlanSetup {
     }
 
     /// The planning grid size for an image of `(w, h)` pixels.
-    pub fn grid_size(&self, w: usize, h: usize) -> (usize, usize) {
+    pub(crate) fn grid_size(&self, w: usize, h: usize) -> (usize, usize) {
         let long = w.max(h);
         if long <= self.max_side {
             return (w, h);
@@ -64,7 +64,13 @@ impl PlanSetup {
 
 /// A costmap (finite everywhere) area-averaged to the planning grid, as a [`CostGrid`] with
 /// 1-unit cells.
-pub fn planning_grid(costs: &[f32], w: usize, h: usize, pw: usize, ph: usize) -> Result<CostGrid> {
+pub(crate) fn planning_grid(
+    costs: &[f32],
+    w: usize,
+    h: usize,
+    pw: usize,
+    ph: usize,
+) -> Result<CostGrid> {
     let small = downsample_mean(costs, w, h, pw, ph);
     let small: Vec<f32> = small.into_iter().map(|c| c.max(0.0)).collect();
     Ok(CostGrid::new(pw, ph, small, 1.0)?)
@@ -72,7 +78,7 @@ pub fn planning_grid(costs: &[f32], w: usize, h: usize, pw: usize, ph: usize) ->
 
 /// Seeded start/goal pairs among `valid` planning cells, at least `min_dist` cells apart. Fewer
 /// pairs come back when the valid cells do not allow them (after a bounded number of draws).
-pub fn sample_endpoints(
+pub(crate) fn sample_endpoints(
     valid: &[bool],
     pw: usize,
     ph: usize,
@@ -101,7 +107,7 @@ pub fn sample_endpoints(
 
 /// The metrics of one method in one deployment.
 #[derive(Debug, Clone, PartialEq)]
-pub struct DeploymentMetrics {
+pub(crate) struct DeploymentMetrics {
     /// Symmetric Hausdorff distance between the rasterised paths, in planning cells.
     pub hausdorff_cells: f64,
     /// `Cbar(Gamma) - Cbar(Gammabar)`.
@@ -115,10 +121,10 @@ pub struct DeploymentMetrics {
 }
 
 /// A path in planning cells and the seconds its search took.
-pub type TimedPath = (Vec<(usize, usize)>, f64);
+pub(crate) type TimedPath = (Vec<(usize, usize)>, f64);
 
 /// Plans on the ground truth; `None` when the goal is unreachable.
-pub fn plan_ground_truth(
+pub(crate) fn plan_ground_truth(
     planner: &mut Planner,
     gt: &CostGrid,
     start: (usize, usize),
@@ -133,7 +139,7 @@ pub fn plan_ground_truth(
 }
 
 /// Plans on a method's grid and measures it against the ground-truth path.
-pub fn evaluate_method(
+pub(crate) fn evaluate_method(
     planner: &mut Planner,
     gt: &CostGrid,
     gt_path: &[(usize, usize)],

@@ -11,10 +11,10 @@ use crate::legend::Legend;
 use crate::settings::{Ordering, RANDOM_SETTING};
 
 /// The file name of a set's preference settings, beside its `legend.tsv`.
-pub const PREFERENCES_FILE: &str = "preferences.json";
+pub(crate) const PREFERENCES_FILE: &str = "preferences.json";
 
 /// The version of the `preferences.json` layout this crate reads.
-pub const PREFERENCES_VERSION: u32 = 1;
+pub(crate) const PREFERENCES_VERSION: u32 = 1;
 
 /// A Q2 planning environment: the images of a set whose stem starts with `prefix`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -28,14 +28,14 @@ pub struct Environment {
 
 impl Environment {
     /// Whether an image belongs to the environment.
-    pub fn contains(&self, stem: &str) -> bool {
+    pub(crate) fn contains(&self, stem: &str) -> bool {
         stem.starts_with(&self.prefix)
     }
 }
 
 /// The fixed orderings, in the order of the file: `(name, classes from cheapest to dearest)`.
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize)]
-pub struct Orderings(pub Vec<(String, Vec<String>)>);
+pub(crate) struct Orderings(pub Vec<(String, Vec<String>)>);
 
 impl<'de> Deserialize<'de> for Orderings {
     fn deserialize<D: Deserializer<'de>>(deserializer: D) -> std::result::Result<Self, D::Error> {
@@ -68,7 +68,7 @@ impl<'de> Deserialize<'de> for Orderings {
 /// The preference settings of one evaluation set, read from its `preferences.json`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct SetPreferences {
+pub(crate) struct SetPreferences {
     /// [`PREFERENCES_VERSION`].
     pub version: u32,
     /// Class names whose pixels are ignored (not terrain: `unlabeled`, `sky`).
@@ -88,7 +88,7 @@ pub struct SetPreferences {
 
 impl SetPreferences {
     /// Reads and validates `set_dir/preferences.json` against the set's legend.
-    pub fn read(set_dir: &Path, legend: &Legend) -> Result<Self> {
+    pub(crate) fn read(set_dir: &Path, legend: &Legend) -> Result<Self> {
         let path = set_dir.join(PREFERENCES_FILE);
         let text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
@@ -101,7 +101,7 @@ impl SetPreferences {
     }
 
     /// Parses and validates the text of a `preferences.json` (`path` names it in errors).
-    pub fn parse(text: &str, path: &Path, legend: &Legend) -> Result<Self> {
+    pub(crate) fn parse(text: &str, path: &Path, legend: &Legend) -> Result<Self> {
         // The version first, so that a file of another version says so rather than failing on
         // a field it does not know.
         let value: serde_json::Value =
@@ -141,7 +141,7 @@ impl SetPreferences {
     }
 
     /// Checks every class name against the legend and the shape of every field.
-    pub fn validate(&self, path: &Path, legend: &Legend) -> Result<()> {
+    pub(crate) fn validate(&self, path: &Path, legend: &Legend) -> Result<()> {
         let bad = |field: String, reason: String| Error::Preferences {
             path: path.to_path_buf(),
             field,
@@ -225,7 +225,7 @@ impl SetPreferences {
     }
 
     /// The fixed orderings as [`Ordering`]s, in the order of the file.
-    pub fn ordering_list(&self) -> Vec<Ordering> {
+    pub(crate) fn ordering_list(&self) -> Vec<Ordering> {
         self.orderings
             .0
             .iter()
@@ -237,7 +237,7 @@ impl SetPreferences {
     }
 
     /// The first ordering: the one of Q2, the context-length ablation and the sweep figure.
-    pub fn primary_ordering(&self) -> Ordering {
+    pub(crate) fn primary_ordering(&self) -> Ordering {
         self.ordering_list()
             .into_iter()
             .next()

@@ -11,7 +11,7 @@ use crate::error::{Error, Result};
 /// Costs of `n` terrains (ids `0..n`) from `(preferred, other, strength)` pairs by the
 /// context-level weighted least squares inverse of spacer-prefs (uniform weights), in cost
 /// units, up to an additive constant.
-pub fn infer_terrain_costs(
+pub(crate) fn infer_terrain_costs(
     pairs: &[(u32, u32, f32)],
     n: usize,
     bt: &BradleyTerry,
@@ -41,7 +41,7 @@ pub fn infer_terrain_costs(
 }
 
 /// Forward Bradley-Terry: the strength of a preference with cost gap `gap`, clamped to [0, 1].
-pub fn strength_from_gap(bt: &BradleyTerry, gap: f32) -> f32 {
+pub(crate) fn strength_from_gap(bt: &BradleyTerry, gap: f32) -> f32 {
     bt.strength_from_gap(gap).clamp(0.0, 1.0)
 }
 

@@ -20,10 +20,11 @@ pub enum Question {
 
 impl Question {
     /// Every question, in run order.
-    pub const ALL: [Question; 4] = [Question::Q1, Question::Q2, Question::Q3, Question::Runtimes];
+    pub(crate) const ALL: [Question; 4] =
+        [Question::Q1, Question::Q2, Question::Q3, Question::Runtimes];
 
     /// The name on the command line (`q1`, ..., `runtimes`).
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             Question::Q1 => "q1",
             Question::Q2 => "q2",

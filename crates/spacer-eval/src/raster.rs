@@ -10,7 +10,7 @@ use crate::legend::IGNORE_LABEL;
 /// Fills the non-finite cells of a grid with the value of the nearest finite cell (breadth-first
 /// over 4-neighbours, ties broken by visiting order, so deterministic). A grid without any
 /// finite cell is filled with `fallback`.
-pub fn fill_nearest(values: &[f32], w: usize, h: usize, fallback: f32) -> Vec<f32> {
+pub(crate) fn fill_nearest(values: &[f32], w: usize, h: usize, fallback: f32) -> Vec<f32> {
     assert_eq!(values.len(), w * h, "grid size mismatch");
     let mut out = values.to_vec();
     let mut queue = VecDeque::new();
@@ -51,7 +51,13 @@ pub fn fill_nearest(values: &[f32], w: usize, h: usize, fallback: f32) -> Vec<f3
 
 /// Area-average downsampling of a grid to `(nw, nh)` (each output cell averages the input cells
 /// whose centres fall inside it).
-pub fn downsample_mean(values: &[f32], w: usize, h: usize, nw: usize, nh: usize) -> Vec<f32> {
+pub(crate) fn downsample_mean(
+    values: &[f32],
+    w: usize,
+    h: usize,
+    nw: usize,
+    nh: usize,
+) -> Vec<f32> {
     assert_eq!(values.len(), w * h, "grid size mismatch");
     let mut sum = vec![0f64; nw * nh];
     let mut count = vec![0u32; nw * nh];

@@ -8,7 +8,7 @@ use crate::question::Question;
 
 /// Version of the `results.json` layout (2: random orderings, `questions`, the sets'
 /// environments).
-pub const RESULTS_VERSION: u32 = 2;
+pub(crate) const RESULTS_VERSION: u32 = 2;
 
 /// The random ordering behind a Q1 record of setting `R`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -137,7 +137,7 @@ pub struct SetSummary {
 /// Every raw number of a run (deterministic for a seed).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalResults {
-    /// [`RESULTS_VERSION`].
+    /// The format version of `results.json`.
     pub version: u32,
     /// The seed.
     pub seed: u64,

@@ -11,7 +11,7 @@ use crate::settings::{RANDOM_MIN_SHARE, RANDOM_SETTING, RANDOM_STRENGTHS};
 
 /// How the run was set up, for the report's header.
 #[derive(Debug, Clone)]
-pub struct RunSettings {
+pub(crate) struct RunSettings {
     /// The command that reproduces the run.
     pub command: String,
     /// Working resolution.
@@ -66,7 +66,7 @@ fn methods_present(r: &EvalResults) -> Vec<MethodId> {
 }
 
 /// Renders the whole report; the runtimes table only when `rt` is given.
-pub fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) -> String {
+pub(crate) fn render_markdown(r: &EvalResults, rt: Option<&Runtimes>, s: &RunSettings) -> String {
     let mut md = String::new();
     let methods = methods_present(r);
     header_section(&mut md, r, s);
@@ -389,7 +389,7 @@ fn figures_section(md: &mut String, r: &EvalResults) {
 }
 
 /// Every table cell where a non-oracle method beats SPACER.
-pub fn spacer_losses(r: &EvalResults) -> Vec<String> {
+pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
     let mut out = Vec::new();
     // Q1 totals.
     let mut q1: BTreeMap<(String, String, MethodId), Vec<f64>> = BTreeMap::new();

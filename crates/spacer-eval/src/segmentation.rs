@@ -58,7 +58,7 @@ impl Default for SegConfig {
 
 impl SegConfig {
     /// The settings of `--quick`.
-    pub fn quick(seed: u64) -> Self {
+    pub(crate) fn quick(seed: u64) -> Self {
         SegConfig {
             max_scenes: 48,
             steps: 300,
@@ -87,7 +87,7 @@ struct SegMeta {
 const SEG_META_VERSION: u32 = 1;
 
 /// The trained baseline network.
-pub struct SegmentationBaseline {
+pub(crate) struct SegmentationBaseline {
     meta: SegMeta,
     net: SegNet,
 }
@@ -171,18 +171,18 @@ pub(crate) fn encode_image(vae: &TinyAutoencoder, image: &image::RgbImage) -> Re
 
 impl SegmentationBaseline {
     /// The kinds the network predicts.
-    pub fn kinds(&self) -> &[String] {
+    pub(crate) fn kinds(&self) -> &[String] {
         &self.meta.kinds
     }
 
     /// The final training loss and accuracy on the training cells.
-    pub fn training_summary(&self) -> (f32, f32) {
+    pub(crate) fn training_summary(&self) -> (f32, f32) {
         (self.meta.final_loss, self.meta.train_accuracy)
     }
 
     /// Loads a cached network from `dir` if its metadata matches, else trains one on the
     /// synthetic dataset at `data_dir` and writes it to `dir`.
-    pub fn load_or_train(
+    pub(crate) fn load_or_train(
         vae: &TinyAutoencoder,
         data_dir: &Path,
         dir: &Path,
@@ -319,7 +319,10 @@ impl SegmentationBaseline {
     }
 
     /// Kind probabilities `(h * w, kinds)` per latent cell of NHWC latents `(1, h, w, c)`.
-    pub fn cell_probabilities(&self, latents: &Tensor) -> Result<(usize, usize, Vec<Vec<f32>>)> {
+    pub(crate) fn cell_probabilities(
+        &self,
+        latents: &Tensor,
+    ) -> Result<(usize, usize, Vec<Vec<f32>>)> {
         let (_, h, w, _) = latents.dims4()?;
         let dev = Device::Cpu;
         let mean = Tensor::new(self.meta.channel_mean.as_slice(), &dev)?;
@@ -334,7 +337,7 @@ impl SegmentationBaseline {
 
     /// The weighted and argmax cell costmaps `(w, h, weighted, argmax)` for latents and the
     /// operator's clicks with their true costs.
-    pub fn cell_costs(
+    pub(crate) fn cell_costs(
         &self,
         latents: &Tensor,
         clicks: &[(Click, f32)],

@@ -14,20 +14,20 @@ use crate::prefs_bridge;
 /// Strengths of the adjacent pairs of an ordering for Q1, cycled over the pairs. Chosen inside
 /// the range of strengths the synthetic training data contains (see `docs/EVAL.md`), unequal so
 /// that the costs are not simply evenly spaced.
-pub const Q1_STRENGTHS: [f32; 6] = [0.45, 0.20, 0.60, 0.30, 0.50, 0.25];
+pub(crate) const Q1_STRENGTHS: [f32; 6] = [0.45, 0.20, 0.60, 0.30, 0.50, 0.25];
 
 /// The strength of every other adjacent pair while one pair is swept (Q2 and the sweep figure).
-pub const SWEEP_BASE_STRENGTH: f32 = 0.40;
+pub(crate) const SWEEP_BASE_STRENGTH: f32 = 0.40;
 
 /// The strengths of the swept pair (the first two classes of the ordering) in Q2.
-pub const Q2_SWEEP_STRENGTHS: [f32; 3] = [0.10, 0.50, 0.90];
+pub(crate) const Q2_SWEEP_STRENGTHS: [f32; 3] = [0.10, 0.50, 0.90];
 
 /// The strengths of the swept pair in the strength-sweep figure.
-pub const FIGURE_SWEEP_STRENGTHS: [f32; 5] = [0.05, 0.25, 0.50, 0.75, 0.95];
+pub(crate) const FIGURE_SWEEP_STRENGTHS: [f32; 5] = [0.05, 0.25, 0.50, 0.75, 0.95];
 
 /// A total ordering over class names, lowest cost (most preferred) first.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Ordering {
+pub(crate) struct Ordering {
     /// `P1`, `P2`, ... as in `preferences.json`; `R1`, `R2`, ... for random orderings.
     pub name: String,
     /// Class names, most preferred first.
@@ -36,7 +36,7 @@ pub struct Ordering {
 
 /// An ordering plus the strength of each adjacent pair.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PreferenceSetting {
+pub(crate) struct PreferenceSetting {
     /// A short label (`P1`, `P1/s=0.05`, `R`).
     pub label: String,
     /// The ordering.
@@ -47,7 +47,7 @@ pub struct PreferenceSetting {
 
 /// The ground-truth costs of a setting for every class of the ordering.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ClassCosts {
+pub(crate) struct ClassCosts {
     /// Class ids, in the ordering's order (most preferred first).
     pub class_ids: Vec<u8>,
     /// Bradley-Terry costs from the context-level inverse, before mapping (first class at 0).
@@ -58,7 +58,7 @@ pub struct ClassCosts {
 
 impl ClassCosts {
     /// The [0, 1] cost of a class, `None` for a class outside the ordering.
-    pub fn unit_cost(&self, class_id: u8) -> Option<f32> {
+    pub(crate) fn unit_cost(&self, class_id: u8) -> Option<f32> {
         self.class_ids
             .iter()
             .position(|&c| c == class_id)
@@ -66,7 +66,7 @@ impl ClassCosts {
     }
 
     /// The raw Bradley-Terry cost of a class.
-    pub fn raw_cost(&self, class_id: u8) -> Option<f64> {
+    pub(crate) fn raw_cost(&self, class_id: u8) -> Option<f64> {
         self.class_ids
             .iter()
             .position(|&c| c == class_id)
@@ -74,7 +74,7 @@ impl ClassCosts {
     }
 
     /// A lookup table from class id to [0, 1] cost (`NaN` outside the ordering).
-    pub fn lut(&self) -> [f32; 256] {
+    pub(crate) fn lut(&self) -> [f32; 256] {
         let mut lut = [f32::NAN; 256];
         for (i, &c) in self.class_ids.iter().enumerate() {
             lut[c as usize] = self.unit[i];
@@ -85,7 +85,7 @@ impl ClassCosts {
 
 impl PreferenceSetting {
     /// The Q1 setting of an ordering: [`Q1_STRENGTHS`] cycled over the adjacent pairs.
-    pub fn q1(ordering: &Ordering) -> Self {
+    pub(crate) fn q1(ordering: &Ordering) -> Self {
         let n = ordering.classes.len().saturating_sub(1);
         PreferenceSetting {
             label: ordering.name.clone(),
@@ -98,7 +98,7 @@ impl PreferenceSetting {
 
     /// A sweep setting: the first pair at `strength`, every other pair at
     /// [`SWEEP_BASE_STRENGTH`].
-    pub fn sweep(ordering: &Ordering, strength: f32) -> Self {
+    pub(crate) fn sweep(ordering: &Ordering, strength: f32) -> Self {
         let n = ordering.classes.len().saturating_sub(1);
         let mut strengths = vec![SWEEP_BASE_STRENGTH; n];
         if let Some(s) = strengths.first_mut() {
@@ -113,7 +113,7 @@ impl PreferenceSetting {
 
     /// The ground-truth class costs: the context over the ordering's adjacent pairs, inverted by
     /// spacer-prefs' context-level Bradley-Terry inverse and mapped to [0, 1].
-    pub fn class_costs(
+    pub(crate) fn class_costs(
         &self,
         legend: &Legend,
         bt: &spacer_prefs::BradleyTerry,
@@ -176,14 +176,14 @@ pub const RANDOM_SETTING: &str = "R";
 
 /// The smallest share of an image's labelled pixels that puts a class into its random
 /// orderings.
-pub const RANDOM_MIN_SHARE: f64 = 0.02;
+pub(crate) const RANDOM_MIN_SHARE: f64 = 0.02;
 
 /// The range the strength of each adjacent pair of a random ordering is drawn from, uniformly.
 pub const RANDOM_STRENGTHS: std::ops::RangeInclusive<f32> = 0.15..=0.65;
 
 /// The classes of the legend that cover at least `min_share` of the labelled (not ignored)
 /// pixels of a label image, ascending by id.
-pub fn present_classes(labels: &GrayImage, legend: &Legend, min_share: f64) -> Vec<u8> {
+pub(crate) fn present_classes(labels: &GrayImage, legend: &Legend, min_share: f64) -> Vec<u8> {
     let mut counts = [0u64; 256];
     for p in labels.pixels() {
         counts[p.0[0] as usize] += 1;
@@ -208,7 +208,7 @@ pub fn present_classes(labels: &GrayImage, legend: &Legend, min_share: f64) -> V
 /// [`RANDOM_STRENGTHS`] for each adjacent pair, so that no prior about which terrain is cheap
 /// can stand in for the operator's context. Labelled [`RANDOM_SETTING`]; the ordering's name
 /// numbers the draw (`R1`, `R2`, ...). Empty when fewer than two classes are present.
-pub fn random_settings(
+pub(crate) fn random_settings(
     labels: &GrayImage,
     legend: &Legend,
     n: usize,

@@ -8,7 +8,7 @@ use spacer_nn::{silu, GroupNorm};
 
 /// Context tokens with their additive key mask.
 #[derive(Debug, Clone)]
-pub struct ContextTokens {
+pub(crate) struct ContextTokens {
     /// `(batch, tokens, context_dim)`.
     pub tokens: Tensor,
     /// `(batch, 1, 1, tokens)`: 0 for real tokens, a large negative number for padding.
@@ -50,7 +50,7 @@ fn merge_heads(x: &Tensor) -> Result<Tensor> {
 
 /// Residual self-attention over the pixels of an NHWC map: `x + O(attn(GN(x)))`.
 #[derive(Debug, Clone)]
-pub struct SelfAttention {
+pub(crate) struct SelfAttention {
     norm: GroupNorm,
     qkv: Linear,
     out: Linear,
@@ -60,7 +60,12 @@ pub struct SelfAttention {
 
 impl SelfAttention {
     /// Builds the block for `channels` channels.
-    pub fn new(vb: VarBuilder, channels: usize, heads: usize, groups: usize) -> Result<Self> {
+    pub(crate) fn new(
+        vb: VarBuilder,
+        channels: usize,
+        heads: usize,
+        groups: usize,
+    ) -> Result<Self> {
         Ok(Self {
             norm: GroupNorm::new(vb.pp("norm"), groups, channels, 1e-5)?,
             qkv: candle_nn::linear(channels, 3 * channels, vb.pp("qkv"))?,
@@ -89,7 +94,7 @@ impl Module for SelfAttention {
 /// Residual cross-attention from the pixels of an NHWC map to the context tokens, followed by
 /// a residual pointwise MLP: `y = x + O(attn(GN(x), ctx))`, `y + MLP(GN(y))`.
 #[derive(Debug, Clone)]
-pub struct CrossAttention {
+pub(crate) struct CrossAttention {
     norm: GroupNorm,
     q: Linear,
     kv: Linear,
@@ -106,7 +111,7 @@ pub struct CrossAttention {
 impl CrossAttention {
     /// Builds the block for `channels` channels attending to tokens of width `context_dim`;
     /// `latent_matching` adds the learned per-head scale of the matching scores.
-    pub fn new(
+    pub(crate) fn new(
         vb: VarBuilder,
         channels: usize,
         context_dim: usize,
@@ -139,7 +144,7 @@ impl CrossAttention {
     /// Applies the block to `x (b, h, w, c)` with the context `ctx`; `similarity (b, 1, h*w,
     /// tokens)` is the latent-matching cosine of every pixel and token (used when the block was
     /// built with latent matching, and then required).
-    pub fn forward(
+    pub(crate) fn forward(
         &self,
         x: &Tensor,
         ctx: &ContextTokens,

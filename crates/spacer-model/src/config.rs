@@ -10,9 +10,9 @@ use crate::{Error, Result};
 /// [`ContextLayout::Side`] with [`ModelConfig::latent_matching`] the default; version 1 files
 /// (which predate both fields, or left them at their version-1 defaults) are read with
 /// [`migrate_model_configs`].
-pub const MODEL_CONFIG_VERSION: u32 = 2;
+pub(crate) const MODEL_CONFIG_VERSION: u32 = 2;
 /// Version of the on-disk training config format.
-pub const TRAIN_CONFIG_VERSION: u32 = 1;
+pub(crate) const TRAIN_CONFIG_VERSION: u32 = 1;
 
 /// What turns the UNet's output latents into a costmap.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,7 +42,7 @@ pub enum ContextLayout {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
-    /// Format version, [`MODEL_CONFIG_VERSION`].
+    /// Format version: this build writes the current one and migrates version 1 on reading.
     #[serde(default = "default_model_version")]
     pub version: u32,
     /// Channels of the frozen autoencoder's latents (32 for taef2).
@@ -84,13 +84,13 @@ pub struct ModelConfig {
     /// `s_h * cos(z(x) - mu, z(t) - mu)` to its attention scores, the cosine between the frozen
     /// encoder's latent at pixel `x` (average-pooled to the block's level) and the mean latent of
     /// token `t`'s patch, both centred on the image's mean latent `mu`; `s_h` is a learned scale
-    /// per head (starts at [`MATCH_SCALE_INIT`]). See docs/MODEL.md, "Latent matching".
+    /// per head (starts at 10). See docs/MODEL.md, "Latent matching".
     #[serde(default = "default_latent_matching")]
     pub latent_matching: bool,
 }
 
 /// Initial value of the learned per-head scale of [`ModelConfig::latent_matching`].
-pub const MATCH_SCALE_INIT: f64 = 10.0;
+pub(crate) const MATCH_SCALE_INIT: f64 = 10.0;
 
 fn default_context_layout() -> ContextLayout {
     ContextLayout::Side
@@ -103,7 +103,7 @@ fn default_latent_matching() -> bool {
 /// at any depth) from version 1 to the current version: a missing `context_layout` meant
 /// `"pair"` and a missing `latent_matching` meant `false` there. Later versions are left as
 /// they are (and rejected by [`ModelConfig::validate`] if unknown).
-pub fn migrate_model_configs(value: &mut serde_json::Value) {
+pub(crate) fn migrate_model_configs(value: &mut serde_json::Value) {
     let serde_json::Value::Object(map) = value else {
         return;
     };
@@ -190,17 +190,12 @@ impl Default for ModelConfig {
 impl ModelConfig {
     /// The pixel side an image must be a multiple of: 8 for the autoencoder times 2 per
     /// downsampling level.
-    pub fn image_multiple(&self) -> u32 {
+    pub(crate) fn image_multiple(&self) -> u32 {
         8 << (self.channels.len().saturating_sub(1))
     }
 
-    /// The latent side of a context patch (`patch_px / 8`).
-    pub fn patch_latent(&self) -> usize {
-        (self.patch_px / 8) as usize
-    }
-
     /// Checks every field; the message names the bad one.
-    pub fn validate(&self) -> Result<()> {
+    pub(crate) fn validate(&self) -> Result<()> {
         let bad = |msg: String| Err(Error::Config(msg));
         if self.version != MODEL_CONFIG_VERSION {
             return bad(format!(
@@ -271,7 +266,7 @@ pub enum LossMode {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Format version, [`TRAIN_CONFIG_VERSION`].
+    /// Format version: this build reads and writes only the current one.
     #[serde(default = "default_train_version")]
     pub version: u32,
     /// The network.

@@ -63,7 +63,7 @@ impl ContextBatch {
 
 /// `F_Xi`: one token per patch position and pair.
 #[derive(Debug, Clone)]
-pub struct ContextEncoder {
+pub(crate) struct ContextEncoder {
     v_strong: Tensor,
     v_weak: Tensor,
     proj: Linear,
@@ -77,7 +77,7 @@ pub struct ContextEncoder {
 impl ContextEncoder {
     /// Builds the encoder (`v_strong`, `v_weak` of width `strength_dim`, a linear projection of
     /// `2 * latent_channels + strength_dim` to `context_dim`).
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub(crate) fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         let init = Init::Randn {
             mean: 0.0,
             stdev: 1.0,
@@ -103,7 +103,7 @@ impl ContextEncoder {
     }
 
     /// The strength embedding `alpha v_strong + (1 - alpha) v_weak` of `alpha (n,)`: `(n, dim)`.
-    pub fn strength_embedding(&self, alpha: &Tensor) -> Result<Tensor> {
+    pub(crate) fn strength_embedding(&self, alpha: &Tensor) -> Result<Tensor> {
         let a = alpha.unsqueeze(1)?;
         let one_minus = a.affine(-1.0, 1.0)?;
         a.broadcast_mul(&self.v_strong.unsqueeze(0)?)?
@@ -113,7 +113,7 @@ impl ContextEncoder {
     /// Context tokens `(batch, pairs * p * p, context_dim)` (twice as many for
     /// [`ContextLayout::Side`]: the preferred side's, then the other side's) and their
     /// key-padding mask.
-    pub fn forward(&self, ctx: &ContextBatch) -> Result<ContextTokens> {
+    pub(crate) fn forward(&self, ctx: &ContextBatch) -> Result<ContextTokens> {
         let _enter = self.span.enter();
         let (b, k, p, _, c) = ctx.preferred.dims5()?;
         let n_tok = k * p * p;

@@ -74,12 +74,6 @@ pub enum Error {
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
-    /// Whether this is about the frozen autoencoder's weights (missing, corrupt, not
-    /// downloadable, unreadable) rather than a SPACER checkpoint or an input.
-    pub fn is_autoencoder_weights(&self) -> bool {
-        matches!(self, Self::Nn(e) if e.is_autoencoder_weights())
-    }
-
     /// An I/O error on `path`.
     pub(crate) fn io(
         action: &'static str,

@@ -70,29 +70,14 @@ impl Spacer {
         })
     }
 
-    /// Builds a model from parts (used by training and tests).
-    pub fn from_parts(net: SpacerNet, vae: TinyAutoencoder, config: CheckpointConfig) -> Self {
-        Self {
-            net,
-            vae,
-            config,
-            device: Device::Cpu,
-        }
-    }
-
     /// The checkpoint's config.
     pub fn config(&self) -> &CheckpointConfig {
         &self.config
     }
 
-    /// The frozen autoencoder.
-    pub fn autoencoder(&self) -> &TinyAutoencoder {
-        &self.vae
-    }
-
     /// Encodes a context's patches (rectangles cut from `image`, or files), resized to the
     /// model's patch side.
-    pub fn encode_context(
+    pub(crate) fn encode_context(
         &self,
         image: &RgbImage,
         ctx: &PreferenceContext,
@@ -102,7 +87,7 @@ impl Spacer {
 
     /// [`Spacer::encode_context`] with every patch, once cut from `image`, seen through `view`
     /// (the context of `view.apply(image)`).
-    pub fn encode_context_viewed(
+    pub(crate) fn encode_context_viewed(
         &self,
         image: &RgbImage,
         ctx: &PreferenceContext,
@@ -175,7 +160,7 @@ impl Spacer {
     }
 
     /// The costmap of `image` under an already encoded context.
-    pub fn costmap_encoded(&self, image: &RgbImage, ctx: &ContextBatch) -> Result<Costmap> {
+    pub(crate) fn costmap_encoded(&self, image: &RgbImage, ctx: &ContextBatch) -> Result<Costmap> {
         Ok(self.costmap_and_latents(image, ctx)?.0)
     }
 
@@ -328,7 +313,7 @@ impl Spacer {
 }
 
 /// Bilinear resize of a costmap.
-pub fn resize_costmap(c: &Costmap, width: u32, height: u32) -> Result<Costmap> {
+pub(crate) fn resize_costmap(c: &Costmap, width: u32, height: u32) -> Result<Costmap> {
     if (c.width(), c.height()) == (width, height) {
         return Ok(c.clone());
     }

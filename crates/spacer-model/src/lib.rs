@@ -51,22 +51,18 @@ pub use anchor::{
     AnchorConfig, AnchorNet, AnchorSample, FeatureConfig, FeatureLayout, PixelFeatures,
     ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
-pub use attention::{ContextTokens, CrossAttention, SelfAttention};
 pub use checkpoint::{
     read_config, read_json, read_weights, save_safetensors_atomic, CheckpointConfig,
     CHECKPOINT_VERSION, CONFIG_FILE, OPTIMIZER_FILE, STATE_FILE, WEIGHTS_FILE,
 };
-pub use config::{
-    migrate_model_configs, ContextLayout, HeadKind, LossMode, ModelConfig, TrainConfig,
-    MATCH_SCALE_INIT, MODEL_CONFIG_VERSION, TRAIN_CONFIG_VERSION,
-};
-pub use context_encoder::{ContextBatch, ContextEncoder};
+pub use config::{ContextLayout, HeadKind, LossMode, ModelConfig, TrainConfig};
+pub use context_encoder::ContextBatch;
 pub use costmap::Costmap;
 pub use error::{Error, Result};
 pub use imaging::{encode_images, image_to_tensor, patch_image};
-pub use infer::{load_taef2, resize_costmap, MultiscaleConfig, Spacer};
+pub use infer::{load_taef2, MultiscaleConfig, Spacer};
 pub use metrics::{
-    context_oracle, mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator,
+    context_oracle, mae, mask_mean, normalize_min_max, EvalMetrics, MetricAccumulator,
 };
 pub use model::SpacerNet;
 pub use nearest_patch::{
@@ -75,5 +71,4 @@ pub use nearest_patch::{
 };
 pub use params::ParamStore;
 pub use refine::{refine_costmap, refine_costmap_guided, RefineConfig, RefinePreset};
-pub use unet::{LatentUnet, LightHead, ResBlock};
 pub use views::View;

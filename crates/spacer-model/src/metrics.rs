@@ -84,7 +84,7 @@ fn ranks(v: &[f64]) -> Vec<f64> {
 
 /// Spearman rank correlation (Pearson correlation of average ranks); `NaN` for fewer than two
 /// points or a constant input.
-pub fn spearman(x: &[f64], y: &[f64]) -> f64 {
+pub(crate) fn spearman(x: &[f64], y: &[f64]) -> f64 {
     let n = x.len().min(y.len());
     if n < 2 {
         return f64::NAN;

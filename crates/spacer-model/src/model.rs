@@ -11,7 +11,6 @@ use spacer_nn::TinyAutoencoder;
 /// The trainable network: `U[F_I(I), F_Xi(Xi)]` and, for the light head, the head.
 #[derive(Debug, Clone)]
 pub struct SpacerNet {
-    cfg: ModelConfig,
     context: ContextEncoder,
     unet: LatentUnet,
     light: Option<LightHead>,
@@ -26,21 +25,10 @@ impl SpacerNet {
             HeadKind::Decoder => None,
         };
         Ok(Self {
-            cfg: cfg.clone(),
             context: ContextEncoder::new(vb.pp("context"), cfg)?,
             unet: LatentUnet::new(vb.pp("unet"), cfg)?,
             light,
         })
-    }
-
-    /// The config the network was built from.
-    pub fn config(&self) -> &ModelConfig {
-        &self.cfg
-    }
-
-    /// The context encoder.
-    pub fn context_encoder(&self) -> &ContextEncoder {
-        &self.context
     }
 
     /// Output latents `(b, h, w, latent_channels)` for image latents of the same shape.

@@ -24,7 +24,7 @@ fn conv3(vb: VarBuilder, i: usize, o: usize, stride: usize) -> Result<Conv2d> {
 
 /// `GN, SiLU, conv3x3, GN, SiLU, conv3x3` plus a (1x1-projected where needed) skip.
 #[derive(Debug, Clone)]
-pub struct ResBlock {
+pub(crate) struct ResBlock {
     norm1: GroupNorm,
     conv1: Conv2d,
     norm2: GroupNorm,
@@ -35,7 +35,7 @@ pub struct ResBlock {
 
 impl ResBlock {
     /// A block from `in_c` to `out_c` channels.
-    pub fn new(vb: VarBuilder, in_c: usize, out_c: usize, groups: usize) -> Result<Self> {
+    pub(crate) fn new(vb: VarBuilder, in_c: usize, out_c: usize, groups: usize) -> Result<Self> {
         let skip = if in_c == out_c {
             None
         } else {
@@ -161,7 +161,7 @@ fn matching_similarities(z: &Tensor, keys: &Tensor, levels: usize) -> Result<Vec
 /// The latent UNet: `(b, h, w, latent_channels)` image latents and context tokens to output
 /// latents of the same shape (`h`, `w` multiples of `2^(levels - 1)`).
 #[derive(Debug, Clone)]
-pub struct LatentUnet {
+pub(crate) struct LatentUnet {
     conv_in: Conv2d,
     down: Vec<Stage>,
     downsample: Vec<Conv2d>,
@@ -175,7 +175,7 @@ pub struct LatentUnet {
 
 impl LatentUnet {
     /// Builds the UNet described by `cfg`.
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub(crate) fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         let ch = &cfg.channels;
         let n = ch.len();
         let conv_in = conv3(vb.pp("conv_in"), cfg.latent_channels, ch[0], 1)?;
@@ -227,7 +227,7 @@ impl LatentUnet {
     }
 
     /// Output latents for image latents `x` and context `ctx`.
-    pub fn forward(&self, x: &Tensor, ctx: &ContextTokens) -> Result<Tensor> {
+    pub(crate) fn forward(&self, x: &Tensor, ctx: &ContextTokens) -> Result<Tensor> {
         let _enter = self.span.enter();
         let n = self.down.len();
         let sims = match &ctx.match_keys {
@@ -260,14 +260,14 @@ impl LatentUnet {
 /// The decoder-free head: `conv3x3 (latent -> hidden), SiLU, conv3x3 (hidden -> 1)` on the output
 /// latents, then nearest upsampling by 8: `(b, h, w, c)` -> `(b, 8h, 8w)`.
 #[derive(Debug, Clone)]
-pub struct LightHead {
+pub(crate) struct LightHead {
     conv1: Conv2d,
     conv2: Conv2d,
 }
 
 impl LightHead {
     /// Builds the head.
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub(crate) fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         Ok(Self {
             conv1: conv3(
                 vb.pp("conv1"),
@@ -280,7 +280,7 @@ impl LightHead {
     }
 
     /// Costmap `(b, 8h, 8w)` from output latents.
-    pub fn forward(&self, latents: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward(&self, latents: &Tensor) -> Result<Tensor> {
         let h = self.conv2.forward(&silu(&self.conv1.forward(latents)?)?)?;
         let h = upsample_nearest2x(&upsample_nearest2x(&upsample_nearest2x(&h)?)?)?;
         h.squeeze(3)

@@ -37,7 +37,7 @@ pub enum View {
 
 impl View {
     /// All eight, the identity first.
-    pub const ALL: [View; 8] = [
+    pub(crate) const ALL: [View; 8] = [
         View::Identity,
         View::FlipX,
         View::FlipY,
@@ -48,7 +48,8 @@ impl View {
         View::AntiTranspose,
     ];
 
-    /// The first `n` views of [`View::ALL`] (1: the plain costmap, 4: the flips, 8: all);
+    /// The first `n` views in the order of the variants (1: the plain costmap, 4: the flips,
+    /// 8: all);
     /// an error for other counts.
     pub fn first(n: usize) -> Result<&'static [View]> {
         match n {
@@ -67,7 +68,7 @@ impl View {
     }
 
     /// `(width, height)` of a `w x h` grid after this view.
-    pub fn dims(self, w: u32, h: u32) -> (u32, u32) {
+    pub(crate) fn dims(self, w: u32, h: u32) -> (u32, u32) {
         if self.swaps_axes() {
             (h, w)
         } else {
@@ -76,7 +77,7 @@ impl View {
     }
 
     /// The source pixel of a `w x h` grid that lands on pixel `(u, v)` of the viewed grid.
-    pub fn source(self, w: u32, h: u32, u: u32, v: u32) -> (u32, u32) {
+    pub(crate) fn source(self, w: u32, h: u32, u: u32, v: u32) -> (u32, u32) {
         match self {
             View::Identity => (u, v),
             View::FlipX => (w - 1 - u, v),
@@ -90,7 +91,7 @@ impl View {
     }
 
     /// The image seen through this view.
-    pub fn apply(self, image: &RgbImage) -> RgbImage {
+    pub(crate) fn apply(self, image: &RgbImage) -> RgbImage {
         let (w, h) = image.dimensions();
         let (vw, vh) = self.dims(w, h);
         RgbImage::from_fn(vw, vh, |u, v| {
@@ -100,7 +101,7 @@ impl View {
     }
 
     /// Maps `costs`, computed on the view of a `w x h` image, back onto the image's pixels.
-    pub fn restore(self, costs: &[f32], w: u32, h: u32) -> Vec<f32> {
+    pub(crate) fn restore(self, costs: &[f32], w: u32, h: u32) -> Vec<f32> {
         let (vw, vh) = self.dims(w, h);
         let mut out = vec![0f32; (w * h) as usize];
         for v in 0..vh {
