@@ -10,12 +10,13 @@ use crate::engine::{cell_to_pixel, pixel_to_cell, Engine, PlannedPath, Progress}
 use crate::export::write_atomic;
 use crate::imageio::{load_context, load_image};
 use crate::render::{colorize, png_bytes_rgb, png_bytes_rgba, render_overlay, OverlayConfig};
-use crate::{build_example, CostRaster, Error, ExampleConfig, Result};
+use crate::{build_example, Error, ExampleConfig, Result};
+use spacer_model::Costmap;
 
 /// The example's description file, `example.json`, beside its image and context.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct ExampleManifest {
+pub(crate) struct ExampleManifest {
     /// Format version (1).
     pub version: u32,
     /// The image, relative to the manifest.
@@ -52,14 +53,16 @@ pub fn write_example(dir: &Path, cfg: &ExampleConfig) -> Result<Vec<PathBuf>> {
             cfg.seed, cfg.width, cfg.height
         ),
     };
-    let text = serde_json::to_string_pretty(&manifest)
-        .map_err(|e| Error::invalid("example.json", e.to_string()))?;
+    let text = serde_json::to_string_pretty(&manifest).map_err(|source| Error::Json {
+        what: "example.json",
+        source,
+    })?;
     write_atomic(&manifest_path, format!("{text}\n").as_bytes())?;
     Ok(vec![image_path, prefs_path, manifest_path])
 }
 
 /// Reads an `example.json`.
-pub fn load_manifest(path: &Path) -> Result<ExampleManifest> {
+pub(crate) fn load_manifest(path: &Path) -> Result<ExampleManifest> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io("read", path, e))?;
     let manifest: ExampleManifest = serde_json::from_str(&text).map_err(|e| {
         Error::invalid(
@@ -112,7 +115,7 @@ pub struct PathFile {
 #[derive(Debug, Clone)]
 pub struct PlanRun {
     /// The costmap.
-    pub raster: CostRaster,
+    pub raster: Costmap,
     /// The path in costmap cells.
     pub path: PlannedPath,
     /// The path file.
@@ -162,7 +165,7 @@ pub fn plan_on_image(
     context.validate(Some((w, h)))?;
     let raster = engine.method.costmap(image, context, progress)?;
     progress.set(0.8, "planning");
-    let cell_size_m = resolution_m * f64::from(w) / f64::from(raster.width);
+    let cell_size_m = resolution_m * f64::from(w) / f64::from(raster.width());
     let path = engine.planner.plan(
         &raster,
         cell_size_m,
@@ -197,7 +200,7 @@ pub fn plan_on_image(
         version: 1,
         image: image_name.to_owned(),
         image_size: [w, h],
-        costmap_size: [raster.width, raster.height],
+        costmap_size: [raster.width(), raster.height()],
         method: engine.method.name().to_owned(),
         resolution_m,
         start_px: [start_px.0, start_px.1],
@@ -229,15 +232,17 @@ pub fn overlay_of(image: &image::RgbImage, run: &PlanRun) -> image::RgbImage {
     )
 }
 
-/// The path JSON's bytes, as [`write_path_json`] writes them.
+/// The path JSON's bytes (format version 1, `docs/CLI.md`), pretty-printed with a final newline.
 pub fn path_json_bytes(file: &PathFile) -> Result<Vec<u8>> {
-    let text = serde_json::to_string_pretty(file)
-        .map_err(|e| Error::invalid("path JSON", e.to_string()))?;
+    let text = serde_json::to_string_pretty(file).map_err(|source| Error::Json {
+        what: "path JSON",
+        source,
+    })?;
     Ok(format!("{text}\n").into_bytes())
 }
 
 /// Writes the path JSON atomically.
-pub fn write_path_json(path: &Path, file: &PathFile) -> Result<()> {
+pub(crate) fn write_path_json(path: &Path, file: &PathFile) -> Result<()> {
     write_atomic(path, &path_json_bytes(file)?)
 }
 

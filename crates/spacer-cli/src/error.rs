@@ -69,17 +69,52 @@ pub enum Error {
         /// What went wrong.
         message: String,
     },
-    /// The planner found no path or refused its input.
+    /// The planner found no path.
     #[error("planning: {message}")]
     Plan {
         /// What went wrong.
         message: String,
     },
+    /// The planner refused the grid or the endpoints it was asked to plan on.
+    #[error("planning: {source}")]
+    Planner {
+        /// The underlying error.
+        #[from]
+        source: spacer_plan::Error,
+    },
+    /// spacer-plan refused an argument: the planner's settings, or a costmap's grid.
+    #[error("{field}: {source}")]
+    PlanSettings {
+        /// The argument or field.
+        field: &'static str,
+        /// The underlying error.
+        source: spacer_plan::Error,
+    },
+    /// A file's JSON could not be written.
+    #[error("{what}: {source}")]
+    Json {
+        /// Which file.
+        what: &'static str,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+    /// `spacer serve` could not start its runtime, its socket or its thread.
+    #[error("{field}: cannot {action}: {source}{hint}")]
+    Serve {
+        /// The argument or command the failure is about (`serve`, `--port`, `--bind`).
+        field: &'static str,
+        /// What could not be done.
+        action: String,
+        /// What to do about it (empty, or starting with `; `).
+        hint: &'static str,
+        /// The underlying error.
+        source: std::io::Error,
+    },
 }
 
 impl Error {
     /// An [`Error::Invalid`] for `field`.
-    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+    pub(crate) fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
         Self::Invalid {
             field: field.into(),
             reason: reason.into(),
@@ -87,7 +122,11 @@ impl Error {
     }
 
     /// An [`Error::Io`] for `path`.
-    pub fn io(action: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub(crate) fn io(
+        action: &'static str,
+        path: impl Into<PathBuf>,
+        source: std::io::Error,
+    ) -> Self {
         Self::Io {
             action,
             path: path.into(),

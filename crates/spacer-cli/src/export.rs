@@ -3,12 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::{CostRaster, Error, Result};
+use crate::{Error, Result};
+use spacer_model::Costmap;
 
-/// Nav2 `costmap_2d` cost of free space.
-pub const NAV2_FREE: u8 = 0;
 /// Largest Nav2 cost a graded (non-obstacle) cell gets.
-pub const NAV2_MAX_GRADED: u8 = 252;
+pub(crate) const NAV2_MAX_GRADED: u8 = 252;
 /// Nav2 cost of a cell inside the robot's inscribed radius of an obstacle.
 pub const NAV2_INSCRIBED: u8 = 253;
 /// Nav2 cost of an obstacle.
@@ -18,7 +17,7 @@ pub const NAV2_UNKNOWN: u8 = 255;
 
 /// The file formats a costmap can be written in, chosen by the output's extension.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ExportFormat {
+pub(crate) enum ExportFormat {
     /// `.png`: 16-bit grayscale PNG (cost 0 -> 0, cost 1 -> 65535), or 8-bit with `--nav2`.
     Png,
     /// `.npy`: NumPy array, `float32` (height, width), or `uint8` with `--nav2`.
@@ -29,7 +28,7 @@ pub enum ExportFormat {
 
 impl ExportFormat {
     /// The format for `path`'s extension.
-    pub fn from_path(path: &Path) -> Result<Self> {
+    pub(crate) fn from_path(path: &Path) -> Result<Self> {
         let ext = path
             .extension()
             .and_then(|e| e.to_str())
@@ -118,11 +117,11 @@ impl ExportConfig {
 
 /// Nav2 `costmap_2d` values for each cell: unknown (non-finite) 255, lethal 254, within the
 /// inscribed radius of a lethal cell 253, otherwise `round(clamp(cost, 0, 1) * 252)`.
-pub fn nav2_costs(raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<u8>> {
+pub fn nav2_costs(raster: &Costmap, cfg: &ExportConfig) -> Result<Vec<u8>> {
     cfg.check()?;
-    let (w, h) = (raster.width as usize, raster.height as usize);
+    let (w, h) = (raster.width() as usize, raster.height() as usize);
     let mut out: Vec<u8> = raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if !c.is_finite() {
@@ -163,9 +162,9 @@ pub fn nav2_costs(raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<u8>> {
 
 /// ROS `map_server` occupancy in percent for each cell (`None` = unknown): lethal 100,
 /// otherwise `round(clamp(cost, 0, 1) * 100)`.
-pub fn occupancy_percent(raster: &CostRaster, cfg: &ExportConfig) -> Vec<Option<u8>> {
+pub(crate) fn occupancy_percent(raster: &Costmap, cfg: &ExportConfig) -> Vec<Option<u8>> {
     raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if !c.is_finite() {
@@ -214,9 +213,9 @@ fn encode_gray_png(
 }
 
 /// A 16-bit grayscale PNG of the costs: `round(clamp(cost, 0, 1) * 65535)`; unknown cells 65535.
-pub fn png16_bytes(raster: &CostRaster) -> Result<Vec<u8>> {
+pub fn png16_bytes(raster: &Costmap) -> Result<Vec<u8>> {
     let samples: Vec<u16> = raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if c.is_finite() {
@@ -226,7 +225,7 @@ pub fn png16_bytes(raster: &CostRaster) -> Result<Vec<u8>> {
             }
         })
         .collect();
-    encode_gray_png(raster.width, raster.height, None, Some(&samples))
+    encode_gray_png(raster.width(), raster.height(), None, Some(&samples))
 }
 
 /// NumPy `.npy` (format 1.0) bytes of a C-order array of shape `(height, width)`.
@@ -246,25 +245,29 @@ fn npy_bytes(descr: &str, height: u32, width: u32, data: &[u8]) -> Vec<u8> {
 }
 
 /// `.npy` bytes of the costs as little-endian `float32`, shape `(height, width)`.
-pub fn npy_f32_bytes(raster: &CostRaster) -> Vec<u8> {
-    let data: Vec<u8> = raster.costs.iter().flat_map(|c| c.to_le_bytes()).collect();
-    npy_bytes("<f4", raster.height, raster.width, &data)
+pub(crate) fn npy_f32_bytes(raster: &Costmap) -> Vec<u8> {
+    let data: Vec<u8> = raster
+        .costs()
+        .iter()
+        .flat_map(|c| c.to_le_bytes())
+        .collect();
+    npy_bytes("<f4", raster.height(), raster.width(), &data)
 }
 
 /// `.npy` bytes of `uint8` values, shape `(height, width)`.
-pub fn npy_u8_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
+pub(crate) fn npy_u8_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
     npy_bytes("|u1", height, width, values)
 }
 
 /// Binary PGM (P5, maxval 255) bytes; row 0 is the top row, as map_server expects.
-pub fn pgm_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
+pub(crate) fn pgm_bytes(width: u32, height: u32, values: &[u8]) -> Vec<u8> {
     let mut out = format!("P5\n{width} {height}\n255\n").into_bytes();
     out.extend_from_slice(values);
     out
 }
 
 /// The map_server YAML for a PGM written by [`write_costmap`] (mode `scale`, see `docs/CLI.md`).
-pub fn map_server_yaml(image_file_name: &str, cfg: &ExportConfig) -> String {
+pub(crate) fn map_server_yaml(image_file_name: &str, cfg: &ExportConfig) -> String {
     format!(
         "# ROS map_server map written by `spacer costmap`.\n\
          # Occupancy = 100 * cost (costs clamped to [0, 1]); see docs/CLI.md.\n\
@@ -285,11 +288,11 @@ pub fn map_server_yaml(image_file_name: &str, cfg: &ExportConfig) -> String {
 fn encode_costmap(
     format: ExportFormat,
     file_name: &str,
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<Vec<(&'static str, Vec<u8>)>> {
     cfg.check()?;
-    let (w, h) = (raster.width, raster.height);
+    let (w, h) = (raster.width(), raster.height());
     Ok(match (format, cfg.nav2) {
         (ExportFormat::Png, false) => vec![("png", png16_bytes(raster)?)],
         (ExportFormat::Png, true) => {
@@ -323,23 +326,26 @@ fn encode_costmap(
 /// writes them.
 pub fn costmap_files(
     path: &Path,
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<Vec<(PathBuf, Vec<u8>)>> {
     let format = ExportFormat::from_path(path)?;
     cfg.check()?;
     if format == ExportFormat::Npy
         && !cfg.nav2
-        && raster.costs.iter().all(|c| c.is_finite() && *c >= 0.0)
+        && raster.costs().iter().all(|c| c.is_finite() && *c >= 0.0)
     {
         // spacer-plan's writer, so that its reader and this file always agree.
         let grid = spacer_plan::CostGrid::new(
-            raster.width as usize,
-            raster.height as usize,
-            raster.costs.clone(),
+            raster.width() as usize,
+            raster.height() as usize,
+            raster.costs().to_vec(),
             cfg.resolution_m,
         )
-        .map_err(|e| Error::invalid("costmap", e.to_string()))?;
+        .map_err(|source| Error::PlanSettings {
+            field: "costmap",
+            source,
+        })?;
         return Ok(vec![(path.to_path_buf(), grid.npy_bytes())]);
     }
     let name = path
@@ -361,8 +367,8 @@ pub fn costmap_files(
         .collect())
 }
 
-/// Checks output paths before any work: each names a known format ([`ExportFormat`]) and no
-/// two name the same file.
+/// Checks output paths before any work: each names a known format (`.png`, `.npy` or `.pgm`)
+/// and no two name the same file.
 pub fn check_outputs(paths: &[PathBuf]) -> Result<()> {
     let mut seen = std::collections::BTreeSet::new();
     for path in paths {
@@ -383,10 +389,10 @@ pub fn check_outputs(paths: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
-/// Writes the costmap to `path` in the format its extension names (see [`ExportFormat`]),
+/// Writes the costmap to `path` in the format its extension names (`.png`, `.npy`, `.pgm`),
 /// atomically; returns every file written (a `.pgm` also writes a `.yaml` beside it unless
 /// `cfg.nav2`).
-pub fn write_costmap(path: &Path, raster: &CostRaster, cfg: &ExportConfig) -> Result<Vec<PathBuf>> {
+pub fn write_costmap(path: &Path, raster: &Costmap, cfg: &ExportConfig) -> Result<Vec<PathBuf>> {
     write_costmaps(std::slice::from_ref(&path.to_path_buf()), raster, cfg)
 }
 
@@ -395,7 +401,7 @@ pub fn write_costmap(path: &Path, raster: &CostRaster, cfg: &ExportConfig) -> Re
 /// of them succeeded are they renamed into place.
 pub fn write_costmaps(
     paths: &[PathBuf],
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<Vec<PathBuf>> {
     check_outputs(paths)?;
@@ -427,9 +433,9 @@ pub fn write_all_atomic(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
 /// One export file in memory, for a download: `file_name` is `NAME.png`, `NAME.npy`, `NAME.pgm`
 /// or `NAME.yaml` (the map_server YAML that goes with `NAME.pgm`). Returns the content type and
 /// the bytes.
-pub fn write_costmap_bytes(
+pub(crate) fn write_costmap_bytes(
     file_name: &str,
-    raster: &CostRaster,
+    raster: &Costmap,
     cfg: &ExportConfig,
 ) -> Result<(&'static str, Vec<u8>)> {
     let path = Path::new(file_name);
@@ -469,9 +475,9 @@ pub fn write_costmap_bytes(
 mod tests {
     use super::*;
 
-    fn raster(costs: Vec<f32>, w: u32) -> CostRaster {
+    fn raster(costs: Vec<f32>, w: u32) -> Costmap {
         let h = costs.len() as u32 / w;
-        CostRaster::new(w, h, costs).expect("raster")
+        Costmap::new(w, h, costs).expect("raster")
     }
 
     #[test]

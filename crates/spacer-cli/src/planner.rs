@@ -3,7 +3,8 @@
 use spacer_plan::{CostGrid, PlanOutcome, PlannerConfig};
 
 use crate::engine::{PathPlanner, PlannedPath};
-use crate::{CostRaster, Error, Result};
+use crate::{Error, Result};
+use spacer_model::Costmap;
 
 /// spacer-plan's lattice A* (position mode by default), with a small cost per metre so that
 /// among equally cheap paths the shorter one wins (see `docs/CLI.md`).
@@ -33,15 +34,18 @@ impl LatticePlanner {
     pub fn check(&self) -> Result<()> {
         spacer_plan::Planner::new(&self.cfg)
             .map(|_| ())
-            .map_err(|e| Error::invalid("--headings / --cost-per-m", e.to_string()))
+            .map_err(|source| Error::PlanSettings {
+                field: "--headings / --cost-per-m",
+                source,
+            })
     }
 }
 
 /// The spacer-plan grid of a raster: unknown (non-finite) cells are impassable, negative costs
 /// are clamped to 0.
-pub fn cost_grid(raster: &CostRaster, cell_size_m: f64) -> Result<CostGrid> {
+pub(crate) fn cost_grid(raster: &Costmap, cell_size_m: f64) -> Result<CostGrid> {
     let costs = raster
-        .costs
+        .costs()
         .iter()
         .map(|&c| {
             if c.is_finite() {
@@ -51,15 +55,12 @@ pub fn cost_grid(raster: &CostRaster, cell_size_m: f64) -> Result<CostGrid> {
             }
         })
         .collect();
-    CostGrid::new(
-        raster.width as usize,
-        raster.height as usize,
+    Ok(CostGrid::new(
+        raster.width() as usize,
+        raster.height() as usize,
         costs,
         cell_size_m,
-    )
-    .map_err(|e| Error::Plan {
-        message: e.to_string(),
-    })
+    )?)
 }
 
 impl PathPlanner for LatticePlanner {
@@ -69,7 +70,7 @@ impl PathPlanner for LatticePlanner {
 
     fn plan(
         &self,
-        raster: &CostRaster,
+        raster: &Costmap,
         cell_size_m: f64,
         start: (u32, u32),
         goal: (u32, u32),
@@ -80,10 +81,7 @@ impl PathPlanner for LatticePlanner {
             (start.0 as usize, start.1 as usize),
             (goal.0 as usize, goal.1 as usize),
             &self.cfg,
-        )
-        .map_err(|e| Error::Plan {
-            message: e.to_string(),
-        })?;
+        )?;
         let path = match outcome {
             PlanOutcome::Found(path) => path,
             PlanOutcome::Unreachable(_) => {
@@ -137,7 +135,7 @@ mod tests {
                 }
             })
             .collect();
-        let raster = CostRaster::new(w, h, costs).expect("raster");
+        let raster = Costmap::new(w, h, costs).expect("raster");
         let path = LatticePlanner::default()
             .plan(&raster, 0.1, (5, 35), (35, 35))
             .expect("path");
@@ -153,7 +151,7 @@ mod tests {
 
     #[test]
     fn unknown_cells_are_impassable() {
-        let raster = CostRaster::new(3, 1, vec![0.0, f32::NAN, 0.0]).expect("raster");
+        let raster = Costmap::new(3, 1, vec![0.0, f32::NAN, 0.0]).expect("raster");
         let err = LatticePlanner::default()
             .plan(&raster, 0.1, (0, 0), (2, 0))
             .expect_err("blocked");

@@ -19,16 +19,21 @@ use crate::error::{Error, Result};
 ///
 /// Errors when the context is invalid for this image, a file patch cannot be read, or the
 /// inverse fails.
-pub fn nearest_colour_costmap(
+pub(crate) fn nearest_colour_costmap(
     image: &RgbImage,
     context: &PreferenceContext,
     bt: &BradleyTerry,
 ) -> Result<Vec<f32>> {
-    let fail = |reason: String| Error::Config(format!("nearest colour: {reason}"));
     context
         .validate(Some(image.dimensions()))
-        .map_err(|e| fail(e.to_string()))?;
-    let costs = spacer_model::patch_costs(context, bt).map_err(|e| fail(e.to_string()))?;
+        .map_err(|source| Error::Prefs {
+            what: "nearest colour",
+            source,
+        })?;
+    let costs = spacer_model::patch_costs(context, bt).map_err(|source| Error::Model {
+        what: "nearest colour",
+        source,
+    })?;
     let mut means = Vec::with_capacity(costs.patches.len());
     for patch in &costs.patches {
         means.push(patch_mean_rgb(image, patch)?);

@@ -36,7 +36,7 @@ pub enum MethodId {
     /// Training-free nearest patch in the frozen encoder's latent space.
     NearestPatch,
     /// Training-free nearest colour: each pixel takes the cost of the clicked patch of nearest
-    /// mean RGB ([`crate::nearest_colour_costmap`]).
+    /// mean RGB.
     NearestColour,
     /// Segmentation baseline, probability-weighted cost assignment.
     SegWeighted,
@@ -46,7 +46,7 @@ pub enum MethodId {
 
 impl MethodId {
     /// Every method, in table order.
-    pub const ALL: [MethodId; 9] = [
+    pub(crate) const ALL: [MethodId; 9] = [
         MethodId::Oracle,
         MethodId::Spacer,
         MethodId::SpacerPaper,
@@ -74,7 +74,7 @@ impl MethodId {
     }
 
     /// A short name for files and figures.
-    pub fn short(self) -> &'static str {
+    pub(crate) fn short(self) -> &'static str {
         match self {
             MethodId::Oracle => "oracle",
             MethodId::Spacer => "spacer",
@@ -89,7 +89,7 @@ impl MethodId {
     }
 
     /// The method of a [`MethodId::short`] name.
-    pub fn from_short(name: &str) -> Option<MethodId> {
+    pub(crate) fn from_short(name: &str) -> Option<MethodId> {
         MethodId::ALL.into_iter().find(|m| m.short() == name)
     }
 
@@ -117,7 +117,7 @@ impl MethodId {
     }
 
     /// Whether the method needs the paper network's checkpoint.
-    pub fn needs_spacer(self) -> bool {
+    pub(crate) fn needs_spacer(self) -> bool {
         matches!(
             self,
             MethodId::SpacerPaper | MethodId::SpacerRefined | MethodId::OrderingOnly
@@ -125,18 +125,18 @@ impl MethodId {
     }
 
     /// Whether the method needs the context-anchored checkpoint.
-    pub fn needs_anchor(self) -> bool {
+    pub(crate) fn needs_anchor(self) -> bool {
         self == MethodId::Spacer
     }
 
     /// Whether the method needs the trained segmentation baseline.
-    pub fn needs_segmentation(self) -> bool {
+    pub(crate) fn needs_segmentation(self) -> bool {
         matches!(self, MethodId::SegWeighted | MethodId::SegArgmax)
     }
 }
 
 /// Everything the methods need, loaded once.
-pub struct MethodSet<'a> {
+pub(crate) struct MethodSet<'a> {
     /// The frozen autoencoder (nearest patch, segmentation).
     pub vae: &'a TinyAutoencoder,
     /// The paper's network, if its checkpoint exists.
@@ -152,7 +152,7 @@ pub struct MethodSet<'a> {
 }
 
 /// The inputs of one costmap query.
-pub struct Query<'a> {
+pub(crate) struct Query<'a> {
     /// The labelled image (labels only reach the oracle).
     pub image: &'a EvalImage,
     /// The image's frozen-encoder latents `(1, h/8, w/8, c)`.
@@ -166,7 +166,7 @@ pub struct Query<'a> {
 
 /// One method's costmap and how long it took.
 #[derive(Debug, Clone)]
-pub struct MethodOutput {
+pub(crate) struct MethodOutput {
     /// Which method.
     pub method: MethodId,
     /// The costmap at the image's size, row-major (raw: not yet normalised).
@@ -177,7 +177,7 @@ pub struct MethodOutput {
 
 impl MethodSet<'_> {
     /// Which methods can run (the others are reported missing).
-    pub fn available(&self) -> Vec<MethodId> {
+    pub(crate) fn available(&self) -> Vec<MethodId> {
         MethodId::ALL
             .into_iter()
             .filter(|m| {
@@ -190,9 +190,8 @@ impl MethodSet<'_> {
 
     /// Runs the requested methods on one query. The two segmentation variants share one
     /// network pass; each is charged the full time.
-    pub fn run(&self, q: &Query<'_>, methods: &[MethodId]) -> Result<Vec<MethodOutput>> {
+    pub(crate) fn run(&self, q: &Query<'_>, methods: &[MethodId]) -> Result<Vec<MethodOutput>> {
         let (w, h) = q.image.image.dimensions();
-        let fail = |m: MethodId, e: String| method_error(m, q, e);
         let ctx = to_preference_context(q.context)?;
         let mut out = Vec::with_capacity(methods.len());
         let mut seg_cache: Option<(Vec<f32>, Vec<f32>, f64)> = None;
@@ -207,34 +206,32 @@ impl MethodSet<'_> {
                     let ctx = to_preference_context(&q.context.with_uniform_strength(1.0))?;
                     spacer
                         .costmap(&q.image.image, &ctx)
-                        .map_err(|e| fail(m, e.to_string()))?
-                        .costs
+                        .map_err(|e| method_error(m, q, e))?
+                        .into_costs()
                 }
                 MethodId::Spacer => {
                     let Some(anchor) = self.anchor else { continue };
                     anchor
                         .costmap_from_latents(self.vae, &q.image.image, q.latents, &ctx, &self.bt)
-                        .map_err(|e| fail(m, e.to_string()))?
-                        .costs
+                        .map_err(|e| method_error(m, q, e))?
+                        .into_costs()
                 }
                 MethodId::SpacerPaper | MethodId::SpacerRefined => {
                     out.extend(self.paper_output(m, q, &ctx, t0, &mut spacer_cache)?);
                     continue;
                 }
-                MethodId::NearestPatch => {
-                    spacer_model::nearest_patch_costmap_from_latents(
-                        self.vae,
-                        q.latents,
-                        (w, h),
-                        &ctx,
-                        &self.bt,
-                    )
-                    .map_err(|e| fail(m, e.to_string()))?
-                    .costs
-                }
+                MethodId::NearestPatch => spacer_model::nearest_patch_costmap_from_latents(
+                    self.vae,
+                    q.latents,
+                    (w, h),
+                    &ctx,
+                    &self.bt,
+                )
+                .map_err(|e| method_error(m, q, e))?
+                .into_costs(),
                 MethodId::NearestColour => {
                     crate::baselines::nearest_colour_costmap(&q.image.image, &ctx, &self.bt)
-                        .map_err(|e| fail(m, e.to_string()))?
+                        .map_err(|e| method_error(m, q, e))?
                 }
                 MethodId::SegWeighted | MethodId::SegArgmax => {
                     out.extend(self.seg_output(m, q, t0, &mut seg_cache)?);
@@ -242,8 +239,9 @@ impl MethodSet<'_> {
                 }
             };
             if costs.len() != (w * h) as usize {
-                return Err(fail(
+                return Err(method_error(
                     m,
+                    q,
                     format!("costmap has {} values for a {w}x{h} image", costs.len()),
                 ));
             }
@@ -266,14 +264,13 @@ impl MethodSet<'_> {
         t0: Instant,
         cache: &mut Option<(spacer_model::Costmap, f64)>,
     ) -> Result<Option<MethodOutput>> {
-        let fail = |m: MethodId, e: String| method_error(m, q, e);
         let Some(spacer) = self.spacer else {
             return Ok(None);
         };
         if cache.is_none() {
             let c = spacer
                 .costmap(&q.image.image, ctx)
-                .map_err(|e| fail(m, e.to_string()))?;
+                .map_err(|e| method_error(m, q, e))?;
             *cache = Some((c, t0.elapsed().as_secs_f64()));
         }
         let Some((costmap, spacer_s)) = cache.as_ref() else {
@@ -282,7 +279,7 @@ impl MethodSet<'_> {
         if m == MethodId::SpacerPaper {
             return Ok(Some(MethodOutput {
                 method: m,
-                costs: costmap.costs.clone(),
+                costs: costmap.costs().to_vec(),
                 seconds: *spacer_s,
             }));
         }
@@ -296,10 +293,10 @@ impl MethodSet<'_> {
             &self.bt,
             &self.refine,
         )
-        .map_err(|e| fail(m, e.to_string()))?;
+        .map_err(|e| method_error(m, q, e))?;
         Ok(Some(MethodOutput {
             method: m,
-            costs: refined.costs,
+            costs: refined.into_costs(),
             seconds: spacer_s + t1.elapsed().as_secs_f64(),
         }))
     }
@@ -346,16 +343,20 @@ impl MethodSet<'_> {
 }
 
 /// The error of method `m` on query `q`.
-fn method_error(m: MethodId, q: &Query<'_>, reason: String) -> Error {
+fn method_error(
+    m: MethodId,
+    q: &Query<'_>,
+    source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+) -> Error {
     Error::Method {
         method: m.label().to_string(),
         image: q.image.stem.clone(),
-        reason,
+        source: source.into(),
     }
 }
 
 /// Encodes an evaluation image once for the methods that work on latents.
-pub fn encode_for_methods(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
+pub(crate) fn encode_for_methods(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Tensor> {
     crate::segmentation::encode_image(vae, image)
 }
 

@@ -7,7 +7,7 @@ use spacer_plan::{
     hausdorff, rasterize_path, regrets, CostGrid, PlanOutcome, Planner, PlannerConfig,
 };
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::raster::downsample_mean;
 
 /// How deployments are set up.
@@ -40,7 +40,7 @@ impl Default for PlanSetup {
 
 impl PlanSetup {
     /// The planner's configuration.
-    pub fn planner_config(&self) -> PlannerConfig {
+    pub(crate) fn planner_config(&self) -> PlannerConfig {
         PlannerConfig {
             n_headings: self.n_headings,
             cost_per_m: self.cost_per_cell,
@@ -49,7 +49,7 @@ impl PlanSetup {
     }
 
     /// The planning grid size for an image of `(w, h)` pixels.
-    pub fn grid_size(&self, w: usize, h: usize) -> (usize, usize) {
+    pub(crate) fn grid_size(&self, w: usize, h: usize) -> (usize, usize) {
         let long = w.max(h);
         if long <= self.max_side {
             return (w, h);
@@ -64,15 +64,21 @@ impl PlanSetup {
 
 /// A costmap (finite everywhere) area-averaged to the planning grid, as a [`CostGrid`] with
 /// 1-unit cells.
-pub fn planning_grid(costs: &[f32], w: usize, h: usize, pw: usize, ph: usize) -> Result<CostGrid> {
+pub(crate) fn planning_grid(
+    costs: &[f32],
+    w: usize,
+    h: usize,
+    pw: usize,
+    ph: usize,
+) -> Result<CostGrid> {
     let small = downsample_mean(costs, w, h, pw, ph);
     let small: Vec<f32> = small.into_iter().map(|c| c.max(0.0)).collect();
-    CostGrid::new(pw, ph, small, 1.0).map_err(|e| Error::Plan(e.to_string()))
+    Ok(CostGrid::new(pw, ph, small, 1.0)?)
 }
 
 /// Seeded start/goal pairs among `valid` planning cells, at least `min_dist` cells apart. Fewer
 /// pairs come back when the valid cells do not allow them (after a bounded number of draws).
-pub fn sample_endpoints(
+pub(crate) fn sample_endpoints(
     valid: &[bool],
     pw: usize,
     ph: usize,
@@ -101,7 +107,7 @@ pub fn sample_endpoints(
 
 /// The metrics of one method in one deployment.
 #[derive(Debug, Clone, PartialEq)]
-pub struct DeploymentMetrics {
+pub(crate) struct DeploymentMetrics {
     /// Symmetric Hausdorff distance between the rasterised paths, in planning cells.
     pub hausdorff_cells: f64,
     /// `Cbar(Gamma) - Cbar(Gammabar)`.
@@ -115,19 +121,17 @@ pub struct DeploymentMetrics {
 }
 
 /// A path in planning cells and the seconds its search took.
-pub type TimedPath = (Vec<(usize, usize)>, f64);
+pub(crate) type TimedPath = (Vec<(usize, usize)>, f64);
 
 /// Plans on the ground truth; `None` when the goal is unreachable.
-pub fn plan_ground_truth(
+pub(crate) fn plan_ground_truth(
     planner: &mut Planner,
     gt: &CostGrid,
     start: (usize, usize),
     goal: (usize, usize),
 ) -> Result<Option<TimedPath>> {
     let t0 = std::time::Instant::now();
-    let outcome = planner
-        .plan(gt, start, goal)
-        .map_err(|e| Error::Plan(e.to_string()))?;
+    let outcome = planner.plan(gt, start, goal)?;
     Ok(match outcome {
         PlanOutcome::Found(p) => Some((p.cells, t0.elapsed().as_secs_f64())),
         PlanOutcome::Unreachable(_) => None,
@@ -135,7 +139,7 @@ pub fn plan_ground_truth(
 }
 
 /// Plans on a method's grid and measures it against the ground-truth path.
-pub fn evaluate_method(
+pub(crate) fn evaluate_method(
     planner: &mut Planner,
     gt: &CostGrid,
     gt_path: &[(usize, usize)],
@@ -145,17 +149,13 @@ pub fn evaluate_method(
     cost_per_cell: f64,
 ) -> Result<Option<DeploymentMetrics>> {
     let t0 = std::time::Instant::now();
-    let outcome = planner
-        .plan(predicted, start, goal)
-        .map_err(|e| Error::Plan(e.to_string()))?;
+    let outcome = planner.plan(predicted, start, goal)?;
     let plan_seconds = t0.elapsed().as_secs_f64();
     let PlanOutcome::Found(path) = outcome else {
         return Ok(None);
     };
-    let h = hausdorff(&rasterize_path(&path.cells), &rasterize_path(gt_path))
-        .map_err(|e| Error::Plan(e.to_string()))?;
-    let r = regrets(gt, predicted, gt_path, &path.cells, cost_per_cell)
-        .map_err(|e| Error::Plan(e.to_string()))?;
+    let h = hausdorff(&rasterize_path(&path.cells), &rasterize_path(gt_path))?;
+    let r = regrets(gt, predicted, gt_path, &path.cells, cost_per_cell)?;
     Ok(Some(DeploymentMetrics {
         hausdorff_cells: h.symmetric,
         rho_star: r.rho_star,

@@ -20,10 +20,11 @@ pub enum Question {
 
 impl Question {
     /// Every question, in run order.
-    pub const ALL: [Question; 4] = [Question::Q1, Question::Q2, Question::Q3, Question::Runtimes];
+    pub(crate) const ALL: [Question; 4] =
+        [Question::Q1, Question::Q2, Question::Q3, Question::Runtimes];
 
     /// The name on the command line (`q1`, ..., `runtimes`).
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             Question::Q1 => "q1",
             Question::Q2 => "q2",
@@ -51,5 +52,21 @@ impl Question {
             .into_iter()
             .filter(|q| wanted.contains(q))
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn questions_parse_in_run_order() {
+        assert_eq!(
+            Question::parse_list("runtimes,q1").expect("list"),
+            vec![Question::Q1, Question::Runtimes]
+        );
+        let e = Question::parse_list("q1,q4").expect_err("unknown");
+        assert!(e.to_string().contains("`q4`"));
+        assert!(Question::parse_list("").is_err());
     }
 }

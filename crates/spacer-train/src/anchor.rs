@@ -120,9 +120,7 @@ impl AnchorTrainConfig {
             )));
         }
         self.anchor.validate()?;
-        self.synth
-            .validate()
-            .map_err(|e| Error::Config(e.to_string()))?;
+        self.synth.validate()?;
         let positive = [
             ("scenes", self.scenes),
             ("pixels_per_scene", self.pixels_per_scene),
@@ -547,7 +545,7 @@ pub fn evaluate_anchor(
             .iter()
             .filter_map(|p| Some((p.preferred_terrain?, p.other_terrain?, p.strength)))
             .collect();
-        acc.add_scene(&costmap.costs, &s.costmap, &labels, &pairs);
+        acc.add_scene(costmap.costs(), &s.costmap, &labels, &pairs);
     }
     Ok(acc.finish())
 }

@@ -338,11 +338,7 @@ impl AnchorNet {
             Some(e) => e.apply(&costs, image),
             None => costs,
         };
-        Ok(Costmap {
-            width,
-            height,
-            costs,
-        })
+        Costmap::new(width, height, costs)
     }
 
     /// A patch's prototype: its mean feature over its rectangle, or over a patch file (encoded
