@@ -27,13 +27,14 @@ pub struct EncodeTiles {
 }
 
 impl Default for EncodeTiles {
-    /// An image up to 1,024 pixels a side is encoded whole; a larger one in 112-cell (896
-    /// pixel) tiles with a 16-cell (128 pixel) halo, a working set of one 1,152-pixel tile
+    /// An image up to 1,024 pixels a side is encoded whole; a larger one in 96-cell (768
+    /// pixel) tiles with a 16-cell (128 pixel) halo, a working set of one 1,024-pixel tile, so
+    /// that no map needs more than a 1,024 px image does
     /// (`docs/KERNELS.md`, "Tiled encoding").
     fn default() -> Self {
         Self {
             whole_cells: 128,
-            cells: 112,
+            cells: 96,
             halo_cells: 16,
         }
     }
