@@ -1,4 +1,4 @@
-//! Inference: `Spacer::load` a checkpoint, `costmap` for one image of any size (padded inside, cropped back) and `costmap_multiscale` for large maps (tiles at scales 1, 1/3, 1/5, feather-blended and averaged).
+//! Inference: `Spacer::load` a checkpoint, `costmap` for one image of any size (padded inside, cropped back) and `costmap_multiscale` for large maps (tiles at scales 1, 1/3, 1/5, feather-blended and averaged); `prepare` keeps the image-only work (the latents) for costmaps under other contexts.
 
 use std::path::Path;
 
@@ -163,7 +163,8 @@ impl Spacer {
         cfg: &crate::RefineConfig,
     ) -> Result<Costmap> {
         let batch = self.encode_context(image, ctx)?;
-        let (costmap, latents) = self.costmap_and_latents(image, &batch)?;
+        let latents = self.encode_padded(image)?;
+        let (costmap, latents) = self.costmap_from_padded(&latents, image.dimensions(), &batch)?;
         self.refine_with_latents(image, &latents, &costmap, ctx, cfg)
     }
 
@@ -180,7 +181,9 @@ impl Spacer {
         self.refine_with_latents(image, &latents, costmap, ctx, cfg)
     }
 
-    fn refine_with_latents(
+    /// [`Spacer::refine`] with the image's frozen latents `(1, ceil(h/8), ceil(w/8), c)`
+    /// already known ([`crate::encode_image`]).
+    pub fn refine_with_latents(
         &self,
         image: &RgbImage,
         latents: &Tensor,
@@ -194,16 +197,15 @@ impl Spacer {
 
     /// The costmap of `image` under an already encoded context.
     pub fn costmap_encoded(&self, image: &RgbImage, ctx: &ContextBatch) -> Result<Costmap> {
-        Ok(self.costmap_and_latents(image, ctx)?.0)
+        let latents = self.encode_padded(image)?;
+        Ok(self
+            .costmap_from_padded(&latents, image.dimensions(), ctx)?
+            .0)
     }
 
-    /// The costmap and the frozen encoder's latents `(1, ceil(h/8), ceil(w/8), c)` of the
-    /// image (padded by edge replication to a multiple of the model's stride).
-    fn costmap_and_latents(
-        &self,
-        image: &RgbImage,
-        ctx: &ContextBatch,
-    ) -> Result<(Costmap, Tensor)> {
+    /// The frozen encoder's latents of `image` padded by edge replication to a multiple of the
+    /// model's stride: `(1, ph / 8, pw / 8, c)`.
+    fn encode_padded(&self, image: &RgbImage) -> Result<Tensor> {
         let (w, h) = image.dimensions();
         if w == 0 || h == 0 {
             return Err(Error::Input("the image is empty".into()));
@@ -217,8 +219,18 @@ impl Spacer {
             RgbImage::from_fn(pw, ph, |x, y| *image.get_pixel(x.min(w - 1), y.min(h - 1)))
         };
         let x = image_to_tensor(&padded, &self.device)?;
-        let lat = self.vae.encode(&x)?;
-        let out = self.net.output_latents(&lat, ctx)?;
+        Ok(self.vae.encode(&x)?)
+    }
+
+    /// The costmap of an image of `(w, h)` pixels whose padded latents are `lat`
+    /// ([`Spacer::encode_padded`]), and those latents cut to `(1, ceil(h/8), ceil(w/8), c)`.
+    fn costmap_from_padded(
+        &self,
+        lat: &Tensor,
+        (w, h): (u32, u32),
+        ctx: &ContextBatch,
+    ) -> Result<(Costmap, Tensor)> {
+        let out = self.net.output_latents(lat, ctx)?;
         let decoder = match self.config.model.head {
             HeadKind::Decoder => Some(&self.vae),
             HeadKind::Light => None,
@@ -241,6 +253,97 @@ impl Spacer {
         ))
     }
 
+    /// The work on `image` that no context changes, for [`Spacer::costmap`]: the frozen
+    /// encoder's latents of the (padded) image. The network, its cross-attention over the
+    /// context and the decoder still run for each costmap.
+    pub fn prepare(&self, image: &RgbImage) -> Result<SpacerPrepared> {
+        Ok(SpacerPrepared {
+            width: image.width(),
+            height: image.height(),
+            kind: PreparedKind::Whole(self.encode_padded(image)?),
+        })
+    }
+
+    /// The work on `image` that no context changes, for [`Spacer::costmap_multiscale`] with
+    /// `cfg`: the frozen encoder's latents of every tile at every scale.
+    pub fn prepare_multiscale(
+        &self,
+        image: &RgbImage,
+        cfg: &MultiscaleConfig,
+    ) -> Result<SpacerPrepared> {
+        check_multiscale(cfg)?;
+        let mut passes = Vec::with_capacity(cfg.scales.len());
+        for &s in &cfg.scales {
+            let n = ((1.0 / s).round() as u32).max(1);
+            passes.push(self.prepare_pass(image, n, cfg)?);
+        }
+        Ok(SpacerPrepared {
+            width: image.width(),
+            height: image.height(),
+            kind: PreparedKind::Multiscale(passes),
+        })
+    }
+
+    /// The costmap of a prepared `image` ([`Spacer::prepare`] or [`Spacer::prepare_multiscale`])
+    /// under `ctx`: bit for bit [`Spacer::costmap`] or [`Spacer::costmap_multiscale`].
+    pub fn costmap_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &SpacerPrepared,
+        ctx: &PreferenceContext,
+    ) -> Result<Costmap> {
+        prepared.check_image(image)?;
+        let batch = self.encode_context(image, ctx)?;
+        self.costmap_prepared_encoded(prepared, &batch)
+    }
+
+    /// [`Spacer::costmap_refined`] of a prepared `image` ([`Spacer::prepare`]; a multiscale
+    /// preparation is an error: refine its costmap with [`Spacer::refine_with_latents`]).
+    pub fn costmap_refined_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &SpacerPrepared,
+        ctx: &PreferenceContext,
+        cfg: &crate::RefineConfig,
+    ) -> Result<Costmap> {
+        prepared.check_image(image)?;
+        let PreparedKind::Whole(latents) = &prepared.kind else {
+            return Err(Error::Input(
+                "a multiscale preparation has no whole-image latents to refine with; refine its costmap with refine_with_latents".into(),
+            ));
+        };
+        let batch = self.encode_context(image, ctx)?;
+        let (costmap, latents) = self.costmap_from_padded(latents, image.dimensions(), &batch)?;
+        self.refine_with_latents(image, &latents, &costmap, ctx, cfg)
+    }
+
+    fn costmap_prepared_encoded(
+        &self,
+        prepared: &SpacerPrepared,
+        batch: &ContextBatch,
+    ) -> Result<Costmap> {
+        let (w, h) = (prepared.width, prepared.height);
+        let passes = match &prepared.kind {
+            PreparedKind::Whole(latents) => {
+                return Ok(self.costmap_from_padded(latents, (w, h), batch)?.0)
+            }
+            PreparedKind::Multiscale(passes) => passes,
+        };
+        let mut total = vec![0f64; (w * h) as usize];
+        for tiles in passes {
+            let map = self.blend_pass((w, h), tiles, batch)?;
+            for (t, v) in total.iter_mut().zip(map) {
+                *t += v;
+            }
+        }
+        let k = passes.len() as f64;
+        Ok(Costmap {
+            width: w,
+            height: h,
+            costs: total.into_iter().map(|v| (v / k) as f32).collect(),
+        })
+    }
+
     /// The costmap of a large map by tiling at several scales (the paper's draft section
     /// "Global Consistency for Aerial Maps"): per scale, overlapping tiles are processed
     /// (downscaled to at most `max_tile_px`), their costmaps resized back and feather-blended;
@@ -251,64 +354,45 @@ impl Spacer {
         ctx: &PreferenceContext,
         cfg: &MultiscaleConfig,
     ) -> Result<Costmap> {
-        if cfg.scales.is_empty() || cfg.scales.iter().any(|s| !(*s > 0.0 && *s <= 1.0)) {
-            return Err(Error::Input(format!(
-                "multiscale scales must be in (0, 1], got {:?}",
-                cfg.scales
-            )));
-        }
-        if !(0.0..1.0).contains(&cfg.overlap) || cfg.max_tile_px < 32 {
-            return Err(Error::Input(
-                "multiscale overlap must be in [0, 1) and max_tile_px at least 32".into(),
-            ));
-        }
+        check_multiscale(cfg)?;
         let batch = self.encode_context(image, ctx)?;
-        let (w, h) = image.dimensions();
-        let mut total = vec![0f64; (w * h) as usize];
-        for &s in &cfg.scales {
-            let n = ((1.0 / s).round() as u32).max(1);
-            let map = self.tiled_pass(image, &batch, n, cfg)?;
-            for (t, v) in total.iter_mut().zip(map) {
-                *t += v;
-            }
-        }
-        let k = cfg.scales.len() as f64;
-        Ok(Costmap {
-            width: w,
-            height: h,
-            costs: total.into_iter().map(|v| (v / k) as f32).collect(),
-        })
+        let prepared = self.prepare_multiscale(image, cfg)?;
+        self.costmap_prepared_encoded(&prepared, &batch)
     }
 
-    /// One scale: `n x n` overlapping tiles, blended.
-    fn tiled_pass(
+    /// One scale's `n x n` overlapping tiles, each downscaled to at most `max_tile_px` and
+    /// encoded.
+    fn prepare_pass(
         &self,
         image: &RgbImage,
-        ctx: &ContextBatch,
         n: u32,
         cfg: &MultiscaleConfig,
-    ) -> Result<Vec<f64>> {
+    ) -> Result<Vec<PreparedTile>> {
         let (w, h) = image.dimensions();
-        let mut acc = vec![0f64; (w * h) as usize];
-        let mut wsum = vec![0f64; (w * h) as usize];
-        let spans = |len: u32| -> Vec<(u32, u32, u32, u32)> {
+        let spans = |len: u32| -> Vec<TileSpan> {
             // (start, end) of the tile and (core start, core end) it owns before overlap.
             (0..n)
                 .map(|i| {
                     let c0 = (u64::from(len) * u64::from(i) / u64::from(n)) as u32;
                     let c1 = (u64::from(len) * u64::from(i + 1) / u64::from(n)) as u32;
                     let pad = (f64::from(c1 - c0) * cfg.overlap / 2.0).round() as u32;
-                    (c0.saturating_sub(pad), (c1 + pad).min(len), c0, c1)
+                    TileSpan {
+                        lo: c0.saturating_sub(pad),
+                        hi: (c1 + pad).min(len),
+                        core_lo: c0,
+                        core_hi: c1,
+                    }
                 })
                 .collect()
         };
-        for (y0, y1, cy0, cy1) in spans(h) {
-            for (x0, x1, cx0, cx1) in spans(w) {
-                let (tw, th) = (x1 - x0, y1 - y0);
+        let mut tiles = Vec::new();
+        for y in spans(h) {
+            for x in spans(w) {
+                let (tw, th) = (x.hi - x.lo, y.hi - y.lo);
                 if tw == 0 || th == 0 {
                     continue;
                 }
-                let tile = image::imageops::crop_imm(image, x0, y0, tw, th).to_image();
+                let tile = image::imageops::crop_imm(image, x.lo, y.lo, tw, th).to_image();
                 let f = (f64::from(cfg.max_tile_px) / f64::from(tw.max(th))).min(1.0);
                 let (sw, sh) = (
                     ((f64::from(tw) * f).round() as u32).max(1),
@@ -319,32 +403,53 @@ impl Spacer {
                 } else {
                     image::imageops::resize(&tile, sw, sh, image::imageops::FilterType::Triangle)
                 };
-                let c = self.costmap_encoded(&small, ctx)?;
-                let c = resize_costmap(&c, tw, th)?;
-                // Feather: weight rises linearly over the overlap on sides that have a
-                // neighbour, so neighbouring tiles cross-fade; image borders keep weight 1.
-                let ramp =
-                    |p: u32, lo: u32, hi: u32, core_lo: u32, core_hi: u32, len: u32| -> f64 {
-                        let mut wgt = 1.0f64;
-                        if lo > 0 && core_lo > lo {
-                            wgt =
-                                wgt.min((f64::from(p - lo) + 0.5) / f64::from(2 * (core_lo - lo)));
-                        }
-                        if hi < len && hi > core_hi {
-                            wgt =
-                                wgt.min((f64::from(hi - p) - 0.5) / f64::from(2 * (hi - core_hi)));
-                        }
-                        wgt.clamp(1e-3, 1.0)
-                    };
-                for ty in 0..th {
-                    let wy = ramp(y0 + ty, y0, y1, cy0, cy1, h);
-                    for tx in 0..tw {
-                        let wx = ramp(x0 + tx, x0, x1, cx0, cx1, w);
-                        let wgt = wx * wy;
-                        let i = ((y0 + ty) * w + x0 + tx) as usize;
-                        acc[i] += wgt * f64::from(c.costs[(ty * tw + tx) as usize]);
-                        wsum[i] += wgt;
-                    }
+                tiles.push(PreparedTile {
+                    x,
+                    y,
+                    small: (sw, sh),
+                    latents: self.encode_padded(&small)?,
+                });
+            }
+        }
+        Ok(tiles)
+    }
+
+    /// One scale: the costmaps of its prepared tiles, resized back and blended over an image of
+    /// `(w, h)` pixels.
+    fn blend_pass(
+        &self,
+        (w, h): (u32, u32),
+        tiles: &[PreparedTile],
+        ctx: &ContextBatch,
+    ) -> Result<Vec<f64>> {
+        let mut acc = vec![0f64; (w * h) as usize];
+        let mut wsum = vec![0f64; (w * h) as usize];
+        for t in tiles {
+            let (x0, x1, cx0, cx1) = (t.x.lo, t.x.hi, t.x.core_lo, t.x.core_hi);
+            let (y0, y1, cy0, cy1) = (t.y.lo, t.y.hi, t.y.core_lo, t.y.core_hi);
+            let (tw, th) = (x1 - x0, y1 - y0);
+            let c = self.costmap_from_padded(&t.latents, t.small, ctx)?.0;
+            let c = resize_costmap(&c, tw, th)?;
+            // Feather: weight rises linearly over the overlap on sides that have a
+            // neighbour, so neighbouring tiles cross-fade; image borders keep weight 1.
+            let ramp = |p: u32, lo: u32, hi: u32, core_lo: u32, core_hi: u32, len: u32| -> f64 {
+                let mut wgt = 1.0f64;
+                if lo > 0 && core_lo > lo {
+                    wgt = wgt.min((f64::from(p - lo) + 0.5) / f64::from(2 * (core_lo - lo)));
+                }
+                if hi < len && hi > core_hi {
+                    wgt = wgt.min((f64::from(hi - p) - 0.5) / f64::from(2 * (hi - core_hi)));
+                }
+                wgt.clamp(1e-3, 1.0)
+            };
+            for ty in 0..th {
+                let wy = ramp(y0 + ty, y0, y1, cy0, cy1, h);
+                for tx in 0..tw {
+                    let wx = ramp(x0 + tx, x0, x1, cx0, cx1, w);
+                    let wgt = wx * wy;
+                    let i = ((y0 + ty) * w + x0 + tx) as usize;
+                    acc[i] += wgt * f64::from(c.costs[(ty * tw + tx) as usize]);
+                    wsum[i] += wgt;
                 }
             }
         }
@@ -353,6 +458,103 @@ impl Spacer {
             .zip(wsum)
             .map(|(a, s)| if s > 0.0 { a / s } else { 0.0 })
             .collect())
+    }
+}
+
+/// Errors unless `cfg`'s scales are in (0, 1], its overlap in [0, 1) and its tiles at least
+/// 32 pixels.
+fn check_multiscale(cfg: &MultiscaleConfig) -> Result<()> {
+    if cfg.scales.is_empty() || cfg.scales.iter().any(|s| !(*s > 0.0 && *s <= 1.0)) {
+        return Err(Error::Input(format!(
+            "multiscale scales must be in (0, 1], got {:?}",
+            cfg.scales
+        )));
+    }
+    if !(0.0..1.0).contains(&cfg.overlap) || cfg.max_tile_px < 32 {
+        return Err(Error::Input(
+            "multiscale overlap must be in [0, 1) and max_tile_px at least 32".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Where a multiscale tile lies along one axis, in image pixels.
+#[derive(Debug, Clone, Copy)]
+struct TileSpan {
+    /// Start of the tile.
+    lo: u32,
+    /// End of the tile (exclusive).
+    hi: u32,
+    /// Start of the part the tile owns before overlap.
+    core_lo: u32,
+    /// End of that part (exclusive).
+    core_hi: u32,
+}
+
+/// One multiscale tile: where it lies and the padded latents of its downscaled pixels.
+#[derive(Debug, Clone)]
+struct PreparedTile {
+    x: TileSpan,
+    y: TileSpan,
+    /// The downscaled tile's `(width, height)`.
+    small: (u32, u32),
+    latents: Tensor,
+}
+
+/// What [`Spacer::prepare`] or [`Spacer::prepare_multiscale`] keeps of an image: the frozen
+/// encoder's latents of the whole image or of each tile. [`Spacer::costmap_prepared`] turns it
+/// and a context into a costmap without running the encoder on the image (the context's
+/// patches are still encoded, as the context changes them).
+#[derive(Debug, Clone)]
+pub struct SpacerPrepared {
+    width: u32,
+    height: u32,
+    kind: PreparedKind,
+}
+
+#[derive(Debug, Clone)]
+enum PreparedKind {
+    /// The padded image's latents.
+    Whole(Tensor),
+    /// Per scale, its tiles.
+    Multiscale(Vec<Vec<PreparedTile>>),
+}
+
+impl SpacerPrepared {
+    /// The image's `(width, height)` in pixels.
+    pub fn dimensions(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
+    /// Whether it was made by [`Spacer::prepare_multiscale`].
+    pub fn is_multiscale(&self) -> bool {
+        matches!(self.kind, PreparedKind::Multiscale(_))
+    }
+
+    /// The bytes it holds (the latents, 4 bytes a value).
+    pub fn bytes(&self) -> usize {
+        let values = match &self.kind {
+            PreparedKind::Whole(t) => t.elem_count(),
+            PreparedKind::Multiscale(passes) => passes
+                .iter()
+                .flatten()
+                .map(|t| t.latents.elem_count())
+                .sum(),
+        };
+        values * std::mem::size_of::<f32>()
+    }
+
+    fn check_image(&self, image: &RgbImage) -> Result<()> {
+        if image.dimensions() != self.dimensions() {
+            return Err(Error::Input(format!(
+                "the image is {}x{} but was prepared at {}x{}; prepare it again",
+                image.width(),
+                image.height(),
+                self.width,
+                self.height
+            )));
+        }
+        Ok(())
     }
 }
 

@@ -47,8 +47,8 @@ mod unet;
 mod views;
 
 pub use anchor::{
-    AnchorConfig, AnchorNet, AnchorSample, FeatureConfig, FeatureLayout, PixelFeatures,
-    ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+    AnchorConfig, AnchorNet, AnchorPrepared, AnchorSample, FeatureConfig, FeatureLayout,
+    PixelFeatures, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
 pub use attention::{ContextTokens, CrossAttention, SelfAttention};
 pub use checkpoint::{
@@ -62,14 +62,15 @@ pub use config::{
 pub use context_encoder::{ContextBatch, ContextEncoder};
 pub use error::{Error, Result};
 pub use imaging::{encode_images, image_to_tensor, patch_image};
-pub use infer::{load_taef2, resize_costmap, Costmap, MultiscaleConfig, Spacer};
+pub use infer::{load_taef2, resize_costmap, Costmap, MultiscaleConfig, Spacer, SpacerPrepared};
 pub use metrics::{
     context_oracle, mae, mask_mean, normalize_min_max, spearman, EvalMetrics, MetricAccumulator,
 };
 pub use model::SpacerNet;
 pub use nearest_patch::{
-    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents, patch_costs,
-    upsample_latent_grid, PatchCosts,
+    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents,
+    nearest_patch_costmap_prepared, patch_costs, upsample_latent_grid, NearestPatchPrepared,
+    PatchCosts,
 };
 pub use params::ParamStore;
 pub use refine::{refine_costmap, refine_costmap_guided, RefineConfig, RefinePreset};

@@ -40,8 +40,9 @@ pub fn nearest_patch_costmap(
     context: &PreferenceContext,
     bt: &BradleyTerry,
 ) -> Result<Costmap> {
-    let latents = encode_image(vae, image)?;
-    nearest_patch_costmap_from_latents(vae, &latents, image.dimensions(), context, bt)
+    context.validate(Some(image.dimensions()))?;
+    let prepared = NearestPatchPrepared::new(vae, image)?;
+    nearest_patch_costmap_prepared(vae, &prepared, context, bt)
 }
 
 /// [`nearest_patch_costmap`] for an image whose latents `(1, h8, w8, c)` are already computed
@@ -56,8 +57,69 @@ pub fn nearest_patch_costmap_from_latents(
     bt: &BradleyTerry,
 ) -> Result<Costmap> {
     context.validate(Some(image_size))?;
-    let (width, height) = image_size;
-    let grid = LatentGrid::covering(latents, image_size)?;
+    let prepared = NearestPatchPrepared::from_latents(latents, image_size)?;
+    nearest_patch_costmap_prepared(vae, &prepared, context, bt)
+}
+
+/// The image-only work of the nearest-patch costmap: the image's frozen latents (32 values per
+/// 8 x 8 pixels). [`nearest_patch_costmap_prepared`] turns it and a context into a costmap, bit
+/// for bit the one [`nearest_patch_costmap`] makes, without running the encoder.
+pub struct NearestPatchPrepared {
+    width: u32,
+    height: u32,
+    grid: LatentGrid,
+}
+
+impl std::fmt::Debug for NearestPatchPrepared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NearestPatchPrepared")
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("cells", &(self.grid.w, self.grid.h, self.grid.c))
+            .finish()
+    }
+}
+
+impl NearestPatchPrepared {
+    /// Encodes `image` with the frozen encoder.
+    pub fn new(vae: &TinyAutoencoder, image: &RgbImage) -> Result<Self> {
+        let latents = encode_image(vae, image)?;
+        Self::from_latents(&latents, image.dimensions())
+    }
+
+    /// The prepared work of an image of `image_size` `(width, height)` pixels whose latents
+    /// `(1, h8, w8, c)` are known; they must cover it.
+    pub fn from_latents(latents: &Tensor, image_size: (u32, u32)) -> Result<Self> {
+        let grid = LatentGrid::covering(latents, image_size)?;
+        Ok(Self {
+            width: image_size.0,
+            height: image_size.1,
+            grid,
+        })
+    }
+
+    /// The image's `(width, height)` in pixels.
+    pub fn dimensions(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
+    /// The bytes it holds on the heap.
+    pub fn bytes(&self) -> usize {
+        self.grid.data.len() * std::mem::size_of::<f32>()
+    }
+}
+
+/// The nearest-patch costmap of a prepared image under `context`; `vae` encodes file patches
+/// only.
+pub fn nearest_patch_costmap_prepared(
+    vae: &TinyAutoencoder,
+    prepared: &NearestPatchPrepared,
+    context: &PreferenceContext,
+    bt: &BradleyTerry,
+) -> Result<Costmap> {
+    let (width, height) = prepared.dimensions();
+    context.validate(Some((width, height)))?;
+    let grid = &prepared.grid;
     let PatchCosts {
         patches,
         costs: patch_cost,

@@ -8,3 +8,5 @@ mod model;
 mod properties;
 // The context-anchored costmap: properties of the shipped default.
 mod anchor;
+// Image-only work prepared once: costmaps from it equal the one-shot ones bit for bit.
+mod prepared;

@@ -292,6 +292,12 @@ impl PixelFeatures {
         data
     }
 
+    /// The bytes the features hold on the heap: the latent cells and the colour statistics.
+    pub(crate) fn bytes(&self) -> usize {
+        let cells: usize = self.blocks.iter().map(|b| b.cells.len()).sum();
+        (cells + self.colour.len()) * std::mem::size_of::<f32>()
+    }
+
     /// Width in pixels.
     pub fn width(&self) -> usize {
         self.width

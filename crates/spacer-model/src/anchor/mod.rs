@@ -5,10 +5,12 @@
 
 mod features;
 mod net;
+mod prepared;
 mod sample;
 
 pub use features::{FeatureConfig, FeatureLayout, PixelFeatures};
 pub use net::{
     AnchorConfig, AnchorNet, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
+pub use prepared::AnchorPrepared;
 pub use sample::AnchorSample;

@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
 
 use super::features::{box_mean, describe, FeatureConfig, FeatureLayout, PixelFeatures};
+use super::prepared::AnchorPrepared;
 use crate::checkpoint::read_json;
 use crate::checkpoint::save_safetensors_atomic;
 use crate::nearest_patch::{encode_image, read_rgb, unit_costs, ContextNodes, LatentGrid};
@@ -250,7 +251,8 @@ impl AnchorNet {
         Ok(Var::from_tensor(&self.metric)?)
     }
 
-    /// The costmap of `image` under `context`, encoding the image with `vae`.
+    /// The costmap of `image` under `context`, encoding the image with `vae`: the same
+    /// costmap as [`AnchorNet::prepare`] then [`AnchorNet::costmap_prepared`].
     pub fn costmap(
         &self,
         vae: &TinyAutoencoder,
@@ -258,8 +260,9 @@ impl AnchorNet {
         context: &PreferenceContext,
         bt: &BradleyTerry,
     ) -> Result<Costmap> {
-        let latents = encode_image(vae, image)?;
-        self.costmap_from_latents(vae, image, &latents, context, bt)
+        context.validate(Some(image.dimensions()))?;
+        let prepared = self.prepare(vae, image)?;
+        self.costmap_prepared(vae, &prepared, context, bt)
     }
 
     /// [`AnchorNet::costmap`] for an image whose frozen latents `(1, h8, w8, c)` are known
@@ -272,8 +275,28 @@ impl AnchorNet {
         context: &PreferenceContext,
         bt: &BradleyTerry,
     ) -> Result<Costmap> {
+        context.validate(Some(image.dimensions()))?;
+        let prepared = self.prepare_from_latents(vae, image, latents)?;
+        self.costmap_prepared(vae, &prepared, context, bt)
+    }
+
+    /// The work on `image` that no context changes: its frozen latents at every scale the
+    /// features use, and its colour statistics. Each costmap of the image under a context is
+    /// then [`AnchorNet::costmap_prepared`], which runs no encoder (except for file patches).
+    pub fn prepare(&self, vae: &TinyAutoencoder, image: &RgbImage) -> Result<AnchorPrepared> {
+        let latents = encode_image(vae, image)?;
+        self.prepare_from_latents(vae, image, &latents)
+    }
+
+    /// [`AnchorNet::prepare`] for an image whose frozen latents `(1, h8, w8, c)` are known
+    /// (`vae` encodes the extra scales).
+    pub fn prepare_from_latents(
+        &self,
+        vae: &TinyAutoencoder,
+        image: &RgbImage,
+        latents: &Tensor,
+    ) -> Result<AnchorPrepared> {
         let (width, height) = image.dimensions();
-        context.validate(Some((width, height)))?;
         let grid = LatentGrid::covering(latents, (width, height))?;
         if grid.c != self.config.latent_dim {
             return Err(Error::Input(format!(
@@ -281,13 +304,41 @@ impl AnchorNet {
                 grid.c, self.config.latent_dim
             )));
         }
-        let (feats, centres) = describe(vae, image, latents, &self.config.features, None)?;
+        let (features, centres) = describe(vae, image, latents, &self.config.features, None)?;
+        Ok(AnchorPrepared {
+            features_config: self.config.features.clone(),
+            width,
+            height,
+            features,
+            centres,
+        })
+    }
+
+    /// The costmap of a prepared image ([`AnchorNet::prepare`]) under `context`: bit for bit
+    /// [`AnchorNet::costmap`] of that image. `vae` encodes file patches only.
+    pub fn costmap_prepared(
+        &self,
+        vae: &TinyAutoencoder,
+        prepared: &AnchorPrepared,
+        context: &PreferenceContext,
+        bt: &BradleyTerry,
+    ) -> Result<Costmap> {
+        let (width, height) = (prepared.width, prepared.height);
+        context.validate(Some((width, height)))?;
+        if prepared.features_config != self.config.features
+            || prepared.features.layout() != self.config.layout()
+        {
+            return Err(Error::Input(
+                "the image was prepared by an anchored model with other features; prepare it again with this one".into(),
+            ));
+        }
+        let (feats, centres) = (&prepared.features, &prepared.centres);
         let nodes = ContextNodes::of(context);
         let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
         let unit = unit_costs(&estimate.terrains, &estimate.costs);
         let mut prototypes: Vec<f32> = Vec::new();
         for patch in &nodes.patches {
-            prototypes.extend(self.patch_prototype(vae, &feats, &centres, patch)?);
+            prototypes.extend(self.patch_prototype(vae, feats, centres, patch)?);
         }
         let groups = TerrainGroups::of(&nodes.patch_terrain);
         let terrain_cost: Vec<f32> = groups
