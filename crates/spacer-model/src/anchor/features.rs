@@ -4,6 +4,7 @@
 
 use candle_core::Tensor;
 use image::RgbImage;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::nearest_patch::encode_image;
@@ -240,56 +241,69 @@ impl PixelFeatures {
         self.rect(0, y0, self.width, y1.min(self.height).saturating_sub(y0))
     }
 
-    /// The features of the pixels of a rectangle (inside the image), row-major.
+    /// The features of the pixels of a rectangle (inside the image), row-major. Rows are
+    /// filled in parallel; each value is summed in the same order whatever the split, so the
+    /// result does not depend on the number of threads.
     fn rect(&self, x: usize, y: usize, width: usize, height: usize) -> Vec<f32> {
         let dim = self.layout.dim();
-        let c = self.layout.latent_dim;
         let mut data = vec![0f32; width * height * dim];
-        for (b, block) in self.blocks.iter().enumerate() {
+        if width == 0 {
+            return data;
+        }
+        let axes: Vec<Vec<_>> = self
+            .blocks
+            .iter()
+            .map(|block| {
+                (x..x + width)
+                    .map(|xx| cell_coord(xx, block.w, block.stride_px))
+                    .collect()
+            })
+            .collect();
+        data.par_chunks_mut(width * dim)
+            .enumerate()
+            .for_each(|(row, out)| self.fill_row(out, &axes, x, y + row));
+        data
+    }
+
+    /// The features of the pixels `x..` of image row `y` into `data` (one row of a rectangle,
+    /// zeroed), with `axes[b]` the cells each pixel lies between in latent block `b`.
+    fn fill_row(&self, data: &mut [f32], axes: &[Vec<(usize, usize, f32)>], x: usize, y: usize) {
+        let dim = self.layout.dim();
+        let c = self.layout.latent_dim;
+        for (b, (block, axis_x)) in self.blocks.iter().zip(axes).enumerate() {
             let off = self.layout.latent(b).start;
-            let axis_x: Vec<_> = (x..x + width)
-                .map(|xx| cell_coord(xx, block.w, block.stride_px))
-                .collect();
-            for row in 0..height {
-                let (y0, y1, fy) = cell_coord(y + row, block.h, block.stride_px);
-                for (col, &(x0, x1, fx)) in axis_x.iter().enumerate() {
-                    let p = row * width + col;
-                    let out = &mut data[p * dim + off..p * dim + off + c];
-                    let corners = [
-                        (y0 * block.w + x0, (1.0 - fx) * (1.0 - fy)),
-                        (y0 * block.w + x1, fx * (1.0 - fy)),
-                        (y1 * block.w + x0, (1.0 - fx) * fy),
-                        (y1 * block.w + x1, fx * fy),
-                    ];
-                    for (cell, wgt) in corners {
-                        if wgt == 0.0 {
-                            continue;
-                        }
-                        let from = &block.cells[cell * c..(cell + 1) * c];
-                        for (o, v) in out.iter_mut().zip(from) {
-                            *o += wgt * v;
-                        }
+            let (y0, y1, fy) = cell_coord(y, block.h, block.stride_px);
+            for (col, &(x0, x1, fx)) in axis_x.iter().enumerate() {
+                let out = &mut data[col * dim + off..col * dim + off + c];
+                let corners = [
+                    (y0 * block.w + x0, (1.0 - fx) * (1.0 - fy)),
+                    (y0 * block.w + x1, fx * (1.0 - fy)),
+                    (y1 * block.w + x0, (1.0 - fx) * fy),
+                    (y1 * block.w + x1, fx * fy),
+                ];
+                for (cell, wgt) in corners {
+                    if wgt == 0.0 {
+                        continue;
+                    }
+                    let from = &block.cells[cell * c..(cell + 1) * c];
+                    for (o, v) in out.iter_mut().zip(from) {
+                        *o += wgt * v;
                     }
                 }
             }
         }
         let (colour, chroma) = (self.layout.colour().start, self.layout.chroma().start);
-        for row in 0..height {
-            for col in 0..width {
-                let src = ((y + row) * self.width + x + col) * 2 * RGB;
-                let p = row * width + col;
-                let out = &mut data[p * dim..(p + 1) * dim];
-                out[colour..colour + 2 * RGB].copy_from_slice(&self.colour[src..src + 2 * RGB]);
-                if self.chroma {
-                    let m = &self.colour[src..src + RGB];
-                    let brightness = (m[0] + m[1] + m[2]) / 3.0 + CHROMA_FLOOR;
-                    for ch in 0..RGB {
-                        out[chroma + ch] = m[ch] / brightness / 3.0;
-                    }
+        for (col, out) in data.chunks_exact_mut(dim).enumerate() {
+            let src = (y * self.width + x + col) * 2 * RGB;
+            out[colour..colour + 2 * RGB].copy_from_slice(&self.colour[src..src + 2 * RGB]);
+            if self.chroma {
+                let m = &self.colour[src..src + RGB];
+                let brightness = (m[0] + m[1] + m[2]) / 3.0 + CHROMA_FLOOR;
+                for ch in 0..RGB {
+                    out[chroma + ch] = m[ch] / brightness / 3.0;
                 }
             }
         }
-        data
     }
 
     /// The bytes the features hold on the heap: the latent cells and the colour statistics.
