@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use spacer_prefs::PreferenceContext;
 
-use crate::engine::{cell_to_pixel, pixel_to_cell, Engine, PlannedPath, Progress};
+use crate::engine::{cell_to_pixel, pixel_to_cell, Engine, PlannedPath, PreparedImage, Progress};
 use crate::export::write_atomic;
 use crate::imageio::{load_context, load_image};
 use crate::render::{colorize, png_bytes_rgb, png_bytes_rgba, render_overlay, OverlayConfig};
@@ -136,31 +136,69 @@ pub struct PlanRequest<'a> {
     pub resolution_m: f64,
 }
 
+impl PlanRequest<'_> {
+    /// Errors unless the start and the goal lie inside the image and the context is valid
+    /// for it: what [`plan_on_image`] checks before it makes a costmap.
+    pub fn check(&self) -> Result<()> {
+        let (w, h) = self.image.dimensions();
+        for (what, (x, y)) in [("start", self.start_px), ("goal", self.goal_px)] {
+            if x >= w || y >= h {
+                return Err(Error::invalid(
+                    format!("--{what}"),
+                    format!("({x}, {y}) is outside the {w} x {h} image"),
+                ));
+            }
+        }
+        self.context.validate(Some((w, h)))?;
+        Ok(())
+    }
+}
+
 /// Computes the costmap of the request's image under its context and plans from start to goal.
 pub fn plan_on_image(
     engine: &Engine,
     req: &PlanRequest<'_>,
     progress: &Progress,
 ) -> Result<PlanRun> {
+    plan_with(engine, req, progress, || {
+        engine.method.costmap(req.image, req.context, progress)
+    })
+}
+
+/// [`plan_on_image`] from the image's prepared work (the engine's
+/// [`crate::CostmapMethod::prepare`] of `req.image`), so that plans under several contexts
+/// encode the image once.
+pub fn plan_on_prepared_image(
+    engine: &Engine,
+    req: &PlanRequest<'_>,
+    prepared: &PreparedImage,
+    progress: &Progress,
+) -> Result<PlanRun> {
+    plan_with(engine, req, progress, || {
+        engine
+            .method
+            .costmap_prepared(req.image, prepared, req.context, progress)
+    })
+}
+
+/// Checks the request, makes its costmap with `costmap` and plans on it.
+fn plan_with(
+    engine: &Engine,
+    req: &PlanRequest<'_>,
+    progress: &Progress,
+    costmap: impl FnOnce() -> Result<CostRaster>,
+) -> Result<PlanRun> {
     let PlanRequest {
         image_name,
         image,
-        context,
         start_px,
         goal_px,
         resolution_m,
+        ..
     } = *req;
+    req.check()?;
     let (w, h) = image.dimensions();
-    for (what, (x, y)) in [("start", start_px), ("goal", goal_px)] {
-        if x >= w || y >= h {
-            return Err(Error::invalid(
-                format!("--{what}"),
-                format!("({x}, {y}) is outside the {w} x {h} image"),
-            ));
-        }
-    }
-    context.validate(Some((w, h)))?;
-    let raster = engine.method.costmap(image, context, progress)?;
+    let raster = costmap()?;
     progress.set(0.8, "planning");
     let cell_size_m = resolution_m * f64::from(w) / f64::from(raster.width);
     let path = engine.planner.plan(

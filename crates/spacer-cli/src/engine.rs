@@ -1,6 +1,7 @@
 //! The work behind every command: a costmap method (SPACER or the training-free nearest-patch
 //! costmap) and a planner, with the image size limits shared by the CLI and the server.
 
+use std::any::Any;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
@@ -50,6 +51,12 @@ impl Progress {
 }
 
 /// A way of turning an image and a preference context into a costmap.
+///
+/// A method whose work splits into a part that depends on the image alone (the frozen
+/// encoder's latents) and a part that depends on the context implements
+/// [`CostmapMethod::prepare`] and [`CostmapMethod::costmap_prepared`], so that the costmaps
+/// of one image under changing contexts run only the second part. The defaults keep nothing
+/// and make every costmap from scratch.
 pub trait CostmapMethod: Send + Sync {
     /// Short name (`spacer`, `nearest-patch`).
     fn name(&self) -> &'static str;
@@ -63,6 +70,117 @@ pub trait CostmapMethod: Send + Sync {
         context: &PreferenceContext,
         progress: &Progress,
     ) -> Result<CostRaster>;
+    /// The work on `image` that no context changes, kept for
+    /// [`CostmapMethod::costmap_prepared`]. The default keeps nothing.
+    fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
+        let _ = progress;
+        Ok(PreparedImage::nothing(self.name(), image.dimensions()))
+    }
+    /// The costmap of `image` under `context` from the image's [`CostmapMethod::prepare`]:
+    /// bit for bit [`CostmapMethod::costmap`]. The default makes it from scratch.
+    fn costmap_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<CostRaster> {
+        let _ = prepared;
+        self.costmap(image, context, progress)
+    }
+}
+
+/// What a [`CostmapMethod`] keeps of an image between costmaps ([`CostmapMethod::prepare`]):
+/// the method's own type behind a shared pointer, with the image's size and the bytes it holds,
+/// so that a store of images can count it in its budget. Cloning shares it.
+#[derive(Clone)]
+pub struct PreparedImage {
+    method: &'static str,
+    dimensions: (u32, u32),
+    bytes: usize,
+    work: Option<Arc<dyn Any + Send + Sync>>,
+}
+
+impl std::fmt::Debug for PreparedImage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PreparedImage")
+            .field("method", &self.method)
+            .field("dimensions", &self.dimensions)
+            .field("bytes", &self.bytes)
+            .field("keeps_work", &self.work.is_some())
+            .finish()
+    }
+}
+
+impl PreparedImage {
+    /// The work `work` of method `method` on an image of `dimensions` `(width, height)`,
+    /// holding `bytes` bytes.
+    pub fn new<T: Any + Send + Sync>(
+        method: &'static str,
+        dimensions: (u32, u32),
+        bytes: usize,
+        work: T,
+    ) -> Self {
+        Self {
+            method,
+            dimensions,
+            bytes,
+            work: Some(Arc::new(work)),
+        }
+    }
+
+    /// Nothing kept: for a method that makes every costmap from scratch.
+    pub fn nothing(method: &'static str, dimensions: (u32, u32)) -> Self {
+        Self {
+            method,
+            dimensions,
+            bytes: 0,
+            work: None,
+        }
+    }
+
+    /// The method that made it.
+    pub fn method(&self) -> &'static str {
+        self.method
+    }
+
+    /// The `(width, height)` of the image it was made from.
+    pub fn dimensions(&self) -> (u32, u32) {
+        self.dimensions
+    }
+
+    /// The bytes it holds.
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
+
+    /// The work as method `method` made it for `image`: an error when another method made
+    /// it, when it was made from an image of another size, or when it holds something else.
+    pub fn work<T: Any>(&self, method: &'static str, image: &RgbImage) -> Result<&T> {
+        let wrong = |why: String| Error::Costmap {
+            method,
+            message: format!("{why}; prepare the image again with this method"),
+        };
+        if self.method != method {
+            return Err(wrong(format!(
+                "the image was prepared by the method {}",
+                self.method
+            )));
+        }
+        if self.dimensions != image.dimensions() {
+            return Err(wrong(format!(
+                "the image was prepared at {}x{} pixels but is {}x{}",
+                self.dimensions.0,
+                self.dimensions.1,
+                image.width(),
+                image.height()
+            )));
+        }
+        self.work
+            .as_deref()
+            .and_then(|w| w.downcast_ref::<T>())
+            .ok_or_else(|| wrong("the prepared work is not this method's".into()))
+    }
 }
 
 /// A planned path, in the costmap's cell coordinates.

@@ -17,14 +17,15 @@ mod render;
 mod server;
 
 pub use demo::{
-    default_example_manifest, load_manifest, overlay_of, path_json_bytes, plan_on_image, run_demo,
-    write_example, write_path_json, DemoOutputs, ExampleManifest, PathFile, PlanRequest, PlanRun,
+    default_example_manifest, load_manifest, overlay_of, path_json_bytes, plan_on_image,
+    plan_on_prepared_image, run_demo, write_example, write_path_json, DemoOutputs, ExampleManifest,
+    PathFile, PlanRequest, PlanRun,
 };
 pub use elicit::{ElicitConfig, Elicitation, Pick};
 pub use engine::{
     cell_to_pixel, check_dimensions, default_anchor_candidates, default_checkpoint_candidates,
     find_default_anchor, find_default_checkpoint, pixel_to_cell, CostmapMethod, Engine,
-    PathPlanner, PlannedPath, Progress, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
+    PathPlanner, PlannedPath, PreparedImage, Progress, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
 };
 pub use error::{Error, Result};
 pub use example::{build_example, Example, ExampleConfig, ExampleTerrain};

@@ -9,9 +9,10 @@ use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
 use spacer_cli::{
     build_engine, check_outputs, costmap_files, load_context, load_image, overlay_of,
-    path_json_bytes, plan_on_image, png_bytes_rgb, start_server, write_all_atomic, write_atomic,
-    write_costmaps, write_example, ElicitConfig, Elicitation, Engine, EngineOptions, ExampleConfig,
-    ExportConfig, LatticePlanner, MethodChoice, PlanRequest, Progress, ServeConfig,
+    path_json_bytes, plan_on_image, plan_on_prepared_image, png_bytes_rgb, start_server,
+    write_all_atomic, write_atomic, write_costmaps, write_example, ElicitConfig, Elicitation,
+    Engine, EngineOptions, ExampleConfig, ExportConfig, LatticePlanner, MethodChoice, PlanRequest,
+    Progress, ServeConfig,
 };
 use spacer_prefs::PreferenceContext;
 
@@ -430,6 +431,18 @@ fn elicit(args: ElicitArgs) -> anyhow::Result<()> {
         },
     )?;
     let image_name = args.input.image.display().to_string();
+    // Every candidate's costmap is of the same image: encode it once, once the request is
+    // known to be good.
+    PlanRequest {
+        image_name: &image_name,
+        image: &image,
+        context: &elicitation.estimate(),
+        start_px: start,
+        goal_px: goal,
+        resolution_m: args.input.resolution,
+    }
+    .check()?;
+    let prepared = engine.method.prepare(&image, &Progress::new())?;
     let stdin = std::io::stdin();
     let mut lines = stdin.lock().lines();
     while let Some(pair) = elicitation.current_pair() {
@@ -449,7 +462,7 @@ fn elicit(args: ElicitArgs) -> anyhow::Result<()> {
                 goal_px: goal,
                 resolution_m: args.input.resolution,
             };
-            let run = plan_on_image(&engine, &req, &Progress::new())?;
+            let run = plan_on_prepared_image(&engine, &req, &prepared, &Progress::new())?;
             let file = args
                 .render_dir
                 .join(format!("round-{}-path-{}.png", round + 1, i + 1));

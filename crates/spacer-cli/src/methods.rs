@@ -9,7 +9,7 @@ use image::RgbImage;
 use spacer_prefs::{BradleyTerry, PreferenceContext};
 
 use crate::engine::{
-    find_default_anchor, find_default_checkpoint, CostmapMethod, Engine, Progress,
+    find_default_anchor, find_default_checkpoint, CostmapMethod, Engine, PreparedImage, Progress,
 };
 use crate::{CostRaster, Error, LatticePlanner, Result};
 
@@ -192,6 +192,34 @@ impl CostmapMethod for NearestPatchMethod {
         progress.set(0.95, "nearest-patch: done");
         raster_from(costmap, "nearest-patch")
     }
+
+    fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
+        progress.set(0.05, "nearest-patch: encoding the image");
+        let work = spacer_model::NearestPatchPrepared::new(&self.vae, image)
+            .map_err(|e| costmap_error("nearest-patch", e))?;
+        Ok(PreparedImage::new(
+            self.name(),
+            image.dimensions(),
+            work.bytes(),
+            work,
+        ))
+    }
+
+    fn costmap_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<CostRaster> {
+        let work = prepared.work::<spacer_model::NearestPatchPrepared>(self.name(), image)?;
+        progress.set(0.5, "nearest-patch: the nearest patch of every cell");
+        let costmap =
+            spacer_model::nearest_patch_costmap_prepared(&self.vae, work, context, &self.bt)
+                .map_err(|e| costmap_error("nearest-patch", e))?;
+        progress.set(0.95, "nearest-patch: done");
+        raster_from(costmap, "nearest-patch")
+    }
 }
 
 /// SPACER's context-anchored costmap ([`spacer_model::AnchorNet`]).
@@ -247,6 +275,37 @@ impl CostmapMethod for AnchorMethod {
         let costmap = self
             .net
             .costmap(&self.vae, image, context, &self.bt)
+            .map_err(|e| costmap_error("spacer", e))?;
+        progress.set(0.95, "spacer: done");
+        raster_from(costmap, "spacer")
+    }
+
+    fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
+        progress.set(0.05, "spacer: encoding the image");
+        let work = self
+            .net
+            .prepare(&self.vae, image)
+            .map_err(|e| costmap_error("spacer", e))?;
+        Ok(PreparedImage::new(
+            self.name(),
+            image.dimensions(),
+            work.bytes(),
+            work,
+        ))
+    }
+
+    fn costmap_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<CostRaster> {
+        let work = prepared.work::<spacer_model::AnchorPrepared>(self.name(), image)?;
+        progress.set(0.5, "spacer: assigning the pixels to the clicked terrains");
+        let costmap = self
+            .net
+            .costmap_prepared(&self.vae, work, context, &self.bt)
             .map_err(|e| costmap_error("spacer", e))?;
         progress.set(0.95, "spacer: done");
         raster_from(costmap, "spacer")
@@ -386,6 +445,78 @@ impl CostmapMethod for SpacerMethod {
         progress.set(0.95, "spacer: done");
         raster_from(costmap, self.name())
     }
+
+    fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
+        let (w, h) = image.dimensions();
+        let failed = |e: spacer_model::Error| costmap_error("spacer", e);
+        let work = if w.max(h) > MULTISCALE_ABOVE_PX {
+            progress.set(0.05, "spacer: encoding the multiscale tiles");
+            let network = self
+                .model
+                .prepare_multiscale(image, &spacer_model::MultiscaleConfig::default())
+                .map_err(failed)?;
+            let refine_latents = match self.refine {
+                Some(_) => {
+                    progress.set(0.5, "spacer: encoding the image for the refinement");
+                    let latents = spacer_model::encode_image(self.model.autoencoder(), image);
+                    Some(latents.map_err(failed)?)
+                }
+                None => None,
+            };
+            SpacerWork {
+                network,
+                refine_latents,
+            }
+        } else {
+            progress.set(0.05, "spacer: encoding the image");
+            SpacerWork {
+                network: self.model.prepare(image).map_err(failed)?,
+                refine_latents: None,
+            }
+        };
+        let refine_bytes = work
+            .refine_latents
+            .as_ref()
+            .map_or(0, |t| t.elem_count() * std::mem::size_of::<f32>());
+        let bytes = work.network.bytes() + refine_bytes;
+        Ok(PreparedImage::new(self.name(), (w, h), bytes, work))
+    }
+
+    fn costmap_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<CostRaster> {
+        let work = prepared.work::<SpacerWork>(self.name(), image)?;
+        progress.set(0.05, "spacer: running the model");
+        let costmap = match (&self.refine, &work.refine_latents) {
+            (None, _) => self.model.costmap_prepared(image, &work.network, context),
+            (Some(cfg), Some(latents)) => self
+                .model
+                .costmap_prepared(image, &work.network, context)
+                .and_then(|c| {
+                    progress.set(0.85, "spacer: context refinement");
+                    self.model
+                        .refine_with_latents(image, latents, &c, context, cfg)
+                }),
+            (Some(cfg), None) => {
+                self.model
+                    .costmap_refined_prepared(image, &work.network, context, cfg)
+            }
+        }
+        .map_err(|e| costmap_error("spacer", e))?;
+        progress.set(0.95, "spacer: done");
+        raster_from(costmap, self.name())
+    }
+}
+
+/// What [`SpacerMethod`] keeps of an image: the network's latents (whole or per multiscale
+/// tile) and, for a refined multiscale costmap, the image's own latents.
+struct SpacerWork {
+    network: spacer_model::SpacerPrepared,
+    refine_latents: Option<candle_core::Tensor>,
 }
 
 fn spacer_method(dir: &Path, opts: &EngineOptions) -> Result<SpacerMethod> {

@@ -16,6 +16,9 @@ mod cli;
 // The HTTP API in-process: the happy path, elicitation, and bad input.
 mod http_api;
 
+// Each image's encoding kept by the server: reused on a changed context, dropped with its image.
+mod prepared;
+
 // The page in headless Chromium through chromedriver.
 mod browser;
 

@@ -3,7 +3,7 @@
 //! run on a blocking thread (decoding and encoding images is CPU work), its panics caught.
 
 use std::path::{Component, Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use axum::extract::{Request, State};
 use axum::http::Method;
@@ -361,6 +361,7 @@ fn store_image(app: &App, image: RgbImage, name: String) -> Value {
         Arc::new(StoredImage {
             image,
             name: name.clone(),
+            prepared: OnceLock::new(),
         }),
     );
     json!({ "image_id": id, "width": w, "height": h, "name": name, "url": format!("/api/images/{id}.png") })

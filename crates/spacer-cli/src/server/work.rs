@@ -3,7 +3,7 @@
 //! hold their inputs weakly, so a store's budget really bounds memory, and a job whose inputs
 //! were evicted before it ran is cancelled.
 
-use std::sync::{Arc, Mutex, Weak};
+use std::sync::{Arc, Mutex, OnceLock, Weak};
 
 use image::RgbImage;
 use serde_json::{json, Value};
@@ -14,19 +14,49 @@ use super::jobs::{JobError, Refused, Work};
 use super::store::Weigh;
 use super::{lock, App};
 use crate::elicit::Elicitation;
-use crate::engine::{cell_to_pixel, pixel_to_cell, PlannedPath, Progress};
+use crate::engine::{cell_to_pixel, pixel_to_cell, PlannedPath, PreparedImage, Progress};
 use crate::render::{colorize, png_bytes_rgb, png_bytes_rgba, render_overlay, OverlayConfig};
 use crate::{CostRaster, Result};
 
 pub(super) struct StoredImage {
     pub(super) image: RgbImage,
     pub(super) name: String,
+    /// The costmap method's image-only work, made by the first costmap of the image and
+    /// dropped with it.
+    pub(super) prepared: OnceLock<PreparedImage>,
 }
 
 impl Weigh for StoredImage {
     fn bytes(&self) -> usize {
-        self.image.as_raw().len()
+        self.image.as_raw().len() + self.prepared.get().map_or(0, PreparedImage::bytes)
     }
+}
+
+/// The method's image-only work on a stored image: kept from an earlier costmap, or made now.
+/// Work made now is kept with the image and counted in the image store's budget when the two
+/// fit that budget together; otherwise it serves this job only (a store that kept it would
+/// hold more than its budget).
+fn prepared_work(
+    app: &App,
+    image_id: u64,
+    stored: &StoredImage,
+    progress: &Progress,
+) -> Result<PreparedImage> {
+    if let Some(prepared) = stored.prepared.get() {
+        return Ok(prepared.clone());
+    }
+    let made = app.engine.method.prepare(&stored.image, progress)?;
+    let budget = app.cfg.limits.images.max_bytes;
+    if stored.image.as_raw().len().saturating_add(made.bytes()) > budget {
+        tracing::info!(
+            "image {image_id}: its prepared work ({} bytes) does not fit the image budget; not kept",
+            made.bytes()
+        );
+        return Ok(made);
+    }
+    let prepared = stored.prepared.get_or_init(|| made).clone();
+    lock(&app.images).reweigh(image_id);
+    Ok(prepared)
 }
 
 pub(super) struct StoredCostmap {
@@ -118,15 +148,18 @@ pub(super) fn pair_report(
         .collect()
 }
 
+/// The costmap of a stored image from its prepared work ([`prepared_work`]), stored, with its
+/// summary.
 fn compute_costmap(
     app: &App,
     image_id: u64,
     stored: &StoredImage,
+    prepared: &PreparedImage,
     context: &PreferenceContext,
     progress: &Progress,
 ) -> Result<(u64, Arc<StoredCostmap>, Value)> {
     let method = &app.engine.method;
-    let raster = method.costmap(&stored.image, context, progress)?;
+    let raster = method.costmap_prepared(&stored.image, prepared, context, progress)?;
     let png = png_bytes_rgba(&colorize(&raster))?;
     let (lo, hi) = raster.finite_range().unwrap_or((f32::NAN, f32::NAN));
     let pairs = pair_report(
@@ -173,7 +206,9 @@ pub(super) fn spawn_costmap_job(
                 return Err(gone("image"));
             };
             progress.set(0.0, "computing the costmap");
-            let (_, _, summary) = compute_costmap(&app, image_id, &stored, &context, progress)?;
+            let prepared = prepared_work(&app, image_id, &stored, progress)?;
+            let (_, _, summary) =
+                compute_costmap(&app, image_id, &stored, &prepared, &context, progress)?;
             Ok(summary)
         }),
     )?;
@@ -276,14 +311,21 @@ fn propose(
     app: &App,
     round: &Round,
     stored: &StoredImage,
+    prepared: &PreparedImage,
     i: usize,
     progress: &Progress,
 ) -> Result<Candidate> {
     let n = round.contexts.len().max(1);
     let label = |what: &str| format!("candidate {} of {n}: {what}", i + 1);
     progress.set(i as f32 / n as f32, &label("costmap"));
-    let (costmap_id, costmap, summary) =
-        compute_costmap(app, round.image_id, stored, &round.contexts[i], progress)?;
+    let (costmap_id, costmap, summary) = compute_costmap(
+        app,
+        round.image_id,
+        stored,
+        prepared,
+        &round.contexts[i],
+        progress,
+    )?;
     progress.set((i as f32 + 0.6) / n as f32, &label("path"));
     let size = stored.image.dimensions();
     let (path, px) = plan_px(app, &costmap.raster, size, round.start, round.goal)?;
@@ -330,11 +372,13 @@ pub(super) fn spawn_proposal_job(
                 return Err(gone("image"));
             };
             let round = Round::of(&lock(&session));
+            // Every candidate is a costmap of the same image: its encoding serves them all.
+            let prepared = prepared_work(&app, round.image_id, &stored, progress)?;
             let mut candidates = Vec::new();
             let mut pngs = Vec::new();
             let mut paths = Vec::new();
             for i in 0..round.contexts.len() {
-                let mut c = propose(&app, &round, &stored, i, progress)?;
+                let mut c = propose(&app, &round, &stored, &prepared, i, progress)?;
                 c.json["url"] = json!(format!("/api/elicit/{elicit_id}/candidates/{i}.png"));
                 candidates.push(c.json);
                 pngs.push(c.png);

@@ -3,6 +3,7 @@
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -282,5 +283,162 @@ pub(crate) fn ramp_engine(beta: f32, delay: Duration) -> Engine {
     Engine {
         method: Arc::new(RampMethod { beta, delay }),
         planner: Arc::new(LatticePlanner::default()),
+    }
+}
+
+/// A costmap method for server tests that prepares: [`RampMethod`]'s costmaps, each image's
+/// preparation reported as `bytes` bytes, with counts of its calls and of the preparations
+/// dropped.
+pub(crate) struct PreparingMethod {
+    pub(crate) bytes: usize,
+    pub(crate) prepares: AtomicUsize,
+    pub(crate) one_shot: AtomicUsize,
+    pub(crate) dropped: Arc<AtomicUsize>,
+}
+
+impl PreparingMethod {
+    pub(crate) fn new(bytes: usize) -> Self {
+        Self {
+            bytes,
+            prepares: AtomicUsize::new(0),
+            one_shot: AtomicUsize::new(0),
+            dropped: Arc::new(AtomicUsize::new(0)),
+        }
+    }
+}
+
+/// What [`PreparingMethod`] keeps of an image; counts its drops.
+struct Ramp {
+    width: u32,
+    dropped: Arc<AtomicUsize>,
+}
+
+impl Drop for Ramp {
+    fn drop(&mut self) {
+        self.dropped.fetch_add(1, Ordering::SeqCst);
+    }
+}
+
+fn ramp(w: u32, h: u32) -> spacer_cli::Result<spacer_cli::CostRaster> {
+    let costs = (0..w * h).map(|i| (i % w) as f32 / w as f32).collect();
+    spacer_cli::CostRaster::new(w, h, costs)
+}
+
+impl spacer_cli::CostmapMethod for PreparingMethod {
+    fn name(&self) -> &'static str {
+        "preparing-ramp"
+    }
+
+    fn bradley_terry(&self) -> spacer_prefs::BradleyTerry {
+        spacer_prefs::BradleyTerry::default()
+    }
+
+    fn costmap(
+        &self,
+        image: &image::RgbImage,
+        _context: &spacer_prefs::PreferenceContext,
+        _progress: &spacer_cli::Progress,
+    ) -> spacer_cli::Result<spacer_cli::CostRaster> {
+        self.one_shot.fetch_add(1, Ordering::SeqCst);
+        ramp(image.width(), image.height())
+    }
+
+    fn prepare(
+        &self,
+        image: &image::RgbImage,
+        _progress: &spacer_cli::Progress,
+    ) -> spacer_cli::Result<spacer_cli::PreparedImage> {
+        self.prepares.fetch_add(1, Ordering::SeqCst);
+        let work = Ramp {
+            width: image.width(),
+            dropped: self.dropped.clone(),
+        };
+        Ok(spacer_cli::PreparedImage::new(
+            self.name(),
+            image.dimensions(),
+            self.bytes,
+            work,
+        ))
+    }
+
+    fn costmap_prepared(
+        &self,
+        image: &image::RgbImage,
+        prepared: &spacer_cli::PreparedImage,
+        _context: &spacer_prefs::PreferenceContext,
+        _progress: &spacer_cli::Progress,
+    ) -> spacer_cli::Result<spacer_cli::CostRaster> {
+        let work = prepared.work::<Ramp>(self.name(), image)?;
+        ramp(work.width, image.height())
+    }
+}
+
+/// Counts the runs of every frozen encoder loaded while it is the tracing subscriber (the
+/// encoder's `taesd` span with `part = "encoder"`, entered once a forward pass).
+#[derive(Clone, Default)]
+pub(crate) struct EncoderRuns(pub(crate) Arc<AtomicUsize>);
+
+/// Marks an encoder's span.
+struct IsEncoder;
+
+struct PartField(Option<String>);
+
+impl tracing::field::Visit for PartField {
+    fn record_str(&mut self, field: &tracing::field::Field, value: &str) {
+        if field.name() == "part" {
+            self.0 = Some(value.to_owned());
+        }
+    }
+
+    fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+        if field.name() == "part" {
+            self.0 = Some(format!("{value:?}").trim_matches('"').to_owned());
+        }
+    }
+}
+
+impl<S> tracing_subscriber::Layer<S> for EncoderRuns
+where
+    S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+{
+    fn on_new_span(
+        &self,
+        attrs: &tracing::span::Attributes<'_>,
+        id: &tracing::span::Id,
+        ctx: tracing_subscriber::layer::Context<'_, S>,
+    ) {
+        if attrs.metadata().name() != "taesd" {
+            return;
+        }
+        let mut part = PartField(None);
+        attrs.record(&mut part);
+        if part.0.as_deref() == Some("encoder") {
+            if let Some(span) = ctx.span(id) {
+                span.extensions_mut().insert(IsEncoder);
+            }
+        }
+    }
+
+    fn on_enter(&self, id: &tracing::span::Id, ctx: tracing_subscriber::layer::Context<'_, S>) {
+        if ctx
+            .span(id)
+            .is_some_and(|s| s.extensions().get::<IsEncoder>().is_some())
+        {
+            self.0.fetch_add(1, Ordering::SeqCst);
+        }
+    }
+}
+
+impl EncoderRuns {
+    /// Runs `load` with this counter as the thread's tracing subscriber, so that the encoders
+    /// it loads are counted wherever they run.
+    pub(crate) fn loading<T>(&self, load: impl FnOnce() -> T) -> T {
+        use tracing_subscriber::layer::SubscriberExt;
+        let subscriber = tracing_subscriber::registry().with(self.clone());
+        tracing::subscriber::with_default(subscriber, load)
+    }
+
+    pub(crate) fn get(&self) -> usize {
+        self.0.load(Ordering::SeqCst)
     }
 }

@@ -1,0 +1,260 @@
+//! `spacer serve` keeps each image's encoding: a changed context runs no encoder, gives the
+//! costmap a fresh computation gives, and the kept work counts in the image store's budget and
+//! goes with its image.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+use serde_json::{json, Value};
+use spacer_cli::{AnchorMethod, CostmapMethod, Engine, LatticePlanner, Progress, StoreLimits};
+
+use crate::support::{
+    example_context, example_dir, example_manifest, get, post_bytes, post_json, vae_dir, wait_job,
+    workspace_root, EncoderRuns, PreparingMethod, TestServer,
+};
+
+fn upload(server: &TestServer, bytes: &[u8]) -> u64 {
+    let reply = post_bytes(&server.url("/api/images?name=t.png"), "image/png", bytes);
+    assert_eq!(reply.status, 200, "{}", reply.error_text());
+    reply.json()["image_id"].as_u64().expect("image id")
+}
+
+/// Runs a costmap job and returns its result.
+fn costmap(server: &TestServer, image_id: u64, context: &Value) -> Value {
+    let job = post_json(
+        &server.url("/api/costmap"),
+        &json!({ "image_id": image_id, "context": context }),
+    );
+    assert_eq!(job.status, 202, "{}", job.error_text());
+    wait_job(server, job.json()["job_id"].as_u64().expect("job id"))
+}
+
+fn with_strength(context: &Value, pair: usize, strength: f64) -> Value {
+    let mut c = context.clone();
+    c["pairs"][pair]["strength"] = json!(strength);
+    c
+}
+
+#[test]
+fn a_changed_context_runs_no_encoder_and_gives_the_fresh_costmap() {
+    let runs = EncoderRuns::default();
+    let method = Arc::new(
+        runs.loading(|| {
+            AnchorMethod::load(
+                &workspace_root().join("data/checkpoints/spacer-anchored"),
+                Some(&vae_dir()),
+            )
+        })
+        .expect("the shipped anchored checkpoint loads"),
+    );
+    let engine = Engine {
+        method: method.clone(),
+        planner: Arc::new(LatticePlanner::default()),
+    };
+    let server = TestServer::start_with(engine, |_| {});
+    let bytes = std::fs::read(example_dir().join("terrain.png")).expect("terrain.png");
+    let image_id = upload(&server, &bytes);
+    let first = example_context();
+    costmap(&server, image_id, &first);
+    let encoded = runs.get();
+    assert!(
+        encoded >= 3,
+        "the first costmap encodes the image at three scales ({encoded} encoder runs)"
+    );
+
+    let second = with_strength(&first, 0, 0.2);
+    let result = costmap(&server, image_id, &second);
+    assert_eq!(
+        runs.get(),
+        encoded,
+        "a changed strength ran the encoder again"
+    );
+    let npy = get(&server.url(&format!(
+        "/api/costmaps/{}/export/map.npy",
+        result["costmap_id"]
+    )));
+    assert_eq!(npy.status, 200);
+
+    // Elicitation rounds on the same image reuse it too.
+    let manifest = example_manifest();
+    let reply = post_json(
+        &server.url("/api/elicit"),
+        &json!({ "image_id": image_id, "context": first, "start": manifest["start"], "goal": manifest["goal"], "candidates": 2, "rounds_per_pair": 1 }),
+    );
+    assert_eq!(reply.status, 202, "{}", reply.error_text());
+    let round = wait_job(&server, reply.json()["job_id"].as_u64().expect("job"));
+    assert_eq!(round["candidates"].as_array().map(Vec::len), Some(2));
+    assert_eq!(
+        runs.get(),
+        encoded,
+        "an elicitation round ran the encoder again"
+    );
+
+    // The same bytes as a costmap made from scratch.
+    let image = image::load_from_memory(&bytes).expect("png").to_rgb8();
+    let context =
+        spacer_prefs::PreferenceContext::from_json_str(&second.to_string(), None).expect("context");
+    let fresh = method
+        .costmap(&image, &context, &Progress::new())
+        .expect("fresh costmap");
+    assert!(
+        runs.get() > encoded,
+        "the counter sees a fresh costmap's encoder"
+    );
+    assert!(
+        npy.body == spacer_cli::npy_f32_bytes(&fresh),
+        "the costmap from the kept encoding differs from a fresh one"
+    );
+}
+
+#[test]
+fn kept_work_counts_in_the_image_budget_and_goes_with_its_image() {
+    const MIB: usize = 1024 * 1024;
+    let method = Arc::new(PreparingMethod::new(10 * MIB));
+    let engine = Engine {
+        method: method.clone(),
+        planner: Arc::new(LatticePlanner::default()),
+    };
+    // Two example images (192 KiB each) fit; two with their 10 MiB of kept work do not.
+    let server = TestServer::start_with(engine, |cfg| {
+        cfg.limits.images = StoreLimits::new(16, 12 * MIB);
+    });
+    let bytes = std::fs::read(example_dir().join("terrain.png")).expect("terrain.png");
+    let context = example_context();
+    let a = upload(&server, &bytes);
+    costmap(&server, a, &context);
+    costmap(&server, a, &with_strength(&context, 0, 0.1));
+    assert_eq!(method.prepares.load(Ordering::SeqCst), 1, "one preparation");
+    assert_eq!(
+        method.one_shot.load(Ordering::SeqCst),
+        0,
+        "no one-shot costmap"
+    );
+
+    let b = upload(&server, &bytes);
+    assert_eq!(method.dropped.load(Ordering::SeqCst), 0, "both images fit");
+    costmap(&server, b, &context);
+    assert_eq!(method.prepares.load(Ordering::SeqCst), 2);
+    // B's kept work pushed the store over its budget: A went, with its kept work.
+    assert_eq!(
+        method.dropped.load(Ordering::SeqCst),
+        1,
+        "A's work was dropped"
+    );
+    let gone = post_json(
+        &server.url("/api/costmap"),
+        &json!({ "image_id": a, "context": context }),
+    );
+    assert_eq!(gone.status, 404, "{}", gone.error_text());
+    costmap(&server, b, &with_strength(&context, 1, 0.3));
+    assert_eq!(
+        method.prepares.load(Ordering::SeqCst),
+        2,
+        "B's work is kept"
+    );
+}
+
+/// Every method's costmap from a prepared image is its one-shot costmap, to the bit.
+#[test]
+fn every_method_makes_the_one_shot_costmap_from_a_prepared_image() {
+    let image = image::open(example_dir().join("terrain.png"))
+        .expect("terrain.png")
+        .to_rgb8();
+    // Wider than 512 px: the paper's network tiles it at three scales.
+    let wide = image::imageops::resize(&image, 520, 136, image::imageops::FilterType::Triangle);
+    let vae = vae_dir();
+    let paper = workspace_root().join("data/checkpoints/spacer-default");
+    let refine = Some(spacer_model::RefineConfig::default());
+    let methods: Vec<(Box<dyn CostmapMethod>, &image::RgbImage)> = vec![
+        (
+            Box::new(spacer_cli::NearestPatchMethod::load(Some(&vae)).expect("nearest patch")),
+            &image,
+        ),
+        (
+            Box::new(
+                AnchorMethod::load(
+                    &workspace_root().join("data/checkpoints/spacer-anchored"),
+                    Some(&vae),
+                )
+                .expect("anchored"),
+            ),
+            &image,
+        ),
+        (
+            Box::new(
+                spacer_cli::SpacerMethod::load(&paper, Some(&vae))
+                    .expect("paper")
+                    .with_refinement(refine),
+            ),
+            &image,
+        ),
+        (
+            Box::new(
+                spacer_cli::SpacerMethod::load(&paper, Some(&vae))
+                    .expect("paper")
+                    .with_refinement(refine),
+            ),
+            &wide,
+        ),
+    ];
+    let progress = Progress::new();
+    for (method, image) in &methods {
+        let (w, h) = image.dimensions();
+        let prepared = method.prepare(image, &progress).expect("prepare");
+        assert_eq!(prepared.dimensions(), (w, h));
+        assert!(prepared.bytes() > 0, "{} keeps its latents", method.name());
+        for strength in [0.15, 0.85] {
+            let context = spacer_prefs::PreferenceContext::new(vec![
+                spacer_prefs::ScaledPreference::new(
+                    spacer_prefs::Patch::rect(w / 10, h / 10, 16, 16),
+                    spacer_prefs::Patch::rect(w / 2, h / 2, 16, 16),
+                    strength,
+                ),
+                spacer_prefs::ScaledPreference::new(
+                    spacer_prefs::Patch::rect(w / 2, h / 2, 16, 16),
+                    spacer_prefs::Patch::rect(w / 10, 3 * h / 4, 16, 16),
+                    0.5,
+                ),
+            ])
+            .expect("context");
+            let once = method
+                .costmap(image, &context, &progress)
+                .expect("one-shot");
+            let again = method
+                .costmap_prepared(image, &prepared, &context, &progress)
+                .expect("prepared");
+            assert!(
+                spacer_cli::npy_f32_bytes(&once) == spacer_cli::npy_f32_bytes(&again),
+                "{} at {w}x{h}: the prepared costmap differs",
+                method.name()
+            );
+        }
+        // A preparation is for its own method and image size.
+        let other = image::imageops::crop_imm(*image, 0, 0, w / 2, h / 2).to_image();
+        let context =
+            spacer_prefs::PreferenceContext::new(vec![spacer_prefs::ScaledPreference::new(
+                spacer_prefs::Patch::rect(0, 0, 8, 8),
+                spacer_prefs::Patch::rect(16, 16, 8, 8),
+                0.5,
+            )])
+            .expect("context");
+        let err = method
+            .costmap_prepared(&other, &prepared, &context, &progress)
+            .expect_err("another image size");
+        assert!(err.to_string().contains("prepare the image again"), "{err}");
+    }
+    let nothing = spacer_cli::PreparedImage::nothing("ramp", image.dimensions());
+    let err = methods[0]
+        .0
+        .costmap_prepared(&image, &nothing, &example_context_parsed(), &progress)
+        .expect_err("another method's preparation");
+    assert!(
+        err.to_string().contains("prepared by the method ramp"),
+        "{err}"
+    );
+}
+
+fn example_context_parsed() -> spacer_prefs::PreferenceContext {
+    spacer_prefs::PreferenceContext::from_json_str(&example_context().to_string(), None)
+        .expect("the example context")
+}
