@@ -21,7 +21,7 @@ enum What {
     /// Per-op, decoder and training-step times: candle stock vs fast vs PyTorch.
     TrainStep(TrainStepArgs),
     /// Inference times and peak memory per image side: encoder (whole, tiled), the default
-    /// pipeline, nearest patch.
+    /// pipeline, a context change on a prepared image, nearest patch.
     Infer(crate::bench_infer::InferArgs),
 }
 

@@ -1,6 +1,7 @@
 //! `cargo xtask bench infer`: whole-process inference times and peak memory per image side, for
-//! the frozen encoder (whole and tiled), the default pipeline and nearest patch, with the
-//! tiled encoder's deviation from the whole-image one.
+//! the frozen encoder (whole and tiled), the default pipeline, a context change on an image
+//! the default pipeline has prepared, and nearest patch, with the tiled encoder's deviation
+//! from the whole-image one.
 //!
 //! Each measurement runs in a fresh child process (`--child`), so that its peak resident memory
 //! (`VmHWM` of `/proc/self/status`) is its own and not the maximum of everything before it.
@@ -54,6 +55,9 @@ enum Workload {
     EncoderTiled,
     /// The default costmap (context-anchored, features at three scales).
     Default,
+    /// The default costmap after a change of strength, from the image's prepared work
+    /// (`AnchorNet::costmap_prepared`; only that call is timed).
+    ContextChange,
     /// The training-free nearest-patch costmap.
     NearestPatch,
     /// Latent and costmap deviation of tiled from whole-image encoding.
@@ -61,10 +65,11 @@ enum Workload {
 }
 
 impl Workload {
-    const TIMED: [Self; 4] = [
+    const TIMED: [Self; 5] = [
         Self::EncoderWhole,
         Self::EncoderTiled,
         Self::Default,
+        Self::ContextChange,
         Self::NearestPatch,
     ];
 
@@ -73,6 +78,7 @@ impl Workload {
             Self::EncoderWhole => "encoder-whole",
             Self::EncoderTiled => "encoder-tiled",
             Self::Default => "default",
+            Self::ContextChange => "context-change",
             Self::NearestPatch => "nearest-patch",
             Self::Deviation => "deviation",
         }
@@ -162,11 +168,54 @@ fn child(spec: &str, a: &InferArgs) -> Result<()> {
             String::new()
         }
         Workload::Deviation => deviation(&vae, &image, &context, &a.anchor)?,
+        Workload::ContextChange => return context_change(&vae, &image, &context, &a.anchor),
     };
     let secs = t0.elapsed().as_secs_f64();
     println!(
         "{{\"secs\": {secs}, \"peak_mib\": {}{extra}}}",
         peak_rss_mib()
+    );
+    Ok(())
+}
+
+/// Prepares the image for the default costmap (untimed), then times one costmap under the
+/// context with its first strength changed, and checks it against the one-shot costmap bit for
+/// bit, so that the row can never be fast by being wrong. Prints `{"secs", "peak_mib",
+/// "kept_mib"}`: the peak counts from the end of the preparation (the kernel's peak is reset
+/// then), `kept_mib` is what the preparation keeps.
+fn context_change(
+    vae: &TinyAutoencoder,
+    image: &RgbImage,
+    context: &PreferenceContext,
+    anchor: &Path,
+) -> Result<()> {
+    let net = AnchorNet::load(anchor)?;
+    let bt = BradleyTerry::default();
+    let prepared = net.prepare(vae, image)?;
+    // From here on VmHWM is the peak of the context change, the prepared work included.
+    std::fs::write("/proc/self/clear_refs", "5")
+        .context("resetting the peak resident memory (/proc/self/clear_refs)")?;
+    let mut changed = context.clone();
+    if let Some(pair) = changed.pairs.first_mut() {
+        pair.strength = 0.9;
+    }
+    let t0 = Instant::now();
+    let costmap = net.costmap_prepared(vae, &prepared, &changed, &bt)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let peak = peak_rss_mib();
+    let once = net.costmap(vae, image, &changed, &bt)?;
+    let same_bits = costmap.costs.len() == once.costs.len()
+        && costmap
+            .costs
+            .iter()
+            .zip(&once.costs)
+            .all(|(p, q)| p.to_bits() == q.to_bits());
+    if !same_bits {
+        bail!("the costmap from the prepared image differs from the one-shot costmap");
+    }
+    println!(
+        "{{\"secs\": {secs}, \"peak_mib\": {peak}, \"kept_mib\": {}}}",
+        prepared.bytes() as f64 / (1024.0 * 1024.0)
     );
     Ok(())
 }
@@ -272,6 +321,7 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
          | side | workload | seconds | s/MP | peak MiB |\n|---|---|---|---|---|\n",
         a.reps.max(1)
     );
+    let mut kept = String::from("\n| side | kept MiB |\n|---|---|\n");
     let mut dev = String::from(
         "\n| side | latent max abs | latent mean abs | default costmap max abs | default costmap MAE |\n|---|---|---|---|---|\n",
     );
@@ -286,6 +336,9 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
             let row = format!("| {side} | {} | {secs} | {per_mp} | {peak} |\n", w.name());
             print!("{row}");
             md.push_str(&row);
+            if let (Workload::ContextChange, Some(r)) = (w, &runs) {
+                kept.push_str(&format!("| {side} | {:.1} |\n", field(r, "kept_mib")));
+            }
         }
         if side <= a.whole_max && side > EncodeTiles::default().whole_cells * 8 {
             let r = measure(Workload::Deviation, side, &a)?;
@@ -300,6 +353,11 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
             dev.push_str(&row);
         }
     }
+    md.push_str(
+        "\ncontext-change: seconds of the costmap alone, after the image was prepared; peak \
+         from the end of the preparation. What the preparation keeps per image:\n",
+    );
+    md.push_str(&kept);
     md.push_str("\nTiled against whole-image encoding (sides above one tile):\n");
     md.push_str(&dev);
     if let Some(out) = &a.out {
