@@ -17,20 +17,21 @@ mod render;
 mod server;
 
 pub use demo::{
-    default_example_manifest, overlay_of, path_json_bytes, plan_on_image, run_demo, write_example,
-    DemoOutputs, PathFile, PlanRequest, PlanRun,
+    default_example_manifest, overlay_of, path_json_bytes, plan_on_image, plan_on_prepared_image,
+    run_demo, write_example, DemoOutputs, PathFile, PlanRequest, PlanRun,
 };
 pub use elicit::{ElicitConfig, Elicitation, Pick};
 pub use engine::{
     cell_to_pixel, check_dimensions, default_anchor_candidates, default_checkpoint_candidates,
     find_default_anchor, find_default_checkpoint, pixel_to_cell, CostmapMethod, Engine,
-    PathPlanner, PlannedPath, Progress, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
+    PathPlanner, PlannedPath, PreparedImage, Progress, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
 };
 pub use error::{Error, Result};
 pub use example::{build_example, Example, ExampleConfig, ExampleTerrain};
 pub use export::{
-    check_outputs, costmap_files, nav2_costs, png16_bytes, write_all_atomic, write_atomic,
-    write_costmap, write_costmaps, ExportConfig, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_UNKNOWN,
+    check_outputs, costmap_files, nav2_costs, npy_f32_bytes, png16_bytes, write_all_atomic,
+    write_atomic, write_costmap, write_costmaps, ExportConfig, NAV2_INSCRIBED, NAV2_LETHAL,
+    NAV2_UNKNOWN,
 };
 pub use imageio::{check_jpeg_structure, decode_image, load_context, load_image};
 pub use methods::{

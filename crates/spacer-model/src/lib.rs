@@ -48,8 +48,8 @@ mod unet;
 mod views;
 
 pub use anchor::{
-    AnchorConfig, AnchorNet, AnchorSample, EdgeSmoothing, FeatureConfig, FeatureLayout,
-    PixelFeatures, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+    AnchorConfig, AnchorNet, AnchorPrepared, AnchorSample, EdgeSmoothing, FeatureConfig,
+    FeatureLayout, PixelFeatures, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
 pub use checkpoint::{
     read_config, read_json, read_weights, save_safetensors_atomic, CheckpointConfig,
@@ -60,14 +60,15 @@ pub use context_encoder::ContextBatch;
 pub use costmap::Costmap;
 pub use error::{Error, Result};
 pub use imaging::{encode_images, image_to_tensor, patch_image};
-pub use infer::{load_taef2, MultiscaleConfig, Spacer};
+pub use infer::{load_taef2, MultiscaleConfig, Spacer, SpacerPrepared};
 pub use metrics::{
     context_oracle, mae, mask_mean, normalize_min_max, EvalMetrics, MetricAccumulator,
 };
 pub use model::SpacerNet;
 pub use nearest_patch::{
-    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents, patch_costs,
-    upsample_latent_grid, PatchCosts,
+    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents,
+    nearest_patch_costmap_prepared, patch_costs, upsample_latent_grid, NearestPatchPrepared,
+    PatchCosts,
 };
 pub use params::ParamStore;
 pub use refine::{refine_costmap, refine_costmap_guided, RefineConfig, RefinePreset};

@@ -5,6 +5,7 @@
 
 mod features;
 mod net;
+mod prepared;
 mod sample;
 mod smooth;
 
@@ -12,5 +13,6 @@ pub use features::{FeatureConfig, FeatureLayout, PixelFeatures};
 pub use net::{
     AnchorConfig, AnchorNet, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
+pub use prepared::AnchorPrepared;
 pub use sample::AnchorSample;
 pub use smooth::EdgeSmoothing;
