@@ -12,9 +12,9 @@ use crate::{Error, Result};
 use spacer_model::Costmap;
 
 /// Largest image side accepted, in pixels.
-pub const MAX_IMAGE_SIDE: u32 = 4096;
+pub(crate) const MAX_IMAGE_SIDE: u32 = 4096;
 /// Largest image accepted, in pixels (width * height).
-pub const MAX_IMAGE_PIXELS: u64 = 16 * 1024 * 1024;
+pub(crate) const MAX_IMAGE_PIXELS: u64 = 16 * 1024 * 1024;
 
 /// Progress of a long piece of work: a fraction in [0, 1] and the stage's name, shared between
 /// the worker that sets it and whoever shows it.
@@ -232,7 +232,7 @@ impl std::fmt::Debug for Engine {
 }
 
 /// Checks image dimensions against [`MAX_IMAGE_SIDE`] and [`MAX_IMAGE_PIXELS`].
-pub fn check_dimensions(width: u32, height: u32) -> Result<()> {
+pub(crate) fn check_dimensions(width: u32, height: u32) -> Result<()> {
     if width == 0 || height == 0 {
         return Err(Error::invalid(
             "image",
@@ -254,7 +254,11 @@ pub fn check_dimensions(width: u32, height: u32) -> Result<()> {
 }
 
 /// Image pixel `(x, y)` to the costmap cell that covers it.
-pub fn pixel_to_cell(px: (u32, u32), image_size: (u32, u32), raster: &Costmap) -> (u32, u32) {
+pub(crate) fn pixel_to_cell(
+    px: (u32, u32),
+    image_size: (u32, u32),
+    raster: &Costmap,
+) -> (u32, u32) {
     let scale = |p: u32, img: u32, cells: u32| {
         ((u64::from(p) * u64::from(cells) / u64::from(img.max(1))) as u32)
             .min(cells.saturating_sub(1))
@@ -266,7 +270,11 @@ pub fn pixel_to_cell(px: (u32, u32), image_size: (u32, u32), raster: &Costmap) -
 }
 
 /// Costmap cell coordinates `(x, y)` (fractional) to image pixel coordinates.
-pub fn cell_to_pixel(cell: (f32, f32), image_size: (u32, u32), raster: &Costmap) -> (f32, f32) {
+pub(crate) fn cell_to_pixel(
+    cell: (f32, f32),
+    image_size: (u32, u32),
+    raster: &Costmap,
+) -> (f32, f32) {
     (
         cell.0 * image_size.0 as f32 / raster.width() as f32,
         cell.1 * image_size.1 as f32 / raster.height() as f32,
@@ -276,7 +284,7 @@ pub fn cell_to_pixel(cell: (f32, f32), image_size: (u32, u32), raster: &Costmap)
 /// Where the default SPACER checkpoint is looked for: `SPACER_CHECKPOINT`, then
 /// `data/checkpoints/spacer-default` under the current directory, then under the workspace this
 /// binary was built from.
-pub fn default_checkpoint_candidates() -> Vec<PathBuf> {
+pub(crate) fn default_checkpoint_candidates() -> Vec<PathBuf> {
     let mut out = Vec::new();
     if let Some(dir) = std::env::var_os("SPACER_CHECKPOINT") {
         out.push(PathBuf::from(dir));
@@ -288,7 +296,7 @@ pub fn default_checkpoint_candidates() -> Vec<PathBuf> {
 
 /// Where the context-anchored checkpoint is looked for, in order: `SPACER_ANCHOR`, then
 /// `data/checkpoints/spacer-anchored` under the current folder and under this workspace.
-pub fn default_anchor_candidates() -> Vec<PathBuf> {
+pub(crate) fn default_anchor_candidates() -> Vec<PathBuf> {
     let mut out = Vec::new();
     if let Some(dir) = std::env::var_os("SPACER_ANCHOR") {
         out.push(PathBuf::from(dir));
@@ -299,12 +307,12 @@ pub fn default_anchor_candidates() -> Vec<PathBuf> {
 }
 
 /// The first anchored checkpoint directory among the candidates that exists.
-pub fn find_default_anchor() -> Option<PathBuf> {
+pub(crate) fn find_default_anchor() -> Option<PathBuf> {
     default_anchor_candidates().into_iter().find(|p| p.is_dir())
 }
 
 /// The first checkpoint directory among the candidates that exists.
-pub fn find_default_checkpoint() -> Option<PathBuf> {
+pub(crate) fn find_default_checkpoint() -> Option<PathBuf> {
     default_checkpoint_candidates()
         .into_iter()
         .find(|p| p.is_dir())

@@ -245,7 +245,7 @@ fn npy_bytes(descr: &str, height: u32, width: u32, data: &[u8]) -> Vec<u8> {
 }
 
 /// `.npy` bytes of the costs as little-endian `float32`, shape `(height, width)`.
-pub fn npy_f32_bytes(raster: &Costmap) -> Vec<u8> {
+pub(crate) fn npy_f32_bytes(raster: &Costmap) -> Vec<u8> {
     let data: Vec<u8> = raster
         .costs()
         .iter()

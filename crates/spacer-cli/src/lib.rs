@@ -21,29 +21,23 @@ pub use demo::{
     run_demo, write_example, DemoOutputs, PathFile, PlanRequest, PlanRun,
 };
 pub use elicit::{ElicitConfig, Elicitation, Pick};
-pub use engine::{
-    cell_to_pixel, check_dimensions, default_anchor_candidates, default_checkpoint_candidates,
-    find_default_anchor, find_default_checkpoint, pixel_to_cell, CostmapMethod, Engine,
-    PathPlanner, PlannedPath, PreparedImage, Progress, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
-};
+pub use engine::{CostmapMethod, Engine, PathPlanner, PlannedPath, PreparedImage, Progress};
 pub use error::{Error, Result};
 pub use example::{build_example, Example, ExampleConfig, ExampleTerrain};
 pub use export::{
-    check_outputs, costmap_files, nav2_costs, npy_f32_bytes, png16_bytes, write_all_atomic,
-    write_atomic, write_costmap, write_costmaps, ExportConfig, NAV2_INSCRIBED, NAV2_LETHAL,
-    NAV2_UNKNOWN,
+    check_outputs, costmap_files, nav2_costs, png16_bytes, write_all_atomic, write_atomic,
+    write_costmap, write_costmaps, ExportConfig, NAV2_INSCRIBED, NAV2_LETHAL, NAV2_UNKNOWN,
 };
 pub use imageio::{check_jpeg_structure, decode_image, load_context, load_image};
 pub use methods::{
-    anchor_beta, build_engine, parse_anchor_beta, AnchorMethod, EngineOptions, MethodChoice,
-    NearestPatchMethod, RefineFlags, SpacerMethod, ANCHOR_TRAIN_CONFIG, MULTISCALE_ABOVE_PX,
+    anchor_beta, build_engine, parse_anchor_beta, EngineOptions, MethodChoice, NearestPatchMethod,
+    RefineFlags,
 };
 pub use planner::{LatticePlanner, DEFAULT_COST_PER_M};
 pub use precision::{PrecisionChoice, PrecisionFlag};
 pub use render::{png_bytes_rgb, render_overlay, OverlayConfig};
 pub use server::{
-    start_server, ServeConfig, ServeLimits, ServerHandle, StoreLimits, MAX_JSON_BYTES,
-    MAX_UPLOAD_BYTES,
+    start_server, ServeConfig, ServeLimits, ServerHandle, StoreLimits, MAX_UPLOAD_BYTES,
 };
 
 // Named through the crate root inside the crate.

@@ -121,11 +121,11 @@ impl RefineFlags {
 pub struct EngineOptions {
     /// The method; `None`: [`MethodChoice::Spacer`].
     pub method: Option<MethodChoice>,
-    /// The paper network's checkpoint directory (default: see
-    /// [`crate::default_checkpoint_candidates`]).
+    /// The paper network's checkpoint directory (default: `SPACER_CHECKPOINT`, else
+    /// `data/checkpoints/spacer-default` under the current folder or this workspace).
     pub checkpoint: Option<PathBuf>,
-    /// The context-anchored checkpoint directory (default: see
-    /// [`crate::default_anchor_candidates`]).
+    /// The context-anchored checkpoint directory (default: `SPACER_ANCHOR`, else
+    /// `data/checkpoints/spacer-anchored` under the current folder or this workspace).
     pub anchor: Option<PathBuf>,
     /// Folder of the frozen autoencoder weights (default: `SPACER_VAE_DIR`, the repository's
     /// copy, the cache, a download).
@@ -224,7 +224,7 @@ impl CostmapMethod for NearestPatchMethod {
 }
 
 /// SPACER's context-anchored costmap ([`spacer_model::AnchorNet`]).
-pub struct AnchorMethod {
+pub(crate) struct AnchorMethod {
     net: spacer_model::AnchorNet,
     vae: spacer_nn::TinyAutoencoder,
     bt: BradleyTerry,
@@ -233,7 +233,7 @@ pub struct AnchorMethod {
 impl AnchorMethod {
     /// Loads the anchored checkpoint in `dir`, the Bradley-Terry scale it was trained at
     /// ([`anchor_beta`]) and the frozen encoder.
-    pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
+    pub(crate) fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
         let net = spacer_model::AnchorNet::load(dir).map_err(|e| costmap_error("spacer", e))?;
         let bt = match anchor_beta(dir)? {
             Some(beta) => BradleyTerry::new(beta).map_err(|e| costmap_error("spacer", e))?,
@@ -314,10 +314,11 @@ impl CostmapMethod for AnchorMethod {
 }
 
 /// The training run's config beside an anchored checkpoint (in its folder or the one above).
-pub const ANCHOR_TRAIN_CONFIG: &str = "train_config.json";
+pub(crate) const ANCHOR_TRAIN_CONFIG: &str = "train_config.json";
 
 /// The Bradley-Terry scale an anchored checkpoint in `dir` was trained at: `synth.beta` of
-/// the [`ANCHOR_TRAIN_CONFIG`] in `dir` or its parent folder, or `None` when there is none.
+/// the training config (`train_config.json`) in `dir` or its parent folder, or `None` when
+/// there is none.
 pub fn anchor_beta(dir: &Path) -> Result<Option<f32>> {
     let candidates = [Some(dir), dir.parent()];
     let Some(path) = candidates
@@ -363,17 +364,17 @@ pub fn parse_anchor_beta(bytes: &[u8]) -> std::result::Result<f32, String> {
 }
 
 /// Images with a side above this many pixels go through SPACER's multiscale tiling.
-pub const MULTISCALE_ABOVE_PX: u32 = 512;
+pub(crate) const MULTISCALE_ABOVE_PX: u32 = 512;
 
 /// The paper's network of a checkpoint, optionally with the context refinement.
-pub struct SpacerMethod {
+pub(crate) struct SpacerMethod {
     model: spacer_model::Spacer,
     refine: Option<spacer_model::RefineConfig>,
 }
 
 impl SpacerMethod {
     /// Loads the checkpoint in `dir` and the frozen autoencoder (no refinement).
-    pub fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
+    pub(crate) fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
         let weights =
             spacer_nn::VaeWeights::resolve(vae_dir).map_err(|source| Error::Weights { source })?;
         let model = spacer_model::Spacer::load(dir, &weights).map_err(|e| {
@@ -394,7 +395,7 @@ impl SpacerMethod {
 
     /// The same model with its costmaps refined by [`spacer_model::refine_costmap`] (`cfg`), or
     /// not (`None`).
-    pub fn with_refinement(mut self, cfg: Option<spacer_model::RefineConfig>) -> Self {
+    pub(crate) fn with_refinement(mut self, cfg: Option<spacer_model::RefineConfig>) -> Self {
         self.refine = cfg;
         self
     }

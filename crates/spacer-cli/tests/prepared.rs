@@ -6,12 +6,50 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use serde_json::{json, Value};
-use spacer_cli::{AnchorMethod, CostmapMethod, Engine, LatticePlanner, Progress, StoreLimits};
+use spacer_cli::{
+    build_engine, CostmapMethod, Engine, EngineOptions, LatticePlanner, MethodChoice, Progress,
+    StoreLimits,
+};
+use spacer_model::Costmap;
 
 use crate::support::{
     example_context, example_dir, example_manifest, get, post_bytes, post_json, vae_dir, wait_job,
     workspace_root, EncoderRuns, PreparingMethod, TestServer,
 };
+
+/// The costmap method `spacer` builds for `method` (and `refine`) from the repository's
+/// checkpoints and frozen autoencoder.
+fn shipped_method(
+    method: MethodChoice,
+    refine: Option<spacer_model::RefineConfig>,
+) -> Arc<dyn CostmapMethod> {
+    let opts = EngineOptions {
+        method: Some(method),
+        checkpoint: Some(workspace_root().join("data/checkpoints/spacer-default")),
+        anchor: Some(workspace_root().join("data/checkpoints/spacer-anchored")),
+        vae_dir: Some(vae_dir()),
+        refine,
+        ..EngineOptions::default()
+    };
+    let (engine, _notices) = build_engine(&opts).expect("the shipped checkpoint loads");
+    engine.method
+}
+
+/// A costmap's size and costs to the bit: equal exactly when its `.npy` exports are.
+fn bits(costmap: &Costmap) -> ((u32, u32), Vec<u32>) {
+    let costs = costmap.costs().iter().map(|c| c.to_bits()).collect();
+    ((costmap.width(), costmap.height()), costs)
+}
+
+/// The float32 payload of a `.npy` file (format 1.0, little-endian), to the bit.
+fn npy_bits(npy: &[u8]) -> Vec<u32> {
+    assert!(npy.starts_with(b"\x93NUMPY\x01\x00"), "not a .npy 1.0 file");
+    let header_len = usize::from(u16::from_le_bytes([npy[8], npy[9]]));
+    npy[10 + header_len..]
+        .chunks_exact(4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
 
 fn upload(server: &TestServer, bytes: &[u8]) -> u64 {
     let reply = post_bytes(&server.url("/api/images?name=t.png"), "image/png", bytes);
@@ -38,15 +76,7 @@ fn with_strength(context: &Value, pair: usize, strength: f64) -> Value {
 #[test]
 fn a_changed_context_runs_no_encoder_and_gives_the_fresh_costmap() {
     let runs = EncoderRuns::default();
-    let method = Arc::new(
-        runs.loading(|| {
-            AnchorMethod::load(
-                &workspace_root().join("data/checkpoints/spacer-anchored"),
-                Some(&vae_dir()),
-            )
-        })
-        .expect("the shipped anchored checkpoint loads"),
-    );
+    let method = runs.loading(|| shipped_method(MethodChoice::Spacer, None));
     let engine = Engine {
         method: method.clone(),
         planner: Arc::new(LatticePlanner::default()),
@@ -101,8 +131,9 @@ fn a_changed_context_runs_no_encoder_and_gives_the_fresh_costmap() {
         runs.get() > encoded,
         "the counter sees a fresh costmap's encoder"
     );
+    let (_, fresh_bits) = bits(&fresh);
     assert!(
-        npy.body == spacer_cli::npy_f32_bytes(&fresh),
+        npy_bits(&npy.body) == fresh_bits,
         "the costmap from the kept encoding differs from a fresh one"
     );
 }
@@ -162,40 +193,12 @@ fn every_method_makes_the_one_shot_costmap_from_a_prepared_image() {
         .to_rgb8();
     // Wider than 512 px: the paper's network tiles it at three scales.
     let wide = image::imageops::resize(&image, 520, 136, image::imageops::FilterType::Triangle);
-    let vae = vae_dir();
-    let paper = workspace_root().join("data/checkpoints/spacer-default");
     let refine = Some(spacer_model::RefineConfig::default());
-    let methods: Vec<(Box<dyn CostmapMethod>, &image::RgbImage)> = vec![
-        (
-            Box::new(spacer_cli::NearestPatchMethod::load(Some(&vae)).expect("nearest patch")),
-            &image,
-        ),
-        (
-            Box::new(
-                AnchorMethod::load(
-                    &workspace_root().join("data/checkpoints/spacer-anchored"),
-                    Some(&vae),
-                )
-                .expect("anchored"),
-            ),
-            &image,
-        ),
-        (
-            Box::new(
-                spacer_cli::SpacerMethod::load(&paper, Some(&vae))
-                    .expect("paper")
-                    .with_refinement(refine),
-            ),
-            &image,
-        ),
-        (
-            Box::new(
-                spacer_cli::SpacerMethod::load(&paper, Some(&vae))
-                    .expect("paper")
-                    .with_refinement(refine),
-            ),
-            &wide,
-        ),
+    let methods: Vec<(Arc<dyn CostmapMethod>, &image::RgbImage)> = vec![
+        (shipped_method(MethodChoice::NearestPatch, None), &image),
+        (shipped_method(MethodChoice::Spacer, None), &image),
+        (shipped_method(MethodChoice::SpacerPaper, refine), &image),
+        (shipped_method(MethodChoice::SpacerPaper, refine), &wide),
     ];
     let progress = Progress::new();
     for (method, image) in &methods {
@@ -224,7 +227,7 @@ fn every_method_makes_the_one_shot_costmap_from_a_prepared_image() {
                 .costmap_prepared(image, &prepared, &context, &progress)
                 .expect("prepared");
             assert!(
-                spacer_cli::npy_f32_bytes(&once) == spacer_cli::npy_f32_bytes(&again),
+                bits(&once) == bits(&again),
                 "{} at {w}x{h}: the prepared costmap differs",
                 method.name()
             );

@@ -34,7 +34,7 @@ use self::work::{ElicitSession, StoredCostmap, StoredImage};
 /// Largest image upload accepted, in bytes (16 MiB).
 pub const MAX_UPLOAD_BYTES: usize = 16 * 1024 * 1024;
 /// Largest JSON request body accepted, in bytes (1 MiB).
-pub const MAX_JSON_BYTES: usize = 1024 * 1024;
+pub(crate) const MAX_JSON_BYTES: usize = 1024 * 1024;
 
 /// The limits that keep the server responsive under slow, large or many requests. The
 /// defaults are the documented ones (`docs/CLI.md`, "Limits and bad input").
