@@ -293,8 +293,10 @@ pub(crate) fn to_preference_context(sim: &SimulatedContext) -> Result<Preference
                 .with_terrains(u32::from(p.preferred.class_id), u32::from(p.other.class_id))
         })
         .collect();
-    PreferenceContext::new(pairs)
-        .map_err(|e| Error::Config(format!("simulated context is invalid: {e}")))
+    PreferenceContext::new(pairs).map_err(|source| Error::Prefs {
+        what: "the simulated operator's context is invalid",
+        source,
+    })
 }
 
 #[cfg(test)]

@@ -104,6 +104,22 @@ pub enum Error {
         /// The underlying error.
         source: spacer_model::Error,
     },
+    /// The frozen autoencoder's weights could not be found, verified, downloaded or loaded.
+    #[error("frozen autoencoder: {source}")]
+    Autoencoder {
+        /// The underlying error (missing, corrupt, not downloadable or unreadable files).
+        source: spacer_nn::Error,
+    },
+    /// The synthetic dataset or one of its samples could not be read.
+    #[error("{what}: {source}{hint}")]
+    Synth {
+        /// What was being read (`synthetic sample 3`, ...).
+        what: String,
+        /// What to do about it (empty, or starting with `; `).
+        hint: &'static str,
+        /// The underlying error (boxed: it is large).
+        source: Box<spacer_synth::Error>,
+    },
     /// The planner failed.
     #[error("planning failed: {0}")]
     Plan(#[from] spacer_plan::Error),

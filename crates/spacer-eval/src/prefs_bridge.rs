@@ -24,8 +24,11 @@ pub(crate) fn infer_terrain_costs(
                 .with_terrains(a, b)
         })
         .collect();
-    let est = infer_costs(&prefs, bt, &InferenceConfig::default())
-        .map_err(|e| Error::Config(format!("context-level inverse failed: {e}")))?;
+    let est =
+        infer_costs(&prefs, bt, &InferenceConfig::default()).map_err(|source| Error::Prefs {
+            what: "the context-level inverse failed",
+            source,
+        })?;
     if !est.is_connected() {
         return Err(Error::Config(format!(
             "the pairs leave the terrains in {} unconnected groups",
@@ -66,5 +69,14 @@ mod tests {
             let want = bt.gap_from_strength_f64(f64::from(s[i]));
             assert!((gap - want).abs() < 1e-9, "{gap} vs {want}");
         }
+    }
+
+    #[test]
+    fn a_failed_inverse_keeps_the_prefs_error_as_its_source() {
+        let bt = BradleyTerry { beta: 5.0 };
+        let err = infer_terrain_costs(&[], 2, &bt).expect_err("no pairs");
+        assert!(matches!(err, Error::Prefs { .. }), "{err:?}");
+        assert!(std::error::Error::source(&err).is_some(), "{err}");
+        assert!(err.to_string().contains("context-level inverse"), "{err}");
     }
 }

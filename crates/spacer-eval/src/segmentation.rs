@@ -188,12 +188,13 @@ impl SegmentationBaseline {
         dir: &Path,
         cfg: &SegConfig,
     ) -> Result<Self> {
-        let dataset = spacer_synth::Dataset::open(data_dir).map_err(|e| {
-            Error::Config(format!(
-                "cannot open the synthetic dataset {} for the segmentation baseline: {e}; \
-                 generate it with `cargo xtask synth` or pass --synth-data DIR",
+        let dataset = spacer_synth::Dataset::open(data_dir).map_err(|source| Error::Synth {
+            what: format!(
+                "cannot open the synthetic dataset {} for the segmentation baseline",
                 data_dir.display()
-            ))
+            ),
+            hint: "; generate it with `cargo xtask synth` or pass --synth-data DIR",
+            source: Box::new(source),
         })?;
         let manifest = dataset.manifest();
         let meta_path = dir.join("meta.json");
@@ -252,9 +253,11 @@ impl SegmentationBaseline {
             .collect();
         let mut scenes = Vec::with_capacity(n);
         for i in 0..n {
-            let s = dataset
-                .get(i)
-                .map_err(|e| Error::Config(format!("synthetic sample {i}: {e}")))?;
+            let s = dataset.get(i).map_err(|source| Error::Synth {
+                what: format!("synthetic sample {i}"),
+                hint: "",
+                source: Box::new(source),
+            })?;
             scenes.push(scene_cells(vae, &s, kinds.len(), &kind_index)?);
         }
         let c = scenes[0].latents.dims4()?.3;

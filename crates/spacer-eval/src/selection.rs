@@ -176,8 +176,10 @@ impl SelectionData {
     /// Loads every set under `root` (each with its `preferences.json`), encodes each image once
     /// and draws the cases.
     pub fn load(root: &Path, vae: &TinyAutoencoder, cfg: &SelectionConfig) -> Result<Self> {
-        let bt = BradleyTerry::new(cfg.beta)
-            .map_err(|e| Error::Config(format!("selection beta: {e}")))?;
+        let bt = BradleyTerry::new(cfg.beta).map_err(|source| Error::Prefs {
+            what: "selection beta",
+            source,
+        })?;
         let mut sets = Vec::new();
         for name in discover_sets(root)? {
             let set = load_set(

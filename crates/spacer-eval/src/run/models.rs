@@ -39,10 +39,10 @@ pub(super) struct Models {
 pub(super) fn load_models(cfg: &EvalConfig, requested: &[MethodId]) -> Result<Models> {
     let asks = |q: Question| cfg.questions.contains(&q);
     let device = Device::Cpu;
-    let weights = VaeWeights::resolve(cfg.vae.as_deref())
-        .map_err(|e| Error::Config(format!("frozen autoencoder: {e}")))?;
+    let weights =
+        VaeWeights::resolve(cfg.vae.as_deref()).map_err(|source| Error::Autoencoder { source })?;
     let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &device)
-        .map_err(|e| Error::Config(format!("frozen autoencoder: {e}")))?;
+        .map_err(|source| Error::Autoencoder { source })?;
     let mut missing: Vec<(MethodId, String)> = Vec::new();
     // Loaded even when no SPACER method is asked for: its beta sets the ground truth, so that
     // every run on a checkpoint measures against the same costs.
@@ -137,11 +137,10 @@ fn synth_beta(dir: &Path) -> f32 {
 }
 
 fn load_seg(vae: &TinyAutoencoder, cfg: &EvalConfig) -> Result<SegmentationBaseline> {
-    let manifest = spacer_synth::read_manifest(&cfg.synth_data).map_err(|e| {
-        Error::Config(format!(
-            "no synthetic training set at {}: {e}",
-            cfg.synth_data.display()
-        ))
+    let manifest = spacer_synth::read_manifest(&cfg.synth_data).map_err(|source| Error::Synth {
+        what: format!("no synthetic training set at {}", cfg.synth_data.display()),
+        hint: "; generate it with `cargo xtask synth` or pass --synth-data DIR",
+        source: Box::new(source),
     })?;
     let key = format!(
         "seg-{:016x}",
