@@ -69,6 +69,24 @@ pub enum Error {
         /// What went wrong.
         message: String,
     },
+    /// The costmap model of a method failed (its network, encoder or settings).
+    #[error("costmap ({method}): {source}")]
+    Model {
+        /// The method that failed.
+        method: &'static str,
+        /// The underlying error (boxed: it is large).
+        source: Box<spacer_model::Error>,
+    },
+    /// A method's checkpoint could not be loaded.
+    #[error("costmap ({method}): cannot load the checkpoint {path}: {source}")]
+    Checkpoint {
+        /// The method whose checkpoint it is.
+        method: &'static str,
+        /// The checkpoint's folder.
+        path: PathBuf,
+        /// The underlying error (boxed: it is large).
+        source: Box<spacer_model::Error>,
+    },
     /// The planner found no path.
     #[error("planning: {message}")]
     Plan {

@@ -149,10 +149,18 @@ fn load_autoencoder(vae_dir: Option<&Path>) -> Result<spacer_nn::TinyAutoencoder
     .map_err(|source| Error::Weights { source })
 }
 
-fn costmap_error(method: &'static str, e: impl std::fmt::Display) -> Error {
+fn costmap_error(method: &'static str, message: impl Into<String>) -> Error {
     Error::Costmap {
         method,
-        message: e.to_string(),
+        message: message.into(),
+    }
+}
+
+/// Turns a costmap model's error into the error of the method `method`.
+fn model_error(method: &'static str) -> impl Fn(spacer_model::Error) -> Error + Copy {
+    move |source| Error::Model {
+        method,
+        source: Box::new(source),
     }
 }
 
@@ -189,7 +197,7 @@ impl CostmapMethod for NearestPatchMethod {
     ) -> Result<Costmap> {
         progress.set(0.05, "nearest-patch: encoding the image");
         let costmap = spacer_model::nearest_patch_costmap(&self.vae, image, context, &self.bt)
-            .map_err(|e| costmap_error("nearest-patch", e))?;
+            .map_err(model_error("nearest-patch"))?;
         progress.set(0.95, "nearest-patch: done");
         Ok(costmap)
     }
@@ -197,7 +205,7 @@ impl CostmapMethod for NearestPatchMethod {
     fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
         progress.set(0.05, "nearest-patch: encoding the image");
         let work = spacer_model::NearestPatchPrepared::new(&self.vae, image)
-            .map_err(|e| costmap_error("nearest-patch", e))?;
+            .map_err(model_error("nearest-patch"))?;
         Ok(PreparedImage::new(
             self.name(),
             image.dimensions(),
@@ -217,7 +225,7 @@ impl CostmapMethod for NearestPatchMethod {
         progress.set(0.5, "nearest-patch: the nearest patch of every cell");
         let costmap =
             spacer_model::nearest_patch_costmap_prepared(&self.vae, work, context, &self.bt)
-                .map_err(|e| costmap_error("nearest-patch", e))?;
+                .map_err(model_error("nearest-patch"))?;
         progress.set(0.95, "nearest-patch: done");
         Ok(costmap)
     }
@@ -234,9 +242,10 @@ impl AnchorMethod {
     /// Loads the anchored checkpoint in `dir`, the Bradley-Terry scale it was trained at
     /// ([`anchor_beta`]) and the frozen encoder.
     pub(crate) fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
-        let net = spacer_model::AnchorNet::load(dir).map_err(|e| costmap_error("spacer", e))?;
+        let failed = model_error("spacer");
+        let net = spacer_model::AnchorNet::load(dir).map_err(failed)?;
         let bt = match anchor_beta(dir)? {
-            Some(beta) => BradleyTerry::new(beta).map_err(|e| costmap_error("spacer", e))?,
+            Some(beta) => BradleyTerry::new(beta).map_err(|e| failed(e.into()))?,
             None => {
                 tracing::warn!(
                     "no {ANCHOR_TRAIN_CONFIG} beside {}; the pairs' achieved strengths use the paper's beta",
@@ -245,14 +254,7 @@ impl AnchorMethod {
                 BradleyTerry::default()
             }
         };
-        let weights =
-            spacer_nn::VaeWeights::resolve(vae_dir).map_err(|e| costmap_error("spacer", e))?;
-        let vae = spacer_nn::TinyAutoencoder::load(
-            &weights,
-            spacer_nn::TaesdVariant::Taef2,
-            &candle_core::Device::Cpu,
-        )
-        .map_err(|e| costmap_error("spacer", e))?;
+        let vae = load_autoencoder(vae_dir)?;
         Ok(Self { net, vae, bt })
     }
 }
@@ -276,7 +278,7 @@ impl CostmapMethod for AnchorMethod {
         let costmap = self
             .net
             .costmap(&self.vae, image, context, &self.bt)
-            .map_err(|e| costmap_error("spacer", e))?;
+            .map_err(model_error("spacer"))?;
         progress.set(0.95, "spacer: done");
         Ok(costmap)
     }
@@ -286,7 +288,7 @@ impl CostmapMethod for AnchorMethod {
         let work = self
             .net
             .prepare(&self.vae, image)
-            .map_err(|e| costmap_error("spacer", e))?;
+            .map_err(model_error("spacer"))?;
         Ok(PreparedImage::new(
             self.name(),
             image.dimensions(),
@@ -307,7 +309,7 @@ impl CostmapMethod for AnchorMethod {
         let costmap = self
             .net
             .costmap_prepared(&self.vae, work, context, &self.bt)
-            .map_err(|e| costmap_error("spacer", e))?;
+            .map_err(model_error("spacer"))?;
         progress.set(0.95, "spacer: done");
         Ok(costmap)
     }
@@ -377,15 +379,13 @@ impl SpacerMethod {
     pub(crate) fn load(dir: &Path, vae_dir: Option<&Path>) -> Result<Self> {
         let weights =
             spacer_nn::VaeWeights::resolve(vae_dir).map_err(|source| Error::Weights { source })?;
-        let model = spacer_model::Spacer::load(dir, &weights).map_err(|e| {
-            if let spacer_model::Error::Nn(source) = e {
-                Error::Weights { source }
-            } else {
-                costmap_error(
-                    "spacer",
-                    format!("cannot load the checkpoint {}: {e}", dir.display()),
-                )
-            }
+        let model = spacer_model::Spacer::load(dir, &weights).map_err(|e| match e {
+            spacer_model::Error::Nn(source) => Error::Weights { source },
+            source => Error::Checkpoint {
+                method: "spacer",
+                path: dir.to_path_buf(),
+                source: Box::new(source),
+            },
         })?;
         Ok(Self {
             model,
@@ -443,14 +443,14 @@ impl CostmapMethod for SpacerMethod {
                 None => self.model.costmap(image, context),
             }
         }
-        .map_err(|e| costmap_error("spacer", e))?;
+        .map_err(model_error("spacer"))?;
         progress.set(0.95, "spacer: done");
         Ok(costmap)
     }
 
     fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
         let (w, h) = image.dimensions();
-        let failed = |e: spacer_model::Error| costmap_error("spacer", e);
+        let failed = model_error("spacer");
         let work = if w.max(h) > MULTISCALE_ABOVE_PX {
             progress.set(0.05, "spacer: encoding the multiscale tiles");
             let network = self
@@ -508,7 +508,7 @@ impl CostmapMethod for SpacerMethod {
                     .costmap_refined_prepared(image, &work.network, context, cfg)
             }
         }
-        .map_err(|e| costmap_error("spacer", e))?;
+        .map_err(model_error("spacer"))?;
         progress.set(0.95, "spacer: done");
         Ok(costmap)
     }
@@ -523,7 +523,7 @@ struct SpacerWork {
 
 fn spacer_method(dir: &Path, opts: &EngineOptions) -> Result<SpacerMethod> {
     if let Some(cfg) = &opts.refine {
-        cfg.validate().map_err(|e| costmap_error("spacer", e))?;
+        cfg.validate().map_err(model_error("spacer"))?;
     }
     Ok(SpacerMethod::load(dir, opts.vae_dir.as_deref())?.with_refinement(opts.refine))
 }
@@ -616,4 +616,33 @@ pub fn build_engine(opts: &EngineOptions) -> Result<(Engine, Vec<String>)> {
         },
         notices,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_model_error_is_kept_as_the_source() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let Err(err) = AnchorMethod::load(&dir.path().join("missing"), None) else {
+            panic!("a missing checkpoint loads");
+        };
+        assert!(matches!(err, Error::Model { .. }), "{err:?}");
+        assert!(std::error::Error::source(&err).is_some(), "{err}");
+        assert!(err.to_string().starts_with("costmap (spacer): "), "{err}");
+
+        let opts = EngineOptions {
+            refine: Some(spacer_model::RefineConfig {
+                detail: 2.0,
+                ..spacer_model::RefineConfig::default()
+            }),
+            ..EngineOptions::default()
+        };
+        let Err(err) = spacer_method(dir.path(), &opts) else {
+            panic!("a refinement detail of 2 is accepted");
+        };
+        let source = std::error::Error::source(&err).expect("the model's error");
+        assert!(source.to_string().contains("detail"), "{source}");
+    }
 }

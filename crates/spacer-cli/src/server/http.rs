@@ -53,7 +53,11 @@ impl From<Error> for HttpError {
             Error::ImageTooLarge { .. } => 413,
             Error::Image { .. } => 415,
             Error::Prefs { .. } | Error::Invalid { .. } | Error::PlanSettings { .. } => 400,
-            Error::Costmap { .. } | Error::Plan { .. } | Error::Planner { .. } => 422,
+            Error::Costmap { .. }
+            | Error::Model { .. }
+            | Error::Checkpoint { .. }
+            | Error::Plan { .. }
+            | Error::Planner { .. } => 422,
             // The server's own installation lacks something: not the request's fault.
             _ => 500,
         };
