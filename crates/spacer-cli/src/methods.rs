@@ -164,6 +164,67 @@ fn model_error(method: &'static str) -> impl Fn(spacer_model::Error) -> Error + 
     }
 }
 
+/// What every method does around its model calls: it reports its stages (`label: stage`,
+/// then `label: done`), gives the model's errors as its own (`costmap (label)`) and marks its
+/// preparations with its [`CostmapMethod::name`].
+#[derive(Clone, Copy)]
+struct Steps<'a> {
+    /// The method's [`CostmapMethod::name`].
+    name: &'static str,
+    /// How the method's progress stages and errors name it.
+    label: &'static str,
+    progress: &'a Progress,
+}
+
+impl Steps<'_> {
+    /// The costmap `make` makes, reported as `stage` at `fraction` until it is done.
+    fn costmap(
+        self,
+        fraction: f32,
+        stage: &str,
+        make: impl FnOnce() -> spacer_model::Result<Costmap>,
+    ) -> Result<Costmap> {
+        self.progress
+            .set(fraction, &format!("{}: {stage}", self.label));
+        let costmap = make().map_err(model_error(self.label))?;
+        self.progress.set(0.95, &format!("{}: done", self.label));
+        Ok(costmap)
+    }
+
+    /// The work on `image` that `make` makes (reported as `stage`), kept with the `bytes` it
+    /// holds.
+    fn prepare<T: std::any::Any + Send + Sync>(
+        self,
+        image: &RgbImage,
+        stage: &str,
+        make: impl FnOnce() -> spacer_model::Result<T>,
+        bytes: impl FnOnce(&T) -> usize,
+    ) -> Result<PreparedImage> {
+        self.progress.set(0.05, &format!("{}: {stage}", self.label));
+        let work = make().map_err(model_error(self.label))?;
+        Ok(PreparedImage::new(
+            self.name,
+            image.dimensions(),
+            bytes(&work),
+            work,
+        ))
+    }
+
+    /// The costmap `make` makes from the method's own work of `image` in `prepared` (an error
+    /// when the work is another method's or another image's), reported as `stage` at
+    /// `fraction` until it is done.
+    fn costmap_prepared<T: std::any::Any>(
+        self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        (fraction, stage): (f32, &str),
+        make: impl FnOnce(&T) -> spacer_model::Result<Costmap>,
+    ) -> Result<Costmap> {
+        let work = prepared.work::<T>(self.name, image)?;
+        self.costmap(fraction, stage, || make(work))
+    }
+}
+
 /// The training-free nearest-patch costmap of spacer-model.
 pub struct NearestPatchMethod {
     vae: spacer_nn::TinyAutoencoder,
@@ -177,6 +238,14 @@ impl NearestPatchMethod {
             vae: load_autoencoder(vae_dir)?,
             bt: BradleyTerry::default(),
         })
+    }
+
+    fn steps<'a>(&self, progress: &'a Progress) -> Steps<'a> {
+        Steps {
+            name: self.name(),
+            label: "nearest-patch",
+            progress,
+        }
     }
 }
 
@@ -195,23 +264,19 @@ impl CostmapMethod for NearestPatchMethod {
         context: &PreferenceContext,
         progress: &Progress,
     ) -> Result<Costmap> {
-        progress.set(0.05, "nearest-patch: encoding the image");
-        let costmap = spacer_model::nearest_patch_costmap(&self.vae, image, context, &self.bt)
-            .map_err(model_error("nearest-patch"))?;
-        progress.set(0.95, "nearest-patch: done");
-        Ok(costmap)
+        self.steps(progress)
+            .costmap(0.05, "encoding the image", || {
+                spacer_model::nearest_patch_costmap(&self.vae, image, context, &self.bt)
+            })
     }
 
     fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
-        progress.set(0.05, "nearest-patch: encoding the image");
-        let work = spacer_model::NearestPatchPrepared::new(&self.vae, image)
-            .map_err(model_error("nearest-patch"))?;
-        Ok(PreparedImage::new(
-            self.name(),
-            image.dimensions(),
-            work.bytes(),
-            work,
-        ))
+        self.steps(progress).prepare(
+            image,
+            "encoding the image",
+            || spacer_model::NearestPatchPrepared::new(&self.vae, image),
+            spacer_model::NearestPatchPrepared::bytes,
+        )
     }
 
     fn costmap_prepared(
@@ -221,13 +286,12 @@ impl CostmapMethod for NearestPatchMethod {
         context: &PreferenceContext,
         progress: &Progress,
     ) -> Result<Costmap> {
-        let work = prepared.work::<spacer_model::NearestPatchPrepared>(self.name(), image)?;
-        progress.set(0.5, "nearest-patch: the nearest patch of every cell");
-        let costmap =
-            spacer_model::nearest_patch_costmap_prepared(&self.vae, work, context, &self.bt)
-                .map_err(model_error("nearest-patch"))?;
-        progress.set(0.95, "nearest-patch: done");
-        Ok(costmap)
+        self.steps(progress).costmap_prepared(
+            image,
+            prepared,
+            (0.5, "the nearest patch of every cell"),
+            |work| spacer_model::nearest_patch_costmap_prepared(&self.vae, work, context, &self.bt),
+        )
     }
 }
 
@@ -257,6 +321,14 @@ impl AnchorMethod {
         let vae = load_autoencoder(vae_dir)?;
         Ok(Self { net, vae, bt })
     }
+
+    fn steps<'a>(&self, progress: &'a Progress) -> Steps<'a> {
+        Steps {
+            name: self.name(),
+            label: "spacer",
+            progress,
+        }
+    }
 }
 
 impl CostmapMethod for AnchorMethod {
@@ -274,27 +346,19 @@ impl CostmapMethod for AnchorMethod {
         context: &PreferenceContext,
         progress: &Progress,
     ) -> Result<Costmap> {
-        progress.set(0.05, "spacer: encoding the image");
-        let costmap = self
-            .net
-            .costmap(&self.vae, image, context, &self.bt)
-            .map_err(model_error("spacer"))?;
-        progress.set(0.95, "spacer: done");
-        Ok(costmap)
+        self.steps(progress)
+            .costmap(0.05, "encoding the image", || {
+                self.net.costmap(&self.vae, image, context, &self.bt)
+            })
     }
 
     fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
-        progress.set(0.05, "spacer: encoding the image");
-        let work = self
-            .net
-            .prepare(&self.vae, image)
-            .map_err(model_error("spacer"))?;
-        Ok(PreparedImage::new(
-            self.name(),
-            image.dimensions(),
-            work.bytes(),
-            work,
-        ))
+        self.steps(progress).prepare(
+            image,
+            "encoding the image",
+            || self.net.prepare(&self.vae, image),
+            spacer_model::AnchorPrepared::bytes,
+        )
     }
 
     fn costmap_prepared(
@@ -304,14 +368,15 @@ impl CostmapMethod for AnchorMethod {
         context: &PreferenceContext,
         progress: &Progress,
     ) -> Result<Costmap> {
-        let work = prepared.work::<spacer_model::AnchorPrepared>(self.name(), image)?;
-        progress.set(0.5, "spacer: assigning the pixels to the clicked terrains");
-        let costmap = self
-            .net
-            .costmap_prepared(&self.vae, work, context, &self.bt)
-            .map_err(model_error("spacer"))?;
-        progress.set(0.95, "spacer: done");
-        Ok(costmap)
+        self.steps(progress).costmap_prepared(
+            image,
+            prepared,
+            (0.5, "assigning the pixels to the clicked terrains"),
+            |work| {
+                self.net
+                    .costmap_prepared(&self.vae, work, context, &self.bt)
+            },
+        )
     }
 }
 
@@ -399,6 +464,102 @@ impl SpacerMethod {
         self.refine = cfg;
         self
     }
+
+    fn steps<'a>(&self, progress: &'a Progress) -> Steps<'a> {
+        Steps {
+            name: self.name(),
+            label: "spacer",
+            progress,
+        }
+    }
+
+    /// The one-shot costmap of `image` (multiscale tiles when `multiscale`), refined when the
+    /// method refines.
+    fn make_costmap(
+        &self,
+        image: &RgbImage,
+        context: &PreferenceContext,
+        multiscale: bool,
+        progress: &Progress,
+    ) -> spacer_model::Result<Costmap> {
+        if !multiscale {
+            return match &self.refine {
+                // One encoder pass for the network and the refinement.
+                Some(cfg) => self.model.costmap_refined(image, context, cfg),
+                None => self.model.costmap(image, context),
+            };
+        }
+        let tiled = self.model.costmap_multiscale(
+            image,
+            context,
+            &spacer_model::MultiscaleConfig::default(),
+        )?;
+        match &self.refine {
+            Some(cfg) => {
+                progress.set(0.85, "spacer: context refinement");
+                self.model.refine(image, &tiled, context, cfg)
+            }
+            None => Ok(tiled),
+        }
+    }
+
+    /// The work on `image` that no context changes (multiscale tiles when `multiscale`, and
+    /// then the image's own latents when the method refines).
+    fn make_work(
+        &self,
+        image: &RgbImage,
+        multiscale: bool,
+        progress: &Progress,
+    ) -> spacer_model::Result<SpacerWork> {
+        if !multiscale {
+            return Ok(SpacerWork {
+                network: self.model.prepare(image)?,
+                refine_latents: None,
+            });
+        }
+        let network = self
+            .model
+            .prepare_multiscale(image, &spacer_model::MultiscaleConfig::default())?;
+        let refine_latents = match self.refine {
+            Some(_) => {
+                progress.set(0.5, "spacer: encoding the image for the refinement");
+                Some(spacer_model::encode_image(self.model.autoencoder(), image)?)
+            }
+            None => None,
+        };
+        Ok(SpacerWork {
+            network,
+            refine_latents,
+        })
+    }
+
+    /// The costmap from the kept `work` of `image`, refined when the method refines.
+    fn make_costmap_prepared(
+        &self,
+        image: &RgbImage,
+        work: &SpacerWork,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> spacer_model::Result<Costmap> {
+        match (&self.refine, &work.refine_latents) {
+            (None, _) => self.model.costmap_prepared(image, &work.network, context),
+            (Some(cfg), Some(latents)) => {
+                let c = self.model.costmap_prepared(image, &work.network, context)?;
+                progress.set(0.85, "spacer: context refinement");
+                self.model
+                    .refine_with_latents(image, latents, &c, context, cfg)
+            }
+            (Some(cfg), None) => {
+                self.model
+                    .costmap_refined_prepared(image, &work.network, context, cfg)
+            }
+        }
+    }
+}
+
+/// Whether SPACER tiles `image` at several scales.
+fn is_multiscale(image: &RgbImage) -> bool {
+    image.width().max(image.height()) > MULTISCALE_ABOVE_PX
 }
 
 impl CostmapMethod for SpacerMethod {
@@ -420,68 +581,30 @@ impl CostmapMethod for SpacerMethod {
         context: &PreferenceContext,
         progress: &Progress,
     ) -> Result<Costmap> {
-        let (w, h) = image.dimensions();
-        let costmap = if w.max(h) > MULTISCALE_ABOVE_PX {
-            progress.set(0.05, "spacer: multiscale tiles");
-            let tiled = self.model.costmap_multiscale(
-                image,
-                context,
-                &spacer_model::MultiscaleConfig::default(),
-            );
-            match (&self.refine, tiled) {
-                (Some(cfg), Ok(c)) => {
-                    progress.set(0.85, "spacer: context refinement");
-                    self.model.refine(image, &c, context, cfg)
-                }
-                (_, tiled) => tiled,
-            }
+        let multiscale = is_multiscale(image);
+        let stage = if multiscale {
+            "multiscale tiles"
         } else {
-            progress.set(0.05, "spacer: running the model");
-            match &self.refine {
-                // One encoder pass for the network and the refinement.
-                Some(cfg) => self.model.costmap_refined(image, context, cfg),
-                None => self.model.costmap(image, context),
-            }
-        }
-        .map_err(model_error("spacer"))?;
-        progress.set(0.95, "spacer: done");
-        Ok(costmap)
+            "running the model"
+        };
+        self.steps(progress).costmap(0.05, stage, || {
+            self.make_costmap(image, context, multiscale, progress)
+        })
     }
 
     fn prepare(&self, image: &RgbImage, progress: &Progress) -> Result<PreparedImage> {
-        let (w, h) = image.dimensions();
-        let failed = model_error("spacer");
-        let work = if w.max(h) > MULTISCALE_ABOVE_PX {
-            progress.set(0.05, "spacer: encoding the multiscale tiles");
-            let network = self
-                .model
-                .prepare_multiscale(image, &spacer_model::MultiscaleConfig::default())
-                .map_err(failed)?;
-            let refine_latents = match self.refine {
-                Some(_) => {
-                    progress.set(0.5, "spacer: encoding the image for the refinement");
-                    let latents = spacer_model::encode_image(self.model.autoencoder(), image);
-                    Some(latents.map_err(failed)?)
-                }
-                None => None,
-            };
-            SpacerWork {
-                network,
-                refine_latents,
-            }
+        let multiscale = is_multiscale(image);
+        let stage = if multiscale {
+            "encoding the multiscale tiles"
         } else {
-            progress.set(0.05, "spacer: encoding the image");
-            SpacerWork {
-                network: self.model.prepare(image).map_err(failed)?,
-                refine_latents: None,
-            }
+            "encoding the image"
         };
-        let refine_bytes = work
-            .refine_latents
-            .as_ref()
-            .map_or(0, |t| t.elem_count() * std::mem::size_of::<f32>());
-        let bytes = work.network.bytes() + refine_bytes;
-        Ok(PreparedImage::new(self.name(), (w, h), bytes, work))
+        self.steps(progress).prepare(
+            image,
+            stage,
+            || self.make_work(image, multiscale, progress),
+            SpacerWork::bytes,
+        )
     }
 
     fn costmap_prepared(
@@ -491,26 +614,12 @@ impl CostmapMethod for SpacerMethod {
         context: &PreferenceContext,
         progress: &Progress,
     ) -> Result<Costmap> {
-        let work = prepared.work::<SpacerWork>(self.name(), image)?;
-        progress.set(0.05, "spacer: running the model");
-        let costmap = match (&self.refine, &work.refine_latents) {
-            (None, _) => self.model.costmap_prepared(image, &work.network, context),
-            (Some(cfg), Some(latents)) => self
-                .model
-                .costmap_prepared(image, &work.network, context)
-                .and_then(|c| {
-                    progress.set(0.85, "spacer: context refinement");
-                    self.model
-                        .refine_with_latents(image, latents, &c, context, cfg)
-                }),
-            (Some(cfg), None) => {
-                self.model
-                    .costmap_refined_prepared(image, &work.network, context, cfg)
-            }
-        }
-        .map_err(model_error("spacer"))?;
-        progress.set(0.95, "spacer: done");
-        Ok(costmap)
+        self.steps(progress).costmap_prepared(
+            image,
+            prepared,
+            (0.05, "running the model"),
+            |work| self.make_costmap_prepared(image, work, context, progress),
+        )
     }
 }
 
@@ -519,6 +628,17 @@ impl CostmapMethod for SpacerMethod {
 struct SpacerWork {
     network: spacer_model::SpacerPrepared,
     refine_latents: Option<candle_core::Tensor>,
+}
+
+impl SpacerWork {
+    /// The bytes it holds.
+    fn bytes(&self) -> usize {
+        let refine_bytes = self
+            .refine_latents
+            .as_ref()
+            .map_or(0, |t| t.elem_count() * std::mem::size_of::<f32>());
+        self.network.bytes() + refine_bytes
+    }
 }
 
 fn spacer_method(dir: &Path, opts: &EngineOptions) -> Result<SpacerMethod> {
