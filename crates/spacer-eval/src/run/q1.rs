@@ -42,20 +42,7 @@ pub(super) fn run_q1(
                 continue;
             }
             for p in prepared {
-                let label = format!("q1/{}/{}/{}", set.name, setting.label, p.image.stem);
-                let Some((sim, outs)) = run_methods(
-                    inputs.methods,
-                    p,
-                    &costs,
-                    ContextLength::Chain,
-                    &mut rng_for(cfg.seed, &label),
-                    inputs.available,
-                    timer,
-                )?
-                else {
-                    continue;
-                };
-                q1.extend(q1_records(set, &setting, p, &costs, &sim, outs, None));
+                q1.extend(q1_query(inputs, set, &setting, p, &costs, None, timer)?);
             }
             tracing::info!(set = %set.name, setting = %setting.label, "q1 done");
         }
@@ -87,36 +74,51 @@ fn q1_random(
         );
         for (k, setting) in draws.iter().enumerate() {
             let costs = setting.class_costs(&set.legend, &inputs.bt)?;
-            let label = format!("q1/{}/{}/{}", set.name, setting.ordering.name, p.image.stem);
-            let Some((sim, outs)) = run_methods(
-                inputs.methods,
-                p,
-                &costs,
-                ContextLength::Chain,
-                &mut rng_for(cfg.seed, &label),
-                inputs.available,
-                timer,
-            )?
-            else {
-                continue;
-            };
             let random = RandomOrdering {
                 draw: k,
                 classes: setting.ordering.classes.clone(),
                 strengths: setting.strengths.clone(),
             };
-            q1.extend(q1_records(
+            q1.extend(q1_query(
+                inputs,
                 set,
                 setting,
                 p,
                 &costs,
-                &sim,
-                outs,
                 Some(random),
-            ));
+                timer,
+            )?);
         }
     }
     Ok(q1)
+}
+
+/// The Q1 records of one query, `setting` on image `p`: the methods run on an operator
+/// simulated with the query's own seed (from the set, the ordering's name and the image), and
+/// each costmap normalised and scored. None when the image has too few clickable classes.
+fn q1_query(
+    inputs: &Inputs<'_>,
+    set: &EvalSet,
+    setting: &PreferenceSetting,
+    p: &Prepared,
+    costs: &ClassCosts,
+    random: Option<RandomOrdering>,
+    timer: &mut Timer,
+) -> Result<Vec<Q1Record>> {
+    let label = format!("q1/{}/{}/{}", set.name, setting.ordering.name, p.image.stem);
+    let Some((sim, outs)) = run_methods(
+        inputs.methods,
+        p,
+        costs,
+        ContextLength::Chain,
+        &mut rng_for(inputs.cfg.seed, &label),
+        inputs.available,
+        timer,
+    )?
+    else {
+        return Ok(Vec::new());
+    };
+    Ok(q1_records(set, setting, p, costs, &sim, outs, random))
 }
 
 /// The Q1 records of one query: each method's costmap normalised and scored.
