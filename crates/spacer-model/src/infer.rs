@@ -222,11 +222,8 @@ impl Spacer {
     /// encoder's latents of the (padded) image. The network, its cross-attention over the
     /// context and the decoder still run for each costmap.
     pub fn prepare(&self, image: &RgbImage) -> Result<SpacerPrepared> {
-        Ok(SpacerPrepared {
-            width: image.width(),
-            height: image.height(),
-            kind: PreparedKind::Whole(self.encode_padded(image)?),
-        })
+        let latents = self.encode_padded(image)?;
+        Ok(SpacerPrepared::of(image, PreparedKind::Whole(latents)))
     }
 
     /// The work on `image` that no context changes, for [`Spacer::costmap_multiscale`] with
@@ -242,11 +239,7 @@ impl Spacer {
             let n = ((1.0 / s).round() as u32).max(1);
             passes.push(self.prepare_pass(image, n, cfg)?);
         }
-        Ok(SpacerPrepared {
-            width: image.width(),
-            height: image.height(),
-            kind: PreparedKind::Multiscale(passes),
-        })
+        Ok(SpacerPrepared::of(image, PreparedKind::Multiscale(passes)))
     }
 
     /// The costmap of a prepared `image` ([`Spacer::prepare`] or [`Spacer::prepare_multiscale`])
@@ -482,6 +475,15 @@ enum PreparedKind {
 }
 
 impl SpacerPrepared {
+    /// The work `kind` on `image`.
+    fn of(image: &RgbImage, kind: PreparedKind) -> Self {
+        Self {
+            width: image.width(),
+            height: image.height(),
+            kind,
+        }
+    }
+
     /// The image's `(width, height)` in pixels.
     pub fn dimensions(&self) -> (u32, u32) {
         (self.width, self.height)
