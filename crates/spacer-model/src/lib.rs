@@ -48,8 +48,9 @@ mod unet;
 mod views;
 
 pub use anchor::{
-    AnchorConfig, AnchorNet, AnchorPrepared, AnchorSample, EdgeSmoothing, FeatureConfig,
-    FeatureLayout, PixelFeatures, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+    AnchorConfig, AnchorNet, AnchorPrepared, AnchorSample, BlockWeights, EdgeSmoothing,
+    FeatureConfig, FeatureLayout, PixelFeatures, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION,
+    ANCHOR_WEIGHTS_FILE,
 };
 pub use checkpoint::{
     read_config, read_json, read_weights, save_safetensors_atomic, CheckpointConfig,

@@ -1,10 +1,11 @@
 //! The context-anchored costmap: properties of the shipped checkpoint
-//! (`data/checkpoints/spacer-anchored`: strength monotonicity, pair swap), and training (the
-//! loss falls, a resumed run ends bit-identical to an uninterrupted one).
+//! (`data/checkpoints/spacer-anchored`: strength monotonicity, pair swap, the mirror average's
+//! symmetry and its size limit).
 
+use image::RgbImage;
 use proptest::prelude::*;
 use spacer_model::{AnchorNet, Costmap};
-use spacer_prefs::{BradleyTerry, PreferenceContext, ScaledPreference};
+use spacer_prefs::{BradleyTerry, Patch, PreferenceContext, ScaledPreference};
 
 use crate::fixtures::{vae, workspace_root};
 use crate::properties::{gap, held_out_scene, labels, runner};
@@ -90,4 +91,114 @@ fn swapping_a_pair_flips_the_sign_of_its_gap_in_the_default() {
             Ok(())
         })
         .expect("swap flips the gap");
+}
+
+/// The context with every rectangle patch mirrored left-right in an image `width` wide.
+fn mirrored(context: &PreferenceContext, width: u32) -> PreferenceContext {
+    let flip = |p: &Patch| match p {
+        Patch::Rect {
+            x,
+            y,
+            width: w,
+            height,
+        } => Patch::rect(width - x - w, *y, *w, *height),
+        other => other.clone(),
+    };
+    let pairs = context
+        .pairs
+        .iter()
+        .map(|q| {
+            let mut m = q.clone();
+            m.preferred = flip(&q.preferred);
+            m.other = flip(&q.other);
+            m
+        })
+        .collect();
+    PreferenceContext::new(pairs).expect("mirrored context")
+}
+
+fn mirror_costs(c: &Costmap) -> Vec<f32> {
+    let w = c.width() as usize;
+    c.costs()
+        .chunks_exact(w)
+        .flat_map(|row| row.iter().rev().copied())
+        .collect()
+}
+
+#[test]
+fn the_default_gives_a_mirrored_image_the_mirrored_costmap() {
+    let net = shipped();
+    assert!(
+        net.config().mirror_max_pixels > 0,
+        "the shipped default averages over the mirror"
+    );
+    let vae = vae();
+    let bt = BradleyTerry::default();
+    for index in [3u64, 17] {
+        let scene = held_out_scene(index);
+        let (w, _) = scene.image.dimensions();
+        let flipped: RgbImage = image::imageops::flip_horizontal(&scene.image);
+        let a = net
+            .costmap(&vae, &scene.image, &scene.context, &bt)
+            .expect("costmap");
+        let b = net
+            .costmap(&vae, &flipped, &mirrored(&scene.context, w), &bt)
+            .expect("mirrored costmap");
+        // The two assignments are the same numbers in either order; only the edge-aware
+        // smoothing sums its window in the other direction.
+        let worst = mirror_costs(&a)
+            .iter()
+            .zip(b.costs())
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst < 1e-4,
+            "scene {index}: mirrored costmaps differ by {worst}"
+        );
+        // Without the mirror average the encoder breaks the symmetry.
+        let mut cfg = net.config().clone();
+        cfg.mirror_max_pixels = 0;
+        let plain = AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts");
+        let a = plain
+            .costmap(&vae, &scene.image, &scene.context, &bt)
+            .expect("costmap");
+        let b = plain
+            .costmap(&vae, &flipped, &mirrored(&scene.context, w), &bt)
+            .expect("mirrored costmap");
+        let worst = mirror_costs(&a)
+            .iter()
+            .zip(b.costs())
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst > 1e-3,
+            "scene {index}: unmirrored costmaps agree to {worst}"
+        );
+    }
+}
+
+#[test]
+fn an_image_above_the_mirror_limit_is_costed_unmirrored() {
+    let net = shipped();
+    let vae = vae();
+    let bt = BradleyTerry::default();
+    let scene = held_out_scene(5);
+    let (w, h) = scene.image.dimensions();
+    let pixels = u64::from(w) * u64::from(h);
+    let with_limit = |limit: u64| {
+        let mut cfg = net.config().clone();
+        cfg.mirror_max_pixels = limit;
+        AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts")
+    };
+    let (at, below, off) = (with_limit(pixels), with_limit(pixels - 1), with_limit(0));
+    let prepared = |n: &AnchorNet| n.prepare(&vae, &scene.image).expect("prepare");
+    // The mirror keeps the mirrored image's features too.
+    assert!(prepared(&at).bytes() > prepared(&below).bytes());
+    let costs = |n: &AnchorNet| {
+        n.costmap(&vae, &scene.image, &scene.context, &bt)
+            .expect("costmap")
+            .into_costs()
+    };
+    assert_eq!(costs(&below), costs(&off));
+    assert_ne!(costs(&at), costs(&off));
 }

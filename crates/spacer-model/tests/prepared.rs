@@ -189,6 +189,18 @@ fn a_prepared_image_refuses_what_does_not_fit_it() {
         .costmap_prepared(&vae, &prepared, &context(64, 48, 0.5), &bt)
         .expect_err("other features");
     assert!(err.to_string().contains("prepare it again"), "{err}");
+    // Nor can one that mirrors where this one did not, or the other way round.
+    let mut cfg = net.config().clone();
+    cfg.mirror_max_pixels = if cfg.mirror_max_pixels == 0 {
+        u64::MAX
+    } else {
+        0
+    };
+    let other = AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts");
+    let err = other
+        .costmap_prepared(&vae, &prepared, &context(64, 48, 0.5), &bt)
+        .expect_err("other mirroring");
+    assert!(err.to_string().contains("mirroring"), "{err}");
     // The paper network's preparation is for an image of its size only.
     let model = Spacer::load(
         workspace_root().join("data/checkpoints/spacer-default"),

@@ -244,7 +244,7 @@ impl PixelFeatures {
     /// The features of the pixels of a rectangle (inside the image), row-major. Rows are
     /// filled in parallel; each value is summed in the same order whatever the split, so the
     /// result does not depend on the number of threads.
-    fn rect(&self, x: usize, y: usize, width: usize, height: usize) -> Vec<f32> {
+    pub(crate) fn rect(&self, x: usize, y: usize, width: usize, height: usize) -> Vec<f32> {
         let dim = self.layout.dim();
         let mut data = vec![0f32; width * height * dim];
         if width == 0 {

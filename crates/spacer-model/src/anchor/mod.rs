@@ -3,12 +3,14 @@
 //! full-resolution colour, and takes the assignment-weighted Bradley-Terry cost of their terrains.
 //! See `docs/MODEL.md`, "The context-anchored costmap". Training is in spacer-train.
 
+mod block_weights;
 mod features;
 mod net;
 mod prepared;
 mod sample;
 mod smooth;
 
+pub use block_weights::BlockWeights;
 pub use features::{FeatureConfig, FeatureLayout, PixelFeatures};
 pub use net::{
     AnchorConfig, AnchorNet, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,

@@ -15,8 +15,9 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
 
+use super::block_weights::BlockWeights;
 use super::features::{box_mean, describe, FeatureConfig, FeatureLayout, PixelFeatures};
-use super::prepared::AnchorPrepared;
+use super::prepared::{AnchorPrepared, MirrorWork};
 use super::smooth::EdgeSmoothing;
 use crate::checkpoint::read_json;
 use crate::checkpoint::save_safetensors_atomic;
@@ -30,6 +31,12 @@ pub const ANCHOR_CONFIG_VERSION: u32 = 1;
 pub const ANCHOR_WEIGHTS_FILE: &str = "anchor.safetensors";
 /// The config of an anchored checkpoint.
 pub const ANCHOR_CONFIG_FILE: &str = "anchor.json";
+/// The inference sharpness chosen on the validation images (`docs/MODEL.md`): with the
+/// edge-aware smoothing after it, nearly hard assignments err less than the trained ones.
+const RECOMMENDED_SHARPNESS: f32 = 4.0;
+/// The largest image averaged with its mirror by default: one whole-image encoder pass
+/// (1,024 x 1,024 pixels). Larger maps keep the large-map time and memory budget.
+const RECOMMENDED_MIRROR_MAX_PIXELS: u64 = 1 << 20;
 /// Name of the metric matrix in [`ANCHOR_WEIGHTS_FILE`].
 const METRIC_NAME: &str = "metric";
 
@@ -58,9 +65,21 @@ pub struct AnchorConfig {
     #[serde(default = "default_sharpness")]
     pub sharpness: f32,
     /// Edge-aware smoothing of the final costmap (`None`, and a config without the field:
-    /// none). New configs get [`EdgeSmoothing::RECOMMENDED`].
+    /// none). New configs get [`EdgeSmoothing::RECOMMENDED`], and every inference setting
+    /// below its recommended value.
     #[serde(default)]
     pub edge_smoothing: Option<EdgeSmoothing>,
+    /// Test-time mirroring of images of at most this many pixels (0, and a config without
+    /// the field: none): the costmap is the mean of the image's assignment and its left-right
+    /// mirror's (mirrored back), before any smoothing. The encoder is not equivariant to the
+    /// mirror, so the two see different latents. It doubles the encoder's work and what a
+    /// prepared image keeps, so large maps are left unmirrored.
+    #[serde(default)]
+    pub mirror_max_pixels: u64,
+    /// Inference-time multipliers of the metric's latent and colour blocks ([`BlockWeights`]);
+    /// `None`, and a config without the field: the metric as trained. Training ignores them.
+    #[serde(default)]
+    pub block_weights: Option<BlockWeights>,
 }
 
 fn default_sharpness() -> f32 {
@@ -80,8 +99,10 @@ impl Default for AnchorConfig {
             init_scales: [7.0, 10.0, 5.0],
             init_chroma_scale: default_chroma_scale(),
             smooth_radius_px: 0,
-            sharpness: default_sharpness(),
+            sharpness: RECOMMENDED_SHARPNESS,
             edge_smoothing: Some(EdgeSmoothing::RECOMMENDED),
+            mirror_max_pixels: RECOMMENDED_MIRROR_MAX_PIXELS,
+            block_weights: Some(BlockWeights::RECOMMENDED),
         }
     }
 }
@@ -105,6 +126,13 @@ impl AnchorConfig {
             if !e.is_valid() {
                 return Err(Error::Config(format!(
                     "anchor edge_smoothing {e:?}: radius_px at most 16, both sigmas positive"
+                )));
+            }
+        }
+        if let Some(b) = &self.block_weights {
+            if !b.is_valid() {
+                return Err(Error::Config(format!(
+                    "anchor block_weights {b:?}: both multipliers in (0, 10]"
                 )));
             }
         }
@@ -318,12 +346,22 @@ impl AnchorNet {
             )));
         }
         let (features, centres) = describe(vae, image, latents, &self.config.features, None)?;
+        let mirror = if self.mirrors(width, height) {
+            let mirrored = image::imageops::flip_horizontal(image);
+            let latents = encode_image(vae, &mirrored)?;
+            let (features, centres) =
+                describe(vae, &mirrored, &latents, &self.config.features, None)?;
+            Some(Box::new(MirrorWork { features, centres }))
+        } else {
+            None
+        };
         Ok(AnchorPrepared {
             features_config: self.config.features.clone(),
             width,
             height,
             features,
             centres,
+            mirror,
             image: image.clone(),
         })
     }
@@ -346,39 +384,53 @@ impl AnchorNet {
                 "the image was prepared by an anchored model with other features; prepare it again with this one".into(),
             ));
         }
-        let (feats, centres) = (&prepared.features, &prepared.centres);
+        if self.mirrors(width, height) != prepared.mirror.is_some() {
+            return Err(Error::Input(
+                "the image was prepared by an anchored model with another mirroring; prepare it again with this one".into(),
+            ));
+        }
         let nodes = ContextNodes::of(context);
         let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
         let unit = unit_costs(&estimate.terrains, &estimate.costs);
-        let mut prototypes: Vec<f32> = Vec::new();
-        for patch in &nodes.patches {
-            prototypes.extend(self.patch_prototype(vae, feats, centres, patch)?);
-        }
         let groups = TerrainGroups::of(&nodes.patch_terrain);
         let terrain_cost: Vec<f32> = groups
             .terrains
             .iter()
             .map(|t| unit.get(t).copied().unwrap_or(0.5))
             .collect();
-        let dim = feats.layout().dim();
-        let (fw, fh) = (feats.width(), feats.height());
-        let protos = Tensor::from_vec(prototypes, (nodes.patches.len(), dim), &Device::Cpu)?;
-        let p = protos.matmul(&self.metric.t()?)?;
-        let c = Tensor::from_slice(&terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
-        let mut costs = Vec::with_capacity(fw * fh);
-        // A block of rows at a time, so that the features and the (pixels x patches) logits
-        // stay small whatever the image's size.
-        let rows = ((1 << 15) / fw).max(1);
-        for y0 in (0..fh).step_by(rows) {
-            let y1 = (y0 + rows).min(fh);
-            let x = Tensor::from_vec(feats.rows(y0, y1), ((y1 - y0) * fw, dim), &Device::Cpu)?;
-            let e = x.matmul(&self.metric.t()?)?;
-            let mut logits = groups.terrain_logits(&embedded_logits(&e, &p)?)?;
-            if self.config.sharpness != 1.0 {
-                logits = (logits * f64::from(self.config.sharpness))?;
+        let metric = match &self.config.block_weights {
+            Some(w) => w.apply(&self.metric, self.config.layout())?,
+            None => self.metric.clone(),
+        };
+        let assign = |feats: &PixelFeatures, centres: &[Vec<f32>], mirrored: bool| {
+            let patches: Vec<Patch> = nodes
+                .patches
+                .iter()
+                .map(|p| {
+                    if mirrored {
+                        mirror_patch(p, width)
+                    } else {
+                        p.clone()
+                    }
+                })
+                .collect();
+            let target = Assignment {
+                patches: &patches,
+                groups: &groups,
+                terrain_cost: &terrain_cost,
+                metric: &metric,
+            };
+            self.assign(vae, feats, centres, &target, mirrored)
+        };
+        let mut costs = assign(&prepared.features, &prepared.centres, false)?;
+        if let Some(m) = &prepared.mirror {
+            let back = assign(&m.features, &m.centres, true)?;
+            let w = width as usize;
+            for (row, mrow) in costs.chunks_exact_mut(w).zip(back.chunks_exact(w)) {
+                for (c, b) in row.iter_mut().zip(mrow.iter().rev()) {
+                    *c = 0.5 * (*c + b);
+                }
             }
-            let prob = candle_nn::ops::softmax_last_dim(&logits)?;
-            costs.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
         }
         let costs = smooth(
             costs,
@@ -393,14 +445,63 @@ impl AnchorNet {
         Costmap::new(width, height, costs)
     }
 
+    /// Every pixel's expected cost: its soft assignment to the terrains of `patches` (grouped
+    /// by `groups`) times `terrain_cost`, a block of rows at a time, so that the features and
+    /// the (pixels x patches) logits stay small whatever the image's size. `mirrored`: the
+    /// features are the mirrored image's, and a patch file is mirrored too.
+    fn assign(
+        &self,
+        vae: &TinyAutoencoder,
+        feats: &PixelFeatures,
+        centres: &[Vec<f32>],
+        target: &Assignment<'_>,
+        mirrored: bool,
+    ) -> Result<Vec<f32>> {
+        let Assignment {
+            patches,
+            groups,
+            terrain_cost,
+            metric,
+        } = *target;
+        let mut prototypes: Vec<f32> = Vec::new();
+        for patch in patches {
+            prototypes.extend(self.patch_prototype(vae, feats, centres, patch, mirrored)?);
+        }
+        let dim = feats.layout().dim();
+        let (fw, fh) = (feats.width(), feats.height());
+        let protos = Tensor::from_vec(prototypes, (patches.len(), dim), &Device::Cpu)?;
+        let p = protos.matmul(&metric.t()?)?;
+        let c = Tensor::from_slice(terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
+        let mut costs = Vec::with_capacity(fw * fh);
+        let rows = ((1 << 15) / fw).max(1);
+        for y0 in (0..fh).step_by(rows) {
+            let y1 = (y0 + rows).min(fh);
+            let x = Tensor::from_vec(feats.rows(y0, y1), ((y1 - y0) * fw, dim), &Device::Cpu)?;
+            let e = x.matmul(&metric.t()?)?;
+            let mut logits = groups.terrain_logits(&embedded_logits(&e, &p)?)?;
+            if self.config.sharpness != 1.0 {
+                logits = (logits * f64::from(self.config.sharpness))?;
+            }
+            let prob = candle_nn::ops::softmax_last_dim(&logits)?;
+            costs.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(costs)
+    }
+
+    /// Whether an image of `width` x `height` pixels is averaged with its mirror.
+    fn mirrors(&self, width: u32, height: u32) -> bool {
+        u64::from(width) * u64::from(height) <= self.config.mirror_max_pixels
+    }
+
     /// A patch's prototype: its mean feature over its rectangle, or over a patch file (encoded
-    /// with `vae`, centred on this image's latent means).
+    /// with `vae`, centred on this image's latent means; mirrored when `mirrored`).
     fn patch_prototype(
         &self,
         vae: &TinyAutoencoder,
         feats: &PixelFeatures,
         centres: &[Vec<f32>],
         patch: &Patch,
+        mirrored: bool,
     ) -> Result<Vec<f32>> {
         match patch {
             Patch::Rect {
@@ -413,12 +514,43 @@ impl AnchorNet {
                 Ok(feats.rect_mean(x, y, w, h))
             }
             Patch::File { path } => {
-                let img = read_rgb(path)?;
+                let mut img = read_rgb(path)?;
+                if mirrored {
+                    img = image::imageops::flip_horizontal(&img);
+                }
                 let latents = encode_image(vae, &img)?;
                 let (f, _) = describe(vae, &img, &latents, &self.config.features, Some(centres))?;
                 Ok(f.rect_mean(0, 0, f.width(), f.height()))
             }
         }
+    }
+}
+
+/// What a costmap assigns the pixels to: the context's patches, grouped into terrains, each
+/// terrain's cost, and the metric.
+#[derive(Clone, Copy)]
+struct Assignment<'a> {
+    patches: &'a [Patch],
+    groups: &'a TerrainGroups,
+    terrain_cost: &'a [f32],
+    metric: &'a Tensor,
+}
+
+/// `patch` in the left-right mirror of an image `width` pixels wide.
+fn mirror_patch(patch: &Patch, width: u32) -> Patch {
+    match patch {
+        Patch::Rect {
+            x,
+            y,
+            width: w,
+            height,
+        } => Patch::Rect {
+            x: width.saturating_sub(x + w),
+            y: *y,
+            width: *w,
+            height: *height,
+        },
+        other => other.clone(),
     }
 }
 
@@ -568,6 +700,29 @@ mod tests {
         assert_eq!(
             AnchorConfig::default().edge_smoothing,
             Some(EdgeSmoothing::RECOMMENDED)
+        );
+    }
+
+    #[test]
+    fn block_weights_out_of_range_are_a_config_error_and_older_configs_stay_as_they_were() {
+        let bad = AnchorConfig {
+            block_weights: Some(BlockWeights {
+                latent: -1.0,
+                colour: 1.0,
+            }),
+            ..AnchorConfig::default()
+        };
+        let err = bad.validate().expect_err("negative weight").to_string();
+        assert!(err.contains("block_weights"), "{err}");
+        let mut json = serde_json::to_value(AnchorConfig::default()).expect("json");
+        let fields = json.as_object_mut().expect("object");
+        for f in ["block_weights", "mirror_max_pixels", "sharpness"] {
+            fields.remove(f);
+        }
+        let old: AnchorConfig = serde_json::from_value(json).expect("an older config");
+        assert_eq!(
+            (old.block_weights, old.mirror_max_pixels, old.sharpness),
+            (None, 0, 1.0)
         );
     }
 

@@ -23,8 +23,17 @@ pub struct AnchorPrepared {
     pub(super) features: PixelFeatures,
     /// The origin each latent block is centred on (file patches are centred on them too).
     pub(super) centres: Vec<Vec<f32>>,
+    /// The mirrored image's features, when the model averages over the mirror.
+    pub(super) mirror: Option<Box<MirrorWork>>,
     /// The image itself, which guides the edge-aware smoothing.
     pub(super) image: RgbImage,
+}
+
+/// The features of an image's left-right mirror and their latent centres.
+#[derive(Debug, Clone)]
+pub(super) struct MirrorWork {
+    pub(super) features: PixelFeatures,
+    pub(super) centres: Vec<Vec<f32>>,
 }
 
 impl AnchorPrepared {
@@ -36,6 +45,13 @@ impl AnchorPrepared {
     /// The bytes it holds on the heap (what a cache of prepared images counts).
     pub fn bytes(&self) -> usize {
         let centres: usize = self.centres.iter().map(|c| c.len()).sum();
-        self.features.bytes() + centres * std::mem::size_of::<f32>() + self.image.as_raw().len()
+        let mirror = self.mirror.as_ref().map_or(0, |m| {
+            let centres: usize = m.centres.iter().map(|c| c.len()).sum();
+            m.features.bytes() + centres * std::mem::size_of::<f32>()
+        });
+        self.features.bytes()
+            + centres * std::mem::size_of::<f32>()
+            + mirror
+            + self.image.as_raw().len()
     }
 }

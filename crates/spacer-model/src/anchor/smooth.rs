@@ -22,10 +22,10 @@ pub struct EdgeSmoothing {
 
 impl EdgeSmoothing {
     /// The setting chosen on the real validation sets (`docs/MODEL.md`, "Edge-aware
-    /// smoothing"): a 13 x 13 window, spatial width 4 px, colour width 0.1.
+    /// smoothing"): a 17 x 17 window, spatial width 5 px, colour width 0.1.
     pub const RECOMMENDED: Self = Self {
-        radius_px: 6,
-        sigma_px: 4.0,
+        radius_px: 8,
+        sigma_px: 5.0,
         sigma_colour: 0.1,
     };
 
