@@ -351,6 +351,127 @@ impl PixelFeatures {
     }
 }
 
+/// The features of an image already multiplied by a metric `W` `(out, dim)`: `W f(x)` for
+/// every pixel, a block of rows at a time, without building `f(x)`.
+///
+/// `f(x)` is linear in the latent cells it interpolates and in the pixel's colour values, so
+/// `W f(x)` is the same interpolation of the cells multiplied by their block of `W` (done once
+/// per cell, and cells are 64 to 1,024 times fewer than pixels) plus `W`'s colour columns times
+/// the colour values. That is about a fifth of the work of building `f(x)` and multiplying it,
+/// equal up to the order of the sums.
+pub(crate) struct EmbeddedFeatures<'a> {
+    feats: &'a PixelFeatures,
+    /// Per latent block: its cells times that block's columns of `W`, `(cells, out)`.
+    cells: Vec<Vec<f32>>,
+    /// `W`'s columns of the colour, spread and chroma blocks, `(values, out)` (transposed).
+    colour_columns: Vec<f32>,
+    out: usize,
+}
+
+impl PixelFeatures {
+    /// The features multiplied by `metric` `(out, dim)` ([`EmbeddedFeatures`]).
+    pub(crate) fn embedded(&self, metric: &Tensor) -> Result<EmbeddedFeatures<'_>> {
+        let dim = self.layout.dim();
+        let (out, d) = metric.dims2()?;
+        if d != dim {
+            return Err(Error::Input(format!(
+                "a metric over {d} values for features of {dim}"
+            )));
+        }
+        let c = self.layout.latent_dim;
+        let mut cells = Vec::with_capacity(self.blocks.len());
+        for (b, block) in self.blocks.iter().enumerate() {
+            let n = block.cells.len() / c;
+            let x = Tensor::from_slice(&block.cells, (n, c), metric.device())?;
+            let wb = metric.narrow(1, self.layout.latent(b).start, c)?;
+            cells.push(x.matmul(&wb.t()?)?.flatten_all()?.to_vec1::<f32>()?);
+        }
+        let start = self.layout.colour().start;
+        let colour_columns = metric
+            .narrow(1, start, dim - start)?
+            .t()?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        Ok(EmbeddedFeatures {
+            feats: self,
+            cells,
+            colour_columns,
+            out,
+        })
+    }
+}
+
+impl EmbeddedFeatures<'_> {
+    /// `W f(x)` for the pixels of rows `y0..y1`, row-major, `out` values each. Rows are filled
+    /// in parallel, each in the same order whatever the split.
+    pub(crate) fn rows(&self, y0: usize, y1: usize) -> Vec<f32> {
+        let f = self.feats;
+        let (width, out) = (f.width, self.out);
+        let y1 = y1.min(f.height);
+        let mut data = vec![0f32; width * y1.saturating_sub(y0) * out];
+        if width == 0 || y1 <= y0 {
+            return data;
+        }
+        let axes: Vec<Vec<_>> = f
+            .blocks
+            .iter()
+            .map(|block| {
+                (0..width)
+                    .map(|x| cell_coord(x, block.w, block.stride_px))
+                    .collect()
+            })
+            .collect();
+        data.par_chunks_mut(width * out)
+            .enumerate()
+            .for_each(|(row, buf)| self.fill_row(buf, &axes, y0 + row));
+        data
+    }
+
+    fn fill_row(&self, data: &mut [f32], axes: &[Vec<(usize, usize, f32)>], y: usize) {
+        let f = self.feats;
+        let out = self.out;
+        for ((block, cells), axis_x) in f.blocks.iter().zip(&self.cells).zip(axes) {
+            // The block's cells blended between the two cell rows around this pixel row.
+            let (r0, r1, fy) = cell_coord(y, block.h, block.stride_px);
+            let mut blended = vec![0f32; block.w * out];
+            for (xc, b) in blended.chunks_exact_mut(out).enumerate() {
+                let a = &cells[(r0 * block.w + xc) * out..][..out];
+                let c = &cells[(r1 * block.w + xc) * out..][..out];
+                for ((v, p), q) in b.iter_mut().zip(a).zip(c) {
+                    *v = (1.0 - fy) * p + fy * q;
+                }
+            }
+            for (px, &(x0, x1, fx)) in data.chunks_exact_mut(out).zip(axis_x) {
+                let a = &blended[x0 * out..][..out];
+                let b = &blended[x1 * out..][..out];
+                for ((v, p), q) in px.iter_mut().zip(a).zip(b) {
+                    *v += (1.0 - fx) * p + fx * q;
+                }
+            }
+        }
+        let values = self.colour_columns.len() / out;
+        let mut colour = [0f32; 3 * RGB];
+        for (x, px) in data.chunks_exact_mut(out).enumerate() {
+            let src = (y * f.width + x) * 2 * RGB;
+            colour[..2 * RGB].copy_from_slice(&f.colour[src..src + 2 * RGB]);
+            if f.chroma {
+                let m = &f.colour[src..src + RGB];
+                let brightness = (m[0] + m[1] + m[2]) / 3.0 + CHROMA_FLOOR;
+                for ch in 0..RGB {
+                    colour[2 * RGB + ch] = m[ch] / brightness / 3.0;
+                }
+            }
+            for (k, &v) in colour[..values].iter().enumerate() {
+                let col = &self.colour_columns[k * out..][..out];
+                for (o, w) in px.iter_mut().zip(col) {
+                    *o += v * w;
+                }
+            }
+        }
+    }
+}
+
 /// Each latent cell minus `centre`, scaled to unit length (a zero cell stays zero).
 fn unit_cells(grid: &LatentGrid, centre: &[f32]) -> Vec<f32> {
     let mut cells = grid.data.clone();
@@ -501,6 +622,84 @@ mod tests {
             .iter()
             .zip(&whole)
             .all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
+
+    #[test]
+    fn embedded_features_equal_the_features_times_the_metric() {
+        let (w, h, c) = (29usize, 23usize, 4usize);
+        let image = RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            let v = (x * 7919 + y * 104_729 + x * y * 31) as u8;
+            image::Rgb([v, v.wrapping_mul(3), v.wrapping_add(101)])
+        });
+        let grid = |gw: usize, gh: usize, seed: usize| LatentGrid {
+            w: gw,
+            h: gh,
+            c,
+            data: (0..gw * gh * c)
+                .map(|i| (((i + seed) * 2_654_435_761) % 1000) as f32 / 500.0 - 1.0)
+                .collect(),
+        };
+        let (g0, g1) = (grid(4, 3, 1), grid(2, 2, 7));
+        let centres = [vec![0.1f32; c], vec![-0.2f32; c]];
+        for chroma in [false, true] {
+            let cfg = FeatureConfig {
+                chroma,
+                ..FeatureConfig::default()
+            };
+            let blocks = [
+                LatentBlock {
+                    grid: &g0,
+                    centre: &centres[0],
+                    stride_px: 8.0,
+                },
+                LatentBlock {
+                    grid: &g1,
+                    centre: &centres[1],
+                    stride_px: 16.0,
+                },
+            ];
+            let feats = PixelFeatures::compute(&image, &blocks, &cfg).expect("features");
+            let dim = feats.layout().dim();
+            let out = 5;
+            let metric: Vec<f32> = (0..out * dim)
+                .map(|i| ((i * 40_503) % 997) as f32 / 997.0 - 0.5)
+                .collect();
+            let metric =
+                Tensor::from_vec(metric, (out, dim), &candle_core::Device::Cpu).expect("metric");
+            let (y0, y1) = (3, 17);
+            let x = Tensor::from_vec(
+                feats.rows(y0, y1),
+                ((y1 - y0) * w, dim),
+                &candle_core::Device::Cpu,
+            )
+            .expect("rows");
+            let want = x
+                .matmul(&metric.t().expect("t"))
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("product");
+            let got = feats.embedded(&metric).expect("embedded").rows(y0, y1);
+            assert_eq!(got.len(), want.len());
+            let worst = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 1e-5, "chroma {chroma}: differs by {worst}");
+        }
+        let wrong = Tensor::zeros((2, 3), candle_core::DType::F32, &candle_core::Device::Cpu)
+            .expect("zeros");
+        let feats = PixelFeatures::compute(
+            &image,
+            &[LatentBlock {
+                grid: &g0,
+                centre: &centres[0],
+                stride_px: 8.0,
+            }],
+            &FeatureConfig::default(),
+        )
+        .expect("features");
+        assert!(feats.embedded(&wrong).is_err());
     }
 
     #[test]

@@ -472,12 +472,13 @@ impl AnchorNet {
         let protos = Tensor::from_vec(prototypes, (patches.len(), dim), &Device::Cpu)?;
         let p = protos.matmul(&metric.t()?)?;
         let c = Tensor::from_slice(terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
+        let embedded = feats.embedded(metric)?;
+        let out = metric.dim(0)?;
         let mut costs = Vec::with_capacity(fw * fh);
         let rows = ((1 << 15) / fw).max(1);
         for y0 in (0..fh).step_by(rows) {
             let y1 = (y0 + rows).min(fh);
-            let x = Tensor::from_vec(feats.rows(y0, y1), ((y1 - y0) * fw, dim), &Device::Cpu)?;
-            let e = x.matmul(&metric.t()?)?;
+            let e = Tensor::from_vec(embedded.rows(y0, y1), ((y1 - y0) * fw, out), &Device::Cpu)?;
             let mut logits = groups.terrain_logits(&embedded_logits(&e, &p)?)?;
             if self.config.sharpness != 1.0 {
                 logits = (logits * f64::from(self.config.sharpness))?;
