@@ -3,6 +3,7 @@
 //! web UI (`spacer serve`). See `docs/CLI.md`.
 #![deny(missing_docs)]
 
+mod allocator;
 mod demo;
 mod elicit;
 mod engine;
@@ -16,6 +17,7 @@ mod precision;
 mod render;
 mod server;
 
+pub use allocator::keep_freed_memory;
 pub use demo::{
     default_example_manifest, overlay_of, path_json_bytes, plan_on_image, plan_on_prepared_image,
     run_demo, write_example, DemoOutputs, PathFile, PlanRequest, PlanRun,
