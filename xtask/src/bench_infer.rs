@@ -41,6 +41,10 @@ pub(crate) struct InferArgs {
     /// Write the table (markdown) here as well as printing it.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Precision of the frozen autoencoder (`auto`, the product's default, `f32` or `bf16`);
+    /// every measurement runs at the precision it resolves to.
+    #[command(flatten)]
+    precision: spacer_cli::PrecisionFlag,
     /// Internal: run one measurement (`workload:side`) and print its JSON line.
     #[arg(long, hide = true)]
     child: Option<String>,
@@ -144,6 +148,7 @@ fn child(spec: &str, a: &InferArgs) -> Result<()> {
         .context("--child takes workload:side")?;
     let (workload, side) = (Workload::parse(name)?, side.parse::<usize>()?);
     spacer_nn::init_threads(None).context("thread pool")?;
+    a.precision.apply();
     let weights = VaeWeights::resolve(a.vae.as_deref())?;
     let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &candle_core::Device::Cpu)?;
     let image = test_image(side)?;
@@ -258,7 +263,8 @@ fn measure(workload: Workload, side: usize, a: &InferArgs) -> Result<Vec<serde_j
         cmd.args(["bench", "infer", "--child"])
             .arg(format!("{}:{side}", workload.name()))
             .arg("--anchor")
-            .arg(&a.anchor);
+            .arg(&a.anchor)
+            .args(["--precision", precision_name(a.precision.resolve())]);
         if let Some(v) = &a.vae {
             cmd.arg("--vae").arg(v);
         }
@@ -275,6 +281,14 @@ fn measure(workload: Workload, side: usize, a: &InferArgs) -> Result<Vec<serde_j
         out.push(serde_json::from_str(line).context("measurement JSON")?);
     }
     Ok(out)
+}
+
+/// The `--precision` value that selects `p` whatever the machine.
+fn precision_name(p: spacer_nn::FrozenPrecision) -> &'static str {
+    match p {
+        spacer_nn::FrozenPrecision::F32 => "f32",
+        spacer_nn::FrozenPrecision::Bf16 => "bf16",
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -314,9 +328,10 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
             .map_or(1, |n| n.get())
             .to_string()
     });
+    let precision = precision_name(a.precision.resolve());
     let mut md = format!(
-        "`cargo xtask bench infer` ({threads} threads, medians of {} fresh processes; \
-         seconds include loading the model; s/MP = seconds per megapixel; peak = peak resident \
+        "`cargo xtask bench infer` ({threads} threads, frozen autoencoder in {precision}, \
+         medians of {} fresh processes; seconds include loading the model; s/MP = seconds per megapixel; peak = peak resident \
          memory of the process in MiB)\n\n\
          | side | workload | seconds | s/MP | peak MiB |\n|---|---|---|---|---|\n",
         a.reps.max(1)
