@@ -138,19 +138,23 @@ fn the_default_gives_a_mirrored_image_the_mirrored_costmap() {
         let scene = held_out_scene(index);
         let (w, _) = scene.image.dimensions();
         let flipped: RgbImage = image::imageops::flip_horizontal(&scene.image);
-        let a = net
-            .costmap(&vae, &scene.image, &scene.context, &bt)
-            .expect("costmap");
-        let b = net
-            .costmap(&vae, &flipped, &mirrored(&scene.context, w), &bt)
-            .expect("mirrored costmap");
+        // How far `net`'s costmap of the mirrored scene is from the mirrored costmap.
+        let asymmetry = |net: &AnchorNet| {
+            let a = net
+                .costmap(&vae, &scene.image, &scene.context, &bt)
+                .expect("costmap");
+            let b = net
+                .costmap(&vae, &flipped, &mirrored(&scene.context, w), &bt)
+                .expect("mirrored costmap");
+            mirror_costs(&a)
+                .iter()
+                .zip(b.costs())
+                .map(|(p, q)| (p - q).abs())
+                .fold(0f32, f32::max)
+        };
         // The two assignments are the same numbers in either order; only the edge-aware
         // smoothing sums its window in the other direction.
-        let worst = mirror_costs(&a)
-            .iter()
-            .zip(b.costs())
-            .map(|(p, q)| (p - q).abs())
-            .fold(0f32, f32::max);
+        let worst = asymmetry(&net);
         assert!(
             worst < 1e-4,
             "scene {index}: mirrored costmaps differ by {worst}"
@@ -159,17 +163,7 @@ fn the_default_gives_a_mirrored_image_the_mirrored_costmap() {
         let mut cfg = net.config().clone();
         cfg.mirror_max_pixels = 0;
         let plain = AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts");
-        let a = plain
-            .costmap(&vae, &scene.image, &scene.context, &bt)
-            .expect("costmap");
-        let b = plain
-            .costmap(&vae, &flipped, &mirrored(&scene.context, w), &bt)
-            .expect("mirrored costmap");
-        let worst = mirror_costs(&a)
-            .iter()
-            .zip(b.costs())
-            .map(|(p, q)| (p - q).abs())
-            .fold(0f32, f32::max);
+        let worst = asymmetry(&plain);
         assert!(
             worst > 1e-3,
             "scene {index}: unmirrored costmaps agree to {worst}"

@@ -366,6 +366,8 @@ pub(crate) struct EmbeddedFeatures<'a> {
     /// `W`'s columns of the colour, spread and chroma blocks, `(values, out)` (transposed).
     colour_columns: Vec<f32>,
     out: usize,
+    /// Per latent block: the cells each image column lies between, and where.
+    axes: Vec<Vec<(usize, usize, f32)>>,
 }
 
 impl PixelFeatures {
@@ -393,11 +395,21 @@ impl PixelFeatures {
             .contiguous()?
             .flatten_all()?
             .to_vec1::<f32>()?;
+        let axes = self
+            .blocks
+            .iter()
+            .map(|block| {
+                (0..self.width)
+                    .map(|x| cell_coord(x, block.w, block.stride_px))
+                    .collect()
+            })
+            .collect();
         Ok(EmbeddedFeatures {
             feats: self,
             cells,
             colour_columns,
             out,
+            axes,
         })
     }
 }
@@ -413,25 +425,16 @@ impl EmbeddedFeatures<'_> {
         if width == 0 || y1 <= y0 {
             return data;
         }
-        let axes: Vec<Vec<_>> = f
-            .blocks
-            .iter()
-            .map(|block| {
-                (0..width)
-                    .map(|x| cell_coord(x, block.w, block.stride_px))
-                    .collect()
-            })
-            .collect();
         data.par_chunks_mut(width * out)
             .enumerate()
-            .for_each(|(row, buf)| self.fill_row(buf, &axes, y0 + row));
+            .for_each(|(row, buf)| self.fill_row(buf, y0 + row));
         data
     }
 
-    fn fill_row(&self, data: &mut [f32], axes: &[Vec<(usize, usize, f32)>], y: usize) {
+    fn fill_row(&self, data: &mut [f32], y: usize) {
         let f = self.feats;
         let out = self.out;
-        for ((block, cells), axis_x) in f.blocks.iter().zip(&self.cells).zip(axes) {
+        for ((block, cells), axis_x) in f.blocks.iter().zip(&self.cells).zip(&self.axes) {
             // The block's cells blended between the two cell rows around this pixel row.
             let (r0, r1, fy) = cell_coord(y, block.h, block.stride_px);
             let mut blended = vec![0f32; block.w * out];

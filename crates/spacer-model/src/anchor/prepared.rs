@@ -44,14 +44,16 @@ impl AnchorPrepared {
 
     /// The bytes it holds on the heap (what a cache of prepared images counts).
     pub fn bytes(&self) -> usize {
-        let centres: usize = self.centres.iter().map(|c| c.len()).sum();
-        let mirror = self.mirror.as_ref().map_or(0, |m| {
-            let centres: usize = m.centres.iter().map(|c| c.len()).sum();
-            m.features.bytes() + centres * std::mem::size_of::<f32>()
-        });
-        self.features.bytes()
-            + centres * std::mem::size_of::<f32>()
-            + mirror
-            + self.image.as_raw().len()
+        let mirror = self
+            .mirror
+            .as_ref()
+            .map_or(0, |m| features_bytes(&m.features, &m.centres));
+        features_bytes(&self.features, &self.centres) + mirror + self.image.as_raw().len()
     }
+}
+
+/// The heap bytes of an image's features and their latent centres.
+fn features_bytes(features: &PixelFeatures, centres: &[Vec<f32>]) -> usize {
+    let centres: usize = centres.iter().map(|c| c.len()).sum();
+    features.bytes() + centres * std::mem::size_of::<f32>()
 }
