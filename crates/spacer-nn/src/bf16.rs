@@ -15,6 +15,7 @@
 //! work of two f32 FMAs, which issue two per cycle).
 
 use std::cell::{Cell, RefCell};
+use std::mem::MaybeUninit;
 use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Environment variable that, set to `1`, makes frozen convolutions compute in bf16.
@@ -259,12 +260,26 @@ pub(super) fn round_to_words(x: &[f32]) -> Vec<u32> {
     use rayon::prelude::*;
     /// Floats per parallel chunk (even, so that chunks start on a word).
     const CHUNK: usize = 1 << 14;
-    let mut words = vec![0u32; x.len().div_ceil(2)];
-    words
+    let len = x.len().div_ceil(2);
+    let mut words = Vec::with_capacity(len);
+    words.spare_capacity_mut()[..len]
         .par_chunks_mut(CHUNK / 2)
         .zip(x.par_chunks(CHUNK))
-        .for_each(|(w, src)| round_row(src, w));
+        .for_each(|(w, src)| round_into(src, w));
+    // SAFETY: the chunks cover the first `len` words, and `round_into` writes each.
+    unsafe { words.set_len(len) };
     words
+}
+
+/// Rounds `src` into the `ceil(src.len() / 2)` words of `out`, writing every one of them.
+pub(super) fn round_into(src: &[f32], out: &mut [MaybeUninit<u32>]) {
+    // Zeroed here, where the words are in cache, rather than in a pass over a whole allocation
+    // before it.
+    out.iter_mut().for_each(|v| {
+        v.write(0);
+    });
+    // SAFETY: every word of `out` was written just above.
+    round_row(src, unsafe { out.assume_init_mut() });
 }
 
 /// The bf16 halves of `words` as a slice of 16-bit values (twice as many).
@@ -308,23 +323,32 @@ pub(super) fn gemm_bf16(rows: usize, a: &[f32], b: &PackedBf16, out: &mut [f32],
     let (pairs, rows_pad) = left_layout(rows, b);
     with_left_buffer(rows_pad * pairs, |abuf| {
         round_rows(a, rows, b.k, pairs, rows_pad, abuf);
-        gemm_bf16_words(rows, abuf, b, out, accumulate);
+        gemm_bf16_words(rows, abuf, b, |r, src| {
+            let dst = &mut out[r * b.n..(r + 1) * b.n];
+            if accumulate {
+                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+            } else {
+                dst.copy_from_slice(src);
+            }
+        });
     });
 }
 
-/// [`gemm_bf16`] with the left operand already rounded: `a` holds [`left_layout`]`(rows, b)`,
-/// row `r` word `j` = `(a[r][2j], a[r][2j + 1])`, zeros past `k` and in the padding rows.
+/// `a (rows x k) @ b` with the left operand already rounded: `a` holds
+/// [`left_layout`]`(rows, b)`, row `r` word `j` = `(a[r][2j], a[r][2j + 1])`, zeros past `k`
+/// and in the padding rows. Each of the `rows` product rows (`b`'s `n` columns) is handed to
+/// `store(r, row)` once, so that callers write it where and how they need it (a bias, an
+/// activation) in one pass.
 pub(super) fn gemm_bf16_words(
     rows: usize,
     a: &[u32],
     b: &PackedBf16,
-    out: &mut [f32],
-    accumulate: bool,
+    mut store: impl FnMut(usize, &[f32]),
 ) {
     assert!(bf16_supported(), "gemm_bf16 needs AVX-512 BF16");
     let (pairs, rows_pad) = left_layout(rows, b);
     assert!(
-        a.len() >= rows_pad * pairs && out.len() >= rows * b.n,
+        a.len() >= rows_pad * pairs,
         "gemm_bf16_words: operand sizes"
     );
     C_TILE.with(|cbuf| {
@@ -348,13 +372,7 @@ pub(super) fn gemm_bf16_words(
             }
         };
         for r in 0..rows {
-            let src = &c[r * b.n_pad..r * b.n_pad + b.n];
-            let dst = &mut out[r * b.n..(r + 1) * b.n];
-            if accumulate {
-                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
-            } else {
-                dst.copy_from_slice(src);
-            }
+            store(r, &c[r * b.n_pad..r * b.n_pad + b.n]);
         }
     });
 }

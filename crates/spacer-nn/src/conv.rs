@@ -7,6 +7,7 @@
 //! weight gradient is `sum over tiles of cols^T @ grad_tile`.
 
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
@@ -14,7 +15,7 @@ use rayon::prelude::*;
 
 use crate::bf16::{
     as_halves, as_halves_mut, bf16_supported, frozen_precision, gemm_bf16_words, left_layout,
-    round_to_words, with_left_buffer, FrozenPrecision, PackedBf16,
+    round_into, round_to_words, with_left_buffer, FrozenPrecision, PackedBf16,
 };
 use crate::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
 
@@ -122,6 +123,12 @@ fn fill_cols<T: Copy>(
                 continue;
             }
             let src_row = &src[(b * g.h + iy) * g.w * c..][..g.w * c];
+            // The kernel row's taps are consecutive input pixels: one copy when all are inside.
+            let ix0 = (ox * g.stride).wrapping_sub(g.pad);
+            if ix0 < g.w && ix0 + k <= g.w {
+                seg.copy_from_slice(&src_row[ix0 * c..(ix0 + k) * c]);
+                continue;
+            }
             for (kx, dst) in seg.chunks_exact_mut(c).enumerate() {
                 let ix = (ox * g.stride + kx).wrapping_sub(g.pad);
                 if ix >= g.w {
@@ -142,16 +149,48 @@ enum Weights<'a> {
     Bf16(&'a PackedBf16),
 }
 
-/// Forward convolution: `x` NHWC (`g.n, g.h, g.w, g.c_in`), `wk` `(kc, c_out)` -> NHWC output.
-fn forward(x: &[f32], g: &ConvGeom, wk: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
-    forward_with(x, g, Weights::F32(wk), bias)
+/// What a forward convolution applies to each output value after its bias.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum ConvOutput {
+    /// Nothing: the convolution's output as it is.
+    Plain,
+    /// `max(x, 0)`, with exactly [`crate::pointwise`]'s ReLU arithmetic (`x > 0 ? x : 0`), so
+    /// that a convolution with its ReLU fused gives the bits of the two run one after the other.
+    Relu,
 }
 
-/// [`forward`] with either precision of the weight matrix.
-fn forward_with(x: &[f32], g: &ConvGeom, wk: Weights, bias: Option<&[f32]>) -> Vec<f32> {
+impl ConvOutput {
+    #[inline(always)]
+    fn apply(self, v: f32) -> f32 {
+        match self {
+            Self::Plain => v,
+            Self::Relu => {
+                if v > 0.0 {
+                    v
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+}
+
+/// Forward convolution: `x` NHWC (`g.n, g.h, g.w, g.c_in`), `wk` `(kc, c_out)` -> NHWC output.
+fn forward(x: &[f32], g: &ConvGeom, wk: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    forward_with(x, g, Weights::F32(wk), bias, ConvOutput::Plain)
+}
+
+/// [`forward`] with either precision of the weight matrix, and `act` applied to the output.
+fn forward_with(
+    x: &[f32],
+    g: &ConvGeom,
+    wk: Weights,
+    bias: Option<&[f32]>,
+    act: ConvOutput,
+) -> Vec<f32> {
     let wk = match wk {
         Weights::F32(wk) => wk,
-        Weights::Bf16(packed) => return forward_bf16(x, g, packed, bias),
+        Weights::Bf16(packed) => return forward_bf16(x, g, packed, bias, act),
     };
     let (co, kc) = (g.c_out, g.kc());
     let mut out = vec![0f32; g.pixels() * co];
@@ -172,6 +211,10 @@ fn forward_with(x: &[f32], g: &ConvGeom, wk: Weights, bias: Option<&[f32]>) -> V
                     product(cols, o);
                 });
             }
+            if act != ConvOutput::Plain {
+                // The tile is still in cache.
+                o.iter_mut().for_each(|v| *v = act.apply(*v));
+            }
         });
     out
 }
@@ -186,36 +229,135 @@ fn start_with_bias(o: &mut [f32], bias: Option<&[f32]>) -> bool {
     bias.is_some()
 }
 
+/// A bf16 convolution's output: f32, or rounded to bf16 as it is written (the words of
+/// [`round_to_words`]) for a next convolution that would round it anyway.
+pub(super) enum Bf16Out {
+    F32(Vec<f32>),
+    Rounded(Vec<u32>),
+}
+
 /// The bf16 forward: the input is rounded to bf16 once, then each tile's im2col rows are copied
 /// as 16-bit values straight into the product's left-operand layout (rows padded to the kernel's
 /// height, each row to the packed weight's depth), so nothing is rounded twice and no f32 column
-/// tile is written.
-fn forward_bf16(x: &[f32], g: &ConvGeom, packed: &PackedBf16, bias: Option<&[f32]>) -> Vec<f32> {
+/// tile is written. Each product row is written once, with its bias and `act` (the output is
+/// never zeroed first: every value is written exactly once).
+fn forward_bf16(
+    x: &[f32],
+    g: &ConvGeom,
+    packed: &PackedBf16,
+    bias: Option<&[f32]>,
+    act: ConvOutput,
+) -> Vec<f32> {
+    let words = round_to_words(x);
+    match forward_rounded(&as_halves(&words)[..x.len()], g, packed, bias, act, false) {
+        Bf16Out::F32(y) => y,
+        Bf16Out::Rounded(_) => unreachable!("an f32 output was asked for"),
+    }
+}
+
+/// [`forward_bf16`] of an input already rounded (`xh`, NHWC), its output rounded too with
+/// `rounded` when `c_out` is even (rows then start on a word), else f32.
+fn forward_rounded(
+    xh: &[u16],
+    g: &ConvGeom,
+    packed: &PackedBf16,
+    bias: Option<&[f32]>,
+    act: ConvOutput,
+    rounded: bool,
+) -> Bf16Out {
     let co = g.c_out;
     assert_eq!(
         packed.depth(),
         g.kc(),
         "bf16 conv: packed weights for another geometry"
     );
-    let words = round_to_words(x);
-    let xh = &as_halves(&words)[..x.len()];
-    let mut out = vec![0f32; g.pixels() * co];
-    out.par_chunks_mut(TILE * co)
+    let len = g.pixels() * co;
+    // One tile: its im2col rows, the product, each row written by `put(row, values)`.
+    let tile = |t: usize, rows: usize, put: &mut dyn FnMut(usize, &[f32])| {
+        let (pairs, rows_pad) = left_layout(rows, packed);
+        with_left_buffer(rows_pad * pairs, |a| {
+            let halves = as_halves_mut(a);
+            let row_len = 2 * pairs;
+            fill_cols(xh, g, t * TILE, rows, row_len, 0u16, halves);
+            halves[rows * row_len..].fill(0);
+            gemm_bf16_words(rows, a, packed, |r, src| put(r, src));
+        });
+    };
+    if rounded && co.is_multiple_of(2) {
+        let mut out: Vec<u32> = Vec::with_capacity(len / 2);
+        out.spare_capacity_mut()[..len / 2]
+            .par_chunks_mut(TILE * co / 2)
+            .enumerate()
+            .for_each(|(t, o)| {
+                let rows = 2 * o.len() / co;
+                let mut f = Vec::with_capacity(rows * co);
+                tile(t, rows, &mut |r, src| {
+                    store_row(
+                        &mut f.spare_capacity_mut()[r * co..(r + 1) * co],
+                        src,
+                        bias,
+                        act,
+                    )
+                });
+                // SAFETY: `tile` handed every one of the `rows` rows to the closure above,
+                // which wrote all `co` values of each.
+                unsafe { f.set_len(rows * co) };
+                round_into(&f, o);
+            });
+        // SAFETY: the tiles cover the first `len / 2` words, and `round_into` writes each.
+        unsafe { out.set_len(len / 2) };
+        return Bf16Out::Rounded(out);
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(TILE * co)
         .enumerate()
         .for_each(|(t, o)| {
-            let rows = o.len() / co;
-            let p0 = t * TILE;
-            let acc = start_with_bias(o, bias);
-            let (pairs, rows_pad) = left_layout(rows, packed);
-            with_left_buffer(rows_pad * pairs, |a| {
-                let halves = as_halves_mut(a);
-                let row_len = 2 * pairs;
-                fill_cols(xh, g, p0, rows, row_len, 0u16, halves);
-                halves[rows * row_len..].fill(0);
-                gemm_bf16_words(rows, a, packed, o, acc);
+            tile(t, o.len() / co, &mut |r, src| {
+                store_row(&mut o[r * co..(r + 1) * co], src, bias, act)
             });
         });
-    out
+    // SAFETY: the tiles cover the first `len` values, and `tile` hands every one of a tile's
+    // rows to the closure above, which writes all `co` values of each.
+    unsafe { out.set_len(len) };
+    Bf16Out::F32(out)
+}
+
+/// Writes one output row: `act(bias + product)` (the sum the f32 path forms by accumulating
+/// onto the bias), or `act(product)` without a bias. Compiled for AVX-512 where the CPU has it.
+fn store_row(dst: &mut [MaybeUninit<f32>], src: &[f32], bias: Option<&[f32]>, act: ConvOutput) {
+    #[inline(always)]
+    fn body(dst: &mut [MaybeUninit<f32>], src: &[f32], bias: Option<&[f32]>, act: ConvOutput) {
+        match (bias, act) {
+            (Some(b), ConvOutput::Relu) => {
+                for ((d, s), b) in dst.iter_mut().zip(src).zip(b) {
+                    d.write(ConvOutput::Relu.apply(b + s));
+                }
+            }
+            (Some(b), ConvOutput::Plain) => {
+                for ((d, s), b) in dst.iter_mut().zip(src).zip(b) {
+                    d.write(b + s);
+                }
+            }
+            (None, act) => {
+                for (d, s) in dst.iter_mut().zip(src) {
+                    d.write(act.apply(*s));
+                }
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn wide(dst: &mut [MaybeUninit<f32>], src: &[f32], bias: Option<&[f32]>, act: ConvOutput) {
+        body(dst, src, bias, act)
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        unsafe { wide(dst, src, bias, act) };
+        return;
+    }
+    body(dst, src, bias, act)
 }
 
 /// `wk (k*k*ci, co)` -> the flipped, transposed kernel `(k*k*co, ci)` of the input gradient.
@@ -278,7 +420,7 @@ fn input_grad_with(dy: &[f32], g: &ConvGeom, w_flip: Weights) -> Vec<f32> {
         oh: g.h,
         ow: g.w,
     };
-    forward_with(d, &back, w_flip, None)
+    forward_with(d, &back, w_flip, None, ConvOutput::Plain)
 }
 
 /// Weight gradient `(kc, c_out)` and bias gradient `(c_out,)` from the input `x` and `dy`.
@@ -420,15 +562,55 @@ impl FrozenConv {
         x: &[f32],
         x_dims: &[usize],
     ) -> Result<(Vec<f32>, [usize; 4])> {
+        self.forward_slice_then(x, x_dims, ConvOutput::Plain)
+    }
+
+    /// [`Self::forward_slice`] with `act` applied to every output value as it is written.
+    pub(super) fn forward_slice_then(
+        &self,
+        x: &[f32],
+        x_dims: &[usize],
+        act: ConvOutput,
+    ) -> Result<(Vec<f32>, [usize; 4])> {
         let g = self.geom(x_dims)?;
         let wk = match self.bf16() {
             Some((packed, _)) => Weights::Bf16(packed),
             None => Weights::F32(&self.0.wk),
         };
         Ok((
-            forward_with(x, &g, wk, self.0.bias.as_deref()),
+            forward_with(x, &g, wk, self.0.bias.as_deref(), act),
             g.out_dims(),
         ))
+    }
+
+    /// Whether this thread runs the convolution in bf16, so that it can take its input already
+    /// rounded ([`Self::forward_rounded_slice`]).
+    pub(super) fn runs_bf16(&self) -> bool {
+        self.bf16().is_some()
+    }
+
+    /// The bf16 forward of an input already rounded to bf16 (`xh`, the NHWC values of shape
+    /// `x_dims` as 16-bit halves), its output rounded too with `rounded` (see [`Bf16Out`]).
+    /// An error where this thread does not run the convolution in bf16.
+    pub(super) fn forward_rounded_slice(
+        &self,
+        xh: &[u16],
+        x_dims: &[usize],
+        act: ConvOutput,
+        rounded: bool,
+    ) -> Result<(Bf16Out, [usize; 4])> {
+        let g = self.geom(x_dims)?;
+        let Some((packed, _)) = self.bf16() else {
+            candle_core::bail!("conv2d: a bf16 input reached a convolution that runs in f32")
+        };
+        if xh.len() != g.n * g.h * g.w * g.c_in {
+            candle_core::bail!(
+                "conv2d: {} bf16 values for an input of shape {x_dims:?}",
+                xh.len()
+            )
+        }
+        let y = forward_rounded(xh, &g, packed, self.0.bias.as_deref(), act, rounded);
+        Ok((y, g.out_dims()))
     }
 
     /// The input gradient on raw data: `dy` of the output of an input shaped `x_dims`.

@@ -20,8 +20,10 @@ use candle_core::{CpuStorage, CustomOp1, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::backend::{ops_backend, OpsBackend};
-use crate::bf16::{frozen_precision, with_frozen_precision, FrozenPrecision};
-use crate::conv::FrozenConv;
+use crate::bf16::{
+    as_halves, frozen_precision, round_to_words, with_frozen_precision, FrozenPrecision,
+};
+use crate::conv::{Bf16Out, ConvOutput, FrozenConv};
 use crate::cpu::{storage_slice, tensor, with_slice};
 use crate::layers::{relu, upsample_nearest2x, Conv2d, GroupNorm};
 use crate::norm::GroupNormOp;
@@ -149,6 +151,7 @@ impl Module for FrozenNet {
                 xs.contiguous()?.apply_op1(FusedOp {
                     net: native.clone(),
                     precision: frozen_precision(),
+                    keep_tape: xs.track_op(),
                     tape: Mutex::new(None),
                 })
             }
@@ -195,9 +198,47 @@ impl Input<'_> {
 
 /// `a += b`, in parallel.
 fn add_in_place(a: &mut [f32], b: &[f32]) {
+    zip_in_place(a, b, false);
+}
+
+/// `a = max(a + b, 0)`, in parallel: [`add_in_place`] and a ReLU in one pass, with their
+/// arithmetic (`x > 0 ? x : 0`).
+fn add_relu_in_place(a: &mut [f32], b: &[f32]) {
+    zip_in_place(a, b, true);
+}
+
+/// `a += b`, then the ReLU with `relu`; each chunk's loop compiled for AVX-512 where the CPU
+/// has it.
+fn zip_in_place(a: &mut [f32], b: &[f32], relu: bool) {
+    #[inline(always)]
+    fn body(a: &mut [f32], b: &[f32], relu: bool) {
+        if relu {
+            a.iter_mut().zip(b).for_each(|(a, b)| {
+                let v = *a + b;
+                *a = if v > 0.0 { v } else { 0.0 };
+            });
+        } else {
+            a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn wide(a: &mut [f32], b: &[f32], relu: bool) {
+        body(a, b, relu)
+    }
+    #[cfg(target_arch = "x86_64")]
+    let simd = std::arch::is_x86_feature_detected!("avx512f");
     a.par_chunks_mut(CHUNK)
         .zip(b.par_chunks(CHUNK))
-        .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, b)| *a += b));
+        .for_each(|(a, b)| {
+            #[cfg(target_arch = "x86_64")]
+            if simd {
+                // SAFETY: the CPU has AVX-512F (checked above).
+                unsafe { wide(a, b, relu) };
+                return;
+            }
+            body(a, b, relu)
+        });
 }
 
 fn shape_error(what: &str) -> candle_core::Error {
@@ -205,23 +246,65 @@ fn shape_error(what: &str) -> candle_core::Error {
 }
 
 /// The forward of `steps` from `x` (shape `dims`), pushing what the backward needs onto `tape`.
+///
+/// Without a tape (a forward no gradient will flow back through):
+/// - a ReLU right after a convolution or a residual is fused into it: the convolution writes its
+///   output through the ReLU, the residual adds and clamps in one pass, and no mask is kept;
+/// - in bf16, a convolution whose output only a bf16 convolution reads writes it rounded to
+///   bf16 (half the memory, and no separate rounding pass).
+///
+/// The bits are those of the steps one by one.
 fn run(
     steps: &[Native],
     x: Input,
     dims: [usize; 4],
-    tape: &mut Vec<Saved>,
+    mut tape: Option<&mut Vec<Saved>>,
 ) -> Result<(Vec<f32>, [usize; 4])> {
     let mut cur = x;
     let mut dims = dims;
-    for s in steps {
-        let (y, d) = match s {
+    // The last convolution's output, rounded to bf16 for the convolution that comes next (`cur`
+    // is then empty).
+    let mut rounded: Option<Vec<u32>> = None;
+    let mut i = 0;
+    while i < steps.len() {
+        if rounded.is_some() && !matches!(steps[i], Native::Conv(_)) {
+            return Err(shape_error(
+                "a rounded activation reached a step that is not a convolution",
+            ));
+        }
+        // Whether this step takes the ReLU after it along (only without a tape).
+        let fuse_relu = tape.is_none() && matches!(steps.get(i + 1), Some(Native::Relu));
+        let mut fused = false;
+        let (y, d) = match &steps[i] {
             Native::Conv(c) => {
-                tape.push(Saved::Shape(dims));
-                c.forward_slice(cur.as_slice(), &dims)?
+                if let Some(t) = tape.as_deref_mut() {
+                    t.push(Saved::Shape(dims));
+                }
+                let act = if fuse_relu {
+                    fused = true;
+                    ConvOutput::Relu
+                } else {
+                    ConvOutput::Plain
+                };
+                // Rounded where only a bf16 convolution reads the output: it would round it.
+                let next = steps.get(i + if fused { 2 } else { 1 });
+                let round_out = tape.is_none()
+                    && c.runs_bf16()
+                    && matches!(next, Some(Native::Conv(n)) if n.runs_bf16());
+                match conv_step(c, &cur, rounded.take(), &dims, act, round_out)? {
+                    (Bf16Out::F32(y), d) => (y, d),
+                    (Bf16Out::Rounded(w), d) => {
+                        rounded = Some(w);
+                        (Vec::new(), d)
+                    }
+                }
             }
             Native::Relu => {
                 let mut v = cur.into_owned();
-                tape.push(Saved::Mask(relu_in_place(&mut v)));
+                let mask = relu_in_place(&mut v);
+                if let Some(t) = tape.as_deref_mut() {
+                    t.push(Saved::Mask(mask));
+                }
                 (v, dims)
             }
             Native::SoftClamp3 => {
@@ -231,32 +314,74 @@ fn run(
                 t.par_chunks_mut(CHUNK)
                     .for_each(|c| c.iter_mut().for_each(|x| *x = (*x * THIRD).tanh()));
                 let y = t.iter().map(|t| t * 3.0).collect();
-                tape.push(Saved::Tanh(t));
+                if let Some(tape) = tape.as_deref_mut() {
+                    tape.push(Saved::Tanh(t));
+                }
                 (y, dims)
             }
             Native::Upsample2x => {
-                tape.push(Saved::Shape(dims));
+                if let Some(t) = tape.as_deref_mut() {
+                    t.push(Saved::Shape(dims));
+                }
                 let [n, h, w, c] = dims;
                 (upsample2x_slice(cur.as_slice(), dims), [n, 2 * h, 2 * w, c])
             }
             Native::GroupNorm { op, gamma, beta } => {
                 let y = op.forward_slice(cur.as_slice(), &dims, gamma, beta)?;
-                tape.push(Saved::NormInput(cur.into_owned(), dims));
+                if let Some(t) = tape.as_deref_mut() {
+                    t.push(Saved::NormInput(cur.into_owned(), dims));
+                }
                 (y, dims)
             }
             Native::Residual(body) => {
-                let (mut f, fd) = run(body, Input::Borrowed(cur.as_slice()), dims, tape)?;
+                let (mut f, fd) = run(
+                    body,
+                    Input::Borrowed(cur.as_slice()),
+                    dims,
+                    tape.as_deref_mut(),
+                )?;
                 if fd != dims {
                     return Err(shape_error("a residual body changes the shape"));
                 }
-                add_in_place(&mut f, cur.as_slice());
+                if fuse_relu {
+                    fused = true;
+                    add_relu_in_place(&mut f, cur.as_slice());
+                } else {
+                    add_in_place(&mut f, cur.as_slice());
+                }
                 (f, dims)
             }
         };
         cur = Input::Owned(y);
         dims = d;
+        i += if fused { 2 } else { 1 };
+    }
+    if rounded.is_some() {
+        return Err(shape_error("the network ends in a rounded activation"));
     }
     Ok((cur.into_owned(), dims))
+}
+
+/// One convolution of [`run`]: from the rounded output of the one before when there is one,
+/// else from `cur`; its own output rounded with `round_out`.
+fn conv_step(
+    c: &FrozenConv,
+    cur: &Input,
+    rounded: Option<Vec<u32>>,
+    dims: &[usize; 4],
+    act: ConvOutput,
+    round_out: bool,
+) -> Result<(Bf16Out, [usize; 4])> {
+    let len: usize = dims.iter().product();
+    if let Some(w) = rounded {
+        return c.forward_rounded_slice(&as_halves(&w)[..len], dims, act, round_out);
+    }
+    if round_out {
+        let w = round_to_words(cur.as_slice());
+        return c.forward_rounded_slice(&as_halves(&w)[..len], dims, act, true);
+    }
+    let (y, d) = c.forward_slice_then(cur.as_slice(), dims, act)?;
+    Ok((Bf16Out::F32(y), d))
 }
 
 /// The input gradient of `steps` from the output gradient `dy`, popping `tape`.
@@ -315,11 +440,14 @@ fn back(steps: &[Native], dy: Input, tape: &mut Vec<Saved>) -> Result<Vec<f32>> 
     Ok(cur.into_owned())
 }
 
-/// One forward of a fused network; it keeps its tape for the backward.
+/// One forward of a fused network; it keeps its tape for the backward when one can follow.
 struct FusedOp {
     net: Arc<[Native]>,
     /// The frozen precision of the forward, used again by the backward.
     precision: FrozenPrecision,
+    /// Whether the input tracks gradients, so that a backward may follow and the forward keeps
+    /// a tape. Without one the forward fuses each ReLU into the step before it.
+    keep_tape: bool,
     tape: Mutex<Option<Vec<Saved>>>,
 }
 
@@ -328,12 +456,20 @@ fn dims4(d: &[usize]) -> Result<[usize; 4]> {
 }
 
 impl FusedOp {
+    /// The forward with its tape.
     fn forward(&self, x: &[f32], dims: [usize; 4]) -> Result<(Vec<f32>, [usize; 4], Vec<Saved>)> {
         let mut tape = Vec::new();
         let (y, d) = with_frozen_precision(self.precision, || {
-            run(&self.net, Input::Borrowed(x), dims, &mut tape)
+            run(&self.net, Input::Borrowed(x), dims, Some(&mut tape))
         })?;
         Ok((y, d, tape))
+    }
+
+    /// The forward without a tape.
+    fn forward_only(&self, x: &[f32], dims: [usize; 4]) -> Result<(Vec<f32>, [usize; 4])> {
+        with_frozen_precision(self.precision, || {
+            run(&self.net, Input::Borrowed(x), dims, None)
+        })
     }
 }
 
@@ -343,7 +479,12 @@ impl CustomOp1 for FusedOp {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (y, d, tape) = self.forward(storage_slice(s, l)?, dims4(l.dims())?)?;
+        let (x, dims) = (storage_slice(s, l)?, dims4(l.dims())?);
+        if !self.keep_tape {
+            let (y, d) = self.forward_only(x, dims)?;
+            return Ok((CpuStorage::F32(y), Shape::from(d.to_vec())));
+        }
+        let (y, d, tape) = self.forward(x, dims)?;
         *self
             .tape
             .lock()
@@ -486,6 +627,93 @@ mod tests {
             // The same arithmetic in the same order: the same bits.
             assert_eq!(yf, yl, "{name}: outputs differ");
             assert_eq!(gf, gl, "{name}: gradients differ");
+        }
+    }
+
+    /// Without a tape the forward fuses ReLUs into the step before them and, in bf16, hands
+    /// rounded activations from one convolution to the next; the bits must stay those of the
+    /// layers one by one.
+    #[test]
+    fn a_forward_without_a_tape_gives_the_bits_of_its_layers() {
+        let cases: Vec<(&str, Vec<FrozenStep>)> = vec![
+            ("conv relu", vec![conv(4, 6, 3, 1, 11), FrozenStep::Relu]),
+            (
+                "conv relu conv (rounded between)",
+                vec![
+                    conv(4, 6, 3, 1, 12),
+                    FrozenStep::Relu,
+                    conv(6, 4, 3, 2, 13),
+                    conv(4, 4, 1, 1, 14),
+                ],
+            ),
+            (
+                "odd channels (not rounded)",
+                vec![conv(4, 5, 3, 1, 15), FrozenStep::Relu, conv(5, 4, 3, 1, 16)],
+            ),
+            (
+                "block",
+                vec![
+                    FrozenStep::Residual(vec![conv(4, 4, 1, 1, 17), norm(4)]),
+                    FrozenStep::Residual(vec![
+                        conv(4, 4, 3, 1, 18),
+                        FrozenStep::Relu,
+                        conv(4, 4, 3, 1, 19),
+                        FrozenStep::Relu,
+                        conv(4, 4, 3, 1, 20),
+                    ]),
+                    FrozenStep::Relu,
+                    FrozenStep::Upsample2x,
+                    FrozenStep::SoftClamp3,
+                ],
+            ),
+        ];
+        let x = seeded(&[2, 9, 11, 4], 43, 2.0);
+        let precisions: &[FrozenPrecision] = if crate::bf16::bf16_supported() {
+            &[FrozenPrecision::F32, FrozenPrecision::Bf16]
+        } else {
+            &[FrozenPrecision::F32]
+        };
+        for &p in precisions {
+            for (name, steps) in &cases {
+                let net = FrozenNet::new(steps.clone()).expect("net");
+                let native = net.native.clone().expect("fused");
+                let (dims, xs) = (
+                    dims4(x.dims()).expect("dims"),
+                    x.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("x"),
+                );
+                let (y_only, d_only, y_tape) = with_ops_backend(OpsBackend::Fast, || {
+                    with_frozen_precision(p, || {
+                        let (y, d) = run(&native, Input::Borrowed(&xs), dims, None).expect("run");
+                        let mut tape = Vec::new();
+                        let (yt, _) = run(&native, Input::Borrowed(&xs), dims, Some(&mut tape))
+                            .expect("run with a tape");
+                        (y, d, yt)
+                    })
+                });
+                let layered = with_ops_backend(OpsBackend::Fast, || {
+                    with_frozen_precision(p, || net.forward_layered(&x))
+                })
+                .expect("layered");
+                let want = layered
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .expect("v");
+                assert_eq!(
+                    d_only.to_vec(),
+                    layered.dims().to_vec(),
+                    "{name} {p:?}: shape"
+                );
+                assert_eq!(y_only, want, "{name} {p:?}: without a tape");
+                assert_eq!(y_tape, want, "{name} {p:?}: with a tape");
+                // And through the candle op, whose input tracks no gradient.
+                let y_op = with_ops_backend(OpsBackend::Fast, || {
+                    with_frozen_precision(p, || net.forward(&x))
+                })
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("op");
+                assert_eq!(y_op, want, "{name} {p:?}: the op");
+            }
         }
     }
 }
