@@ -10,11 +10,18 @@ Prints one JSON object per line: {"name", "dtype", "median_ms", "min_ms", "n"}. 
                      -> L1 loss -> backward -> AdamW step
 The architecture follows madebyollin/taesd taesd.py (commit 5cccb12); weights are loaded from
 taef2_decoder.pth, so the layer shapes are checked by load_state_dict(strict=True).
+
+With --encoder-side N (the PyTorch side of `cargo xtask bench infer`) it instead runs the frozen
+taef2 encoder (weights from taef2_encoder.pth, strict) once on one N x N image, in --dtype
+float32 or bf16 (autocast), and prints {"name": "encoder", "side", "dtype", "secs", "peak_mib"}:
+the seconds of loading the weights and the one forward (the candle rows include their model
+load too), and the peak resident memory of the process.
 """
 
 import argparse
 import json
 import os
+import resource
 import statistics
 import time
 
@@ -64,6 +71,36 @@ def decoder(latent_channels=32, use_gn=True):
     return nn.Sequential(*layers)
 
 
+def encoder(latent_channels=32, use_gn=True):
+    layers = [conv(3, 64), Block(64)]
+    for stage in range(3):
+        layers += [conv(64, 64, stride=2, bias=False)]
+        layers += [Block(64, use_gn and stage == 2) for _ in range(3)]
+    layers += [conv(64, latent_channels)]
+    return nn.Sequential(*layers)
+
+
+def encoder_run(args):
+    """One encoder forward on an N x N image: {"secs", "peak_mib"} (see the module docstring)."""
+    x = torch.rand(1, 3, args.encoder_side, args.encoder_side, generator=torch.Generator().manual_seed(0))
+    t = time.perf_counter()
+    enc = encoder()
+    sd = torch.load(os.path.join(args.vae_dir, "taef2_encoder.pth"), map_location="cpu", weights_only=True)
+    enc.load_state_dict({k: v.float() for k, v in sd.items()}, strict=True)
+    enc.requires_grad_(False)
+    with torch.no_grad():
+        if args.dtype == "bf16":
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                z = enc(x)
+        else:
+            z = enc(x)
+    secs = time.perf_counter() - t
+    assert z.shape[1:] == (32, args.encoder_side // 8, args.encoder_side // 8), z.shape
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"name": "encoder", "side": args.encoder_side, "dtype": args.dtype,
+                      "secs": secs, "peak_mib": peak_mib}), flush=True)
+
+
 class LatentStack(nn.Module):
     """The proxy trainable network of train_step (same as the candle bench's)."""
 
@@ -102,9 +139,16 @@ def main():
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--only", default="", help="comma-separated workload names")
+    p.add_argument("--encoder-side", type=int, default=0,
+                   help="time the taef2 encoder on one image of this side instead")
+    p.add_argument("--dtype", choices=["float32", "bf16"], default="float32",
+                   help="the encoder's precision (with --encoder-side)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.encoder_side:
+        encoder_run(args)
+        return
 
     dec = decoder()
     sd = torch.load(os.path.join(args.vae_dir, "taef2_decoder.pth"), map_location="cpu", weights_only=True)

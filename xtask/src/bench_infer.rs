@@ -45,6 +45,10 @@ pub(crate) struct InferArgs {
     /// every measurement runs at the precision it resolves to.
     #[command(flatten)]
     precision: spacer_cli::PrecisionFlag,
+    /// Skip the PyTorch rows (scripts/bench_torch.sh, which installs torch into a temporary
+    /// venv on first use).
+    #[arg(long)]
+    skip_torch: bool,
     /// Internal: run one measurement (`workload:side`) and print its JSON line.
     #[arg(long, hide = true)]
     child: Option<String>,
@@ -283,6 +287,46 @@ fn measure(workload: Workload, side: usize, a: &InferArgs) -> Result<Vec<serde_j
     Ok(out)
 }
 
+/// PyTorch's taef2 encoder on the whole image at `side` in `dtype` (`float32` or `bf16`), in
+/// `reps` fresh processes of scripts/bench_torch.sh: the parsed JSON lines.
+fn measure_torch(side: usize, dtype: &str, a: &InferArgs) -> Result<Vec<serde_json::Value>> {
+    let script = crate::project_root().join("scripts").join("bench_torch.sh");
+    let weights = VaeWeights::resolve(a.vae.as_deref())?;
+    let vae_dir = weights
+        .encoder()
+        .parent()
+        .context("the encoder's weights have no directory")?;
+    let mut out = Vec::new();
+    for _ in 0..a.reps.max(1) {
+        let o = Command::new("bash")
+            .arg(&script)
+            .arg("--vae-dir")
+            .arg(vae_dir)
+            .args(["--threads", &crate::bench::rayon_threads().to_string()])
+            .args(["--encoder-side", &side.to_string(), "--dtype", dtype])
+            .output()
+            .with_context(|| format!("cannot run {}", script.display()))?;
+        if !o.status.success() {
+            bail!(
+                "{} failed ({}): {}",
+                script.display(),
+                o.status,
+                String::from_utf8_lossy(&o.stderr)
+                    .lines()
+                    .last()
+                    .unwrap_or("")
+            );
+        }
+        let text = String::from_utf8_lossy(&o.stdout);
+        let line = text
+            .lines()
+            .last()
+            .context("bench_torch.py printed nothing")?;
+        out.push(serde_json::from_str(line).context("bench_torch.py JSON")?);
+    }
+    Ok(out)
+}
+
 /// The `--precision` value that selects `p` whatever the machine.
 fn precision_name(p: spacer_nn::FrozenPrecision) -> &'static str {
     match p {
@@ -340,6 +384,9 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
     let mut dev = String::from(
         "\n| side | latent max abs | latent mean abs | default costmap max abs | default costmap MAE |\n|---|---|---|---|---|\n",
     );
+    // PyTorch f32 encoder seconds and the default pipeline's, per side, for the ratio lines.
+    let (mut torch_f32, mut default_secs) = (Vec::new(), Vec::new());
+    let mut torch_failed = false;
     for &side in &a.sides {
         for w in Workload::TIMED {
             let runs = if w == Workload::EncoderWhole && side > a.whole_max {
@@ -351,8 +398,34 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
             let row = format!("| {side} | {} | {secs} | {per_mp} | {peak} |\n", w.name());
             print!("{row}");
             md.push_str(&row);
+            if let (Workload::Default, Some(r)) = (w, &runs) {
+                default_secs.push((side, field(r, "secs")));
+            }
             if let (Workload::ContextChange, Some(r)) = (w, &runs) {
                 kept.push_str(&format!("| {side} | {:.1} |\n", field(r, "kept_mib")));
+            }
+        }
+        if !torch_failed && !a.skip_torch && side <= a.whole_max {
+            for (dtype, name) in [
+                ("float32", "pytorch-encoder-f32"),
+                ("bf16", "pytorch-encoder-bf16"),
+            ] {
+                match measure_torch(side, dtype, &a) {
+                    Ok(r) => {
+                        let (secs, per_mp, peak) = cells(&Some(r.clone()), side);
+                        let row = format!("| {side} | {name} | {secs} | {per_mp} | {peak} |\n");
+                        print!("{row}");
+                        md.push_str(&row);
+                        if dtype == "float32" {
+                            torch_f32.push((side, field(&r, "secs")));
+                        }
+                    }
+                    Err(e) => {
+                        eprintln!("  no PyTorch rows: {e:#}");
+                        torch_failed = true;
+                        break;
+                    }
+                }
             }
         }
         if side <= a.whole_max && side > EncodeTiles::default().whole_cells * 8 {
@@ -373,6 +446,18 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
          from the end of the preparation. What the preparation keeps per image:\n",
     );
     md.push_str(&kept);
+    if !torch_f32.is_empty() {
+        md.push_str(
+            "\nPyTorch's f32 encoder alone (whole image, the same taef2 weights) against the \
+             default pipeline, as seconds of PyTorch per second of the default:\n\n\
+             | side | PyTorch f32 encoder s | default s | ratio |\n|---|---|---|---|\n",
+        );
+        for &(side, t) in &torch_f32 {
+            if let Some(&(_, d)) = default_secs.iter().find(|(s, _)| *s == side) {
+                md.push_str(&format!("| {side} | {t:.2} | {d:.2} | {:.2} |\n", t / d));
+            }
+        }
+    }
     md.push_str("\nTiled against whole-image encoding (sides above one tile):\n");
     md.push_str(&dev);
     if let Some(out) = &a.out {
