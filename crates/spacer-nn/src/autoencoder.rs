@@ -20,24 +20,55 @@ use crate::{Error, Result};
 pub struct EncodeTiles {
     /// The largest latent grid side encoded whole, without tiles.
     pub whole_cells: usize,
-    /// Side of a tile in latent cells (8 pixels each).
-    pub cells: usize,
+    /// The largest side of one tile's working set, in latent cells (8 pixels each): the tile's
+    /// own cells plus its halo on each side that has a neighbour.
+    pub working_cells: usize,
     /// Context encoded around each tile, in latent cells, on every side.
     pub halo_cells: usize,
 }
 
 impl Default for EncodeTiles {
-    /// An image up to 1,024 pixels a side is encoded whole; a larger one in 96-cell (768
-    /// pixel) tiles with a 16-cell (128 pixel) halo, a working set of one 1,024-pixel tile, so
-    /// that no map needs more than a 1,024 px image does
-    /// (`docs/KERNELS.md`, "Tiled encoding").
+    /// An image up to 1,024 pixels a side is encoded whole; a larger one in tiles whose working
+    /// set is at most 1,152 pixels a side, with a 16-cell (128 pixel) halo, so that no map
+    /// needs much more than a 1,024 px image does (`docs/KERNELS.md`, "Tiled encoding").
     fn default() -> Self {
         Self {
             whole_cells: 128,
-            cells: 96,
+            working_cells: 144,
             halo_cells: 16,
         }
     }
+}
+
+/// The tiles of one axis of `len` cells: `(start, end)` of each tile's own cells, in order.
+///
+/// The fewest tiles whose working sets (own cells plus `halo` on each side that has a
+/// neighbour) fit in `working`, with the working sets balanced: a border tile has a halo on one
+/// side only, so it owns `halo` cells more than an interior one. The halo is the encoder's
+/// extra work, so the fewest tiles is the least work.
+pub(crate) fn tile_spans(len: usize, working: usize, halo: usize) -> Vec<(usize, usize)> {
+    let working = working.max(2 * halo + 1);
+    if len <= working {
+        return vec![(0, len)];
+    }
+    // Cells `n` tiles of the largest working set own: two border tiles and `n - 2` interior.
+    let covered = |n: usize| 2 * (working - halo) + (n - 2) * (working - 2 * halo);
+    let n = (2..).find(|&n| covered(n) >= len).unwrap_or(2);
+    // The balanced working side: n tiles own `n w - 2 halo (n - 1)` cells.
+    let w = (len + 2 * halo * (n - 1)).div_ceil(n);
+    let mut spans = Vec::with_capacity(n);
+    let mut start = 0;
+    while start < len {
+        let own = if start == 0 { w - halo } else { w - 2 * halo };
+        let end = if spans.len() + 1 == n {
+            len
+        } else {
+            (start + own).min(len)
+        };
+        spans.push((start, end));
+        start = end;
+    }
+    spans
 }
 
 /// Channel width of every hidden layer of the TAESD family.
@@ -289,9 +320,10 @@ impl TinyAutoencoder {
     /// instead of the whole image's.
     ///
     /// An image whose latent grid is at most `tile.whole_cells` a side is encoded whole,
-    /// bit-identical to [`Self::encode`]. A larger one is cut into tiles of `tile.cells` cells
-    /// a side; each is encoded from its pixels plus `tile.halo_cells` cells of context on every
-    /// side (clipped at the image's border), and only its own cells are kept. Inside the halo
+    /// bit-identical to [`Self::encode`]. A larger one is cut into the fewest tiles whose working
+    /// sets are at most `tile.working_cells` a side ([`tile_spans`]); each is encoded from its
+    /// pixels plus `tile.halo_cells` cells of context on every side (clipped at the image's
+    /// border), and only its own cells are kept. Inside the halo
     /// every convolution sees the pixels the whole-image encoder sees; what differs is the
     /// group norm of taef2's mid blocks, whose statistics are the tile's rather than the
     /// image's, and receptive fields wider than the halo.
@@ -321,15 +353,13 @@ impl TinyAutoencoder {
         tile: EncodeTiles,
         mut pixels: impl FnMut((usize, usize), (usize, usize)) -> candle_core::Result<Tensor>,
     ) -> candle_core::Result<Tensor> {
-        let cells = tile.cells.max(1);
         let halo = tile.halo_cells;
         let mut rows = Vec::new();
-        for y0 in (0..lh).step_by(cells) {
-            let y1 = (y0 + cells).min(lh);
+        let columns = tile_spans(lw, tile.working_cells, halo);
+        for (y0, y1) in tile_spans(lh, tile.working_cells, halo) {
             let (a0, a1) = (y0.saturating_sub(halo), (y1 + halo).min(lh));
             let mut row = Vec::new();
-            for x0 in (0..lw).step_by(cells) {
-                let x1 = (x0 + cells).min(lw);
+            for &(x0, x1) in &columns {
                 let (b0, b1) = (x0.saturating_sub(halo), (x1 + halo).min(lw));
                 let z = self.encode(&pixels((a0, a1), (b0, b1))?)?;
                 row.push(
@@ -381,4 +411,50 @@ fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>>
         .map(|(k, t)| Ok((k, t.to_device(device)?.to_dtype(DType::F32)?)))
         .collect::<candle_core::Result<_>>()
         .map_err(bad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tile_spans;
+
+    /// Every layout covers the axis in order without gaps, keeps each working set inside the
+    /// limit, and uses the fewest tiles that can.
+    #[test]
+    fn tile_spans_cover_the_axis_with_the_fewest_tiles_that_fit() {
+        for halo in [0, 4, 16] {
+            for working in [2 * halo + 1, 40, 144] {
+                for len in 1..700 {
+                    let spans = tile_spans(len, working, halo);
+                    assert_eq!(spans[0].0, 0);
+                    assert_eq!(spans.last().map(|s| s.1), Some(len));
+                    for (a, b) in spans.iter().zip(spans.iter().skip(1)) {
+                        assert_eq!(a.1, b.0, "len {len}: a gap or an overlap");
+                    }
+                    for &(s, e) in &spans {
+                        assert!(e > s, "len {len}: an empty tile");
+                        let ws = (e + halo).min(len) - s.saturating_sub(halo);
+                        assert!(ws <= working, "len {len} working {working}: {ws}");
+                    }
+                    // One tile fewer cannot own the axis.
+                    let n = spans.len();
+                    if n > 1 {
+                        let fewer = if n == 2 {
+                            working
+                        } else {
+                            2 * (working - halo) + (n - 3) * (working - 2 * halo)
+                        };
+                        assert!(fewer < len, "len {len}: {n} tiles where fewer fit");
+                    }
+                }
+            }
+        }
+        // The default layout: a 2,048 px map in 2 x 2 tiles, a 4,096 px one in 5 x 5 of at
+        // most 1,024 px working sets.
+        assert_eq!(tile_spans(256, 144, 16), vec![(0, 128), (128, 256)]);
+        let big = tile_spans(512, 144, 16);
+        assert_eq!(big.len(), 5);
+        assert!(big
+            .iter()
+            .all(|&(s, e)| (e + 16).min(512) - s.saturating_sub(16) <= 128));
+    }
 }

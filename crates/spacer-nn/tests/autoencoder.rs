@@ -393,10 +393,11 @@ fn tiled_encoding_is_whole_below_the_threshold_and_close_above_it() {
         .to_vec1()
         .expect("tiled values");
     assert!(a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()));
-    // Forced into 8-cell tiles with an 8-cell halo: the same shape, and close to the whole.
+    // Forced into 2 x 2 tiles (working sets of 20 cells with an 8-cell halo): the same shape,
+    // and close to the whole.
     let small = spacer_nn::EncodeTiles {
         whole_cells: 4,
-        cells: 8,
+        working_cells: 20,
         halo_cells: 8,
     };
     let tiled = vae.encode_tiled(&x, small).expect("tiled");
@@ -418,4 +419,5 @@ fn tiled_encoding_is_whole_below_the_threshold_and_close_above_it() {
         mean < 0.1 * spread,
         "tiled latents differ by {mean} on average (latents average {spread})"
     );
+    assert!(mean > 0.0, "the forced tiles were not used");
 }
