@@ -54,7 +54,7 @@ pub(crate) fn run(args: Args) -> Result<()> {
     }
 }
 
-pub(crate) fn rayon_threads() -> usize {
+fn rayon_threads() -> usize {
     std::env::var("RAYON_NUM_THREADS")
         .ok()
         .and_then(|v| v.parse().ok())

@@ -302,7 +302,7 @@ fn measure_torch(side: usize, dtype: &str, a: &InferArgs) -> Result<Vec<serde_js
             .arg(&script)
             .arg("--vae-dir")
             .arg(vae_dir)
-            .args(["--threads", &crate::bench::rayon_threads().to_string()])
+            .args(["--threads", &threads().to_string()])
             .args(["--encoder-side", &side.to_string(), "--dtype", dtype])
             .output()
             .with_context(|| format!("cannot run {}", script.display()))?;
@@ -325,6 +325,14 @@ fn measure_torch(side: usize, dtype: &str, a: &InferArgs) -> Result<Vec<serde_js
         out.push(serde_json::from_str(line).context("bench_torch.py JSON")?);
     }
     Ok(out)
+}
+
+/// The threads every measurement runs on: `RAYON_NUM_THREADS`, else the machine's.
+fn threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
 /// The `--precision` value that selects `p` whatever the machine.
@@ -367,11 +375,7 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
     if a.sides.iter().any(|&s| s < 64 || s % 8 != 0) {
         bail!("--sides must be multiples of 8, at least 64");
     }
-    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| {
-        std::thread::available_parallelism()
-            .map_or(1, |n| n.get())
-            .to_string()
-    });
+    let threads = threads();
     let precision = precision_name(a.precision.resolve());
     let mut md = format!(
         "`cargo xtask bench infer` ({threads} threads, frozen autoencoder in {precision}, \
