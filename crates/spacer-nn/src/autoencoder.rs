@@ -321,7 +321,7 @@ impl TinyAutoencoder {
     ///
     /// An image whose latent grid is at most `tile.whole_cells` a side is encoded whole,
     /// bit-identical to [`Self::encode`]. A larger one is cut into the fewest tiles whose working
-    /// sets are at most `tile.working_cells` a side ([`tile_spans`]); each is encoded from its
+    /// sets are at most `tile.working_cells` a side, balanced; each is encoded from its
     /// pixels plus `tile.halo_cells` cells of context on every side (clipped at the image's
     /// border), and only its own cells are kept. Inside the halo
     /// every convolution sees the pixels the whole-image encoder sees; what differs is the
