@@ -425,12 +425,31 @@ impl EmbeddedFeatures<'_> {
         if width == 0 || y1 <= y0 {
             return data;
         }
+        #[cfg(target_arch = "x86_64")]
+        let simd = std::arch::is_x86_feature_detected!("avx512f");
         data.par_chunks_mut(width * out)
             .enumerate()
-            .for_each(|(row, buf)| self.fill_row(buf, y0 + row));
+            .for_each(|(row, buf)| {
+                #[cfg(target_arch = "x86_64")]
+                if simd {
+                    // SAFETY: the CPU has AVX-512F (checked above).
+                    unsafe { self.fill_row_avx512(buf, y0 + row) };
+                    return;
+                }
+                self.fill_row(buf, y0 + row)
+            });
         data
     }
 
+    /// [`Self::fill_row`] compiled for AVX-512: its loops are elementwise, so the wider vectors
+    /// give the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn fill_row_avx512(&self, data: &mut [f32], y: usize) {
+        self.fill_row(data, y)
+    }
+
+    #[inline(always)]
     fn fill_row(&self, data: &mut [f32], y: usize) {
         let f = self.feats;
         let out = self.out;
