@@ -343,6 +343,34 @@ pub(super) fn gemm_bf16_words(
     rows: usize,
     a: &[u32],
     b: &PackedBf16,
+    store: impl FnMut(usize, &[f32]),
+) {
+    // SAFETY: no block reads anywhere but `a`.
+    unsafe { gemm_bf16_direct(rows, a, b, None, store) }
+}
+
+/// Whether the products may read some of their left operand straight from memory
+/// ([`gemm_bf16_direct`]): only the AMX kernel can.
+pub(super) fn direct_operands() -> bool {
+    bf16_supported() && amx_enabled()
+}
+
+/// Left-operand blocks read in place: `(at, stride)`, where `at(r0, q)` is `Some(first row)`
+/// for each chunk `q` (pairs `16 q ..+ 16`) of a 32-row block `r0` read in place, whose 32 rows
+/// are `stride` bytes apart, and `None` for a block read from `a`.
+pub(super) type Direct<'a> = (&'a dyn Fn(usize, usize) -> Option<*const u32>, usize);
+
+/// [`gemm_bf16_words`], with the 32-row blocks `direct` names read in place rather than from
+/// `a` (their rows of `a` are never read). Only where [`direct_operands`] holds.
+///
+/// # Safety
+/// For every block `direct` names and every chunk of it, the 32 rows from `at(r0, q)`,
+/// `stride` bytes apart, must each be 64 readable bytes (16 words).
+pub(super) unsafe fn gemm_bf16_direct(
+    rows: usize,
+    a: &[u32],
+    b: &PackedBf16,
+    direct: Option<Direct>,
     mut store: impl FnMut(usize, &[f32]),
 ) {
     assert!(bf16_supported(), "gemm_bf16 needs AVX-512 BF16");
@@ -365,10 +393,22 @@ pub(super) fn gemm_bf16_words(
         // and `c` holds `rows_pad` rows of `n_pad` floats: the kernels read and write only
         // inside these (see `avx512::panels` and `amx::panels`).
         unsafe {
-            if amx_enabled() {
-                amx::panels(a, pairs, rows_pad, b, c);
-            } else {
-                avx512::panels(a, pairs, rows_pad, b, c);
+            match direct {
+                Some((at, stride)) if amx_enabled() => {
+                    // SAFETY: in-place blocks by the caller's contract, the others inside `a`.
+                    let lda = pairs * 4;
+                    amx::panels_at(pairs, rows_pad, b, c, |r0, j| match at(r0, j / 16) {
+                        Some(p) => (p, p.cast::<u8>().add(16 * stride).cast(), stride),
+                        None => (
+                            a[r0 * pairs + j..].as_ptr(),
+                            a[(r0 + 16) * pairs + j..].as_ptr(),
+                            lda,
+                        ),
+                    });
+                }
+                Some(_) => panic!("gemm_bf16_direct: in-place operands need AMX"),
+                None if amx_enabled() => amx::panels(a, pairs, rows_pad, b, c),
+                None => avx512::panels(a, pairs, rows_pad, b, c),
             }
         };
         for r in 0..rows {
@@ -552,27 +592,54 @@ mod amx {
         b: &PackedBf16,
         c: &mut [f32],
     ) {
+        debug_assert!(a.len() >= rows_pad * pairs);
+        let lda = pairs * 4;
+        // SAFETY: forwarded; each block's rows lie inside `a` (rows_pad x pairs words).
+        unsafe {
+            panels_at(pairs, rows_pad, b, c, |r0, j| {
+                (
+                    a[r0 * pairs + j..].as_ptr(),
+                    a[(r0 + 16) * pairs + j..].as_ptr(),
+                    lda,
+                )
+            })
+        }
+    }
+
+    /// [`panels`] with each 32-row block's left operand wherever `at(r0, j)` says: the first
+    /// words of pair `j` (a multiple of 16) of rows `r0` and `r0 + 16`, and the bytes between
+    /// consecutive rows (`pairs * 4` for a row-major matrix; a convolution reading its input
+    /// directly passes pixels `c_in * 2` bytes apart).
+    ///
+    /// # Safety
+    /// As [`panels`], with `a` replaced by: for every block `r0` (a multiple of 32 below
+    /// `rows_pad`) and `j` (a multiple of 16 below `pairs`), both pointers of `at(r0, j)` valid
+    /// for 16 reads of 64 bytes, the returned stride apart.
+    pub(super) unsafe fn panels_at(
+        pairs: usize,
+        rows_pad: usize,
+        b: &PackedBf16,
+        c: &mut [f32],
+        at: impl Fn(usize, usize) -> (*const u32, *const u32, usize),
+    ) {
         debug_assert!(
             rows_pad.is_multiple_of(ROW_PAD) && pairs.is_multiple_of(16) && pairs == b.pairs
         );
-        debug_assert!(a.len() >= rows_pad * pairs && c.len() >= rows_pad * b.n_pad);
+        debug_assert!(c.len() >= rows_pad * b.n_pad);
         // SAFETY: CONFIG is a valid 64-byte palette-1 configuration; loading it only sets this
         // thread's tile shapes.
         unsafe { asm!("ldtilecfg [{0}]", in(reg) &CONFIG, options(nostack, readonly)) };
-        let lda = pairs * 4;
         let ldc = b.n_pad * 4;
         let (mut c0, mut off) = (0, 0);
         while c0 < b.n_pad {
             let width = PANEL.min(b.n_pad - c0);
             let ldb = width * 4;
             for r0 in (0..rows_pad).step_by(ROW_PAD) {
-                let a0 = a[r0 * pairs..].as_ptr();
-                let a1 = a[(r0 + 16) * pairs..].as_ptr();
                 let cp = c[r0 * b.n_pad + c0..].as_mut_ptr();
                 let bp = b.words[off..].as_ptr();
                 // SAFETY (all tile loads and stores below): an A tile reads 16 rows of 64 bytes
-                // `lda` apart from row r0 or r0 + 16, word j (a multiple of 16), inside `a`'s
-                // rows_pad x pairs words; a B tile reads 16 panel rows of 64 bytes (16 words at
+                // `lda` apart from a pointer of `at(r0, j)`, valid by the caller's contract; a
+                // B tile reads 16 panel rows of 64 bytes (16 words at
                 // column 0 or 16 of a `width`-word row) from pair j, inside the panel's
                 // pairs x width words; a C tile writes 16 rows of 16 floats at column c0 or
                 // c0 + 16 < n_pad, `ldc` apart, from row r0 or r0 + 16 < rows_pad.
@@ -589,7 +656,7 @@ mod amx {
                         asm!("tilezero tmm0", "tilezero tmm2", options(nostack, nomem));
                     }
                     for j in (0..pairs).step_by(16) {
-                        let (pa0, pa1) = (a0.add(j), a1.add(j));
+                        let (pa0, pa1, lda) = at(r0, j);
                         let pb0 = bp.add(j * width);
                         if width == PANEL {
                             asm!(

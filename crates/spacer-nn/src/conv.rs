@@ -14,8 +14,9 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, S
 use rayon::prelude::*;
 
 use crate::bf16::{
-    as_halves, as_halves_mut, bf16_supported, frozen_precision, gemm_bf16_words, left_layout,
-    round_into, round_to_words, with_left_buffer, FrozenPrecision, PackedBf16,
+    as_halves, as_halves_mut, bf16_supported, direct_operands, frozen_precision, gemm_bf16_direct,
+    gemm_bf16_words, left_layout, round_into, round_to_words, with_left_buffer, FrozenPrecision,
+    PackedBf16,
 };
 use crate::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
 
@@ -249,14 +250,23 @@ fn forward_bf16(
     act: ConvOutput,
 ) -> Vec<f32> {
     let words = round_to_words(x);
-    match forward_rounded(&as_halves(&words)[..x.len()], g, packed, bias, act, false) {
+    match forward_rounded(
+        &as_halves(&words)[..x.len()],
+        g,
+        packed,
+        bias,
+        act,
+        false,
+        true,
+    ) {
         Bf16Out::F32(y) => y,
         Bf16Out::Rounded(_) => unreachable!("an f32 output was asked for"),
     }
 }
 
 /// [`forward_bf16`] of an input already rounded (`xh`, NHWC), its output rounded too with
-/// `rounded` when `c_out` is even (rows then start on a word), else f32.
+/// `rounded` when `c_out` is even (rows then start on a word), else f32. With `allow_in_place`
+/// the blocks that can read the input in place do ([`InPlace`]; the same bits).
 fn forward_rounded(
     xh: &[u16],
     g: &ConvGeom,
@@ -264,6 +274,7 @@ fn forward_rounded(
     bias: Option<&[f32]>,
     act: ConvOutput,
     rounded: bool,
+    allow_in_place: bool,
 ) -> Bf16Out {
     let co = g.c_out;
     assert_eq!(
@@ -273,14 +284,46 @@ fn forward_rounded(
     );
     let len = g.pixels() * co;
     // One tile: its im2col rows, the product, each row written by `put(row, values)`.
+    let in_place = allow_in_place && InPlace::of(g);
     let tile = |t: usize, rows: usize, put: &mut dyn FnMut(usize, &[f32])| {
         let (pairs, rows_pad) = left_layout(rows, packed);
+        let p0 = t * TILE;
+        let read_in_place =
+            |r0: usize| in_place && r0 + BLOCK <= rows && InPlace::block(g, p0 + r0);
         with_left_buffer(rows_pad * pairs, |a| {
             let halves = as_halves_mut(a);
             let row_len = 2 * pairs;
-            fill_cols(xh, g, t * TILE, rows, row_len, 0u16, halves);
-            halves[rows * row_len..].fill(0);
-            gemm_bf16_words(rows, a, packed, |r, src| put(r, src));
+            // The im2col rows of the blocks that cannot read the input in place.
+            for r0 in (0..rows_pad).step_by(BLOCK) {
+                if read_in_place(r0) {
+                    continue;
+                }
+                let n = rows.saturating_sub(r0).min(BLOCK);
+                fill_cols(
+                    xh,
+                    g,
+                    p0 + r0,
+                    n,
+                    row_len,
+                    0u16,
+                    &mut halves[r0 * row_len..],
+                );
+                halves[(r0 + n) * row_len..(r0 + BLOCK) * row_len].fill(0);
+            }
+            if !in_place {
+                gemm_bf16_words(rows, a, packed, |r, src| put(r, src));
+                return;
+            }
+            let at =
+                |r0: usize, q: usize| read_in_place(r0).then(|| InPlace::chunk(xh, g, p0 + r0, q));
+            // SAFETY: `InPlace::chunk` points at 32 interior pixels' channels `32 q ..+ 32` of
+            // one input row (`InPlace::block` holds), `c_in * 2` bytes apart: each row is 64
+            // bytes inside `xh`.
+            unsafe {
+                gemm_bf16_direct(rows, a, packed, Some((&at, g.c_in * 2)), |r, src| {
+                    put(r, src)
+                })
+            };
         });
     };
     if rounded && co.is_multiple_of(2) {
@@ -321,6 +364,45 @@ fn forward_rounded(
     // rows to the closure above, which writes all `co` values of each.
     unsafe { out.set_len(len) };
     Bf16Out::F32(out)
+}
+
+/// Rows of the products' left-operand blocks (two AMX tiles of 16).
+const BLOCK: usize = 32;
+
+/// A 3 x 3, stride 1, pad 1 convolution whose input channels are a multiple of 32 reads the
+/// left operand of a block of 32 output pixels straight from its rounded input, with no im2col
+/// copy, when the 32 pixels lie in one output row and away from the image's border: the rows of
+/// chunk `q` (32 values of depth, inside one tap since `32 | c_in`) are then 32 consecutive input
+/// pixels, `c_in` values apart. The products and their order are those of the im2col path.
+struct InPlace;
+
+impl InPlace {
+    /// Whether convolutions of geometry `g` can read blocks in place (on this CPU).
+    fn of(g: &ConvGeom) -> bool {
+        direct_operands()
+            && g.k == 3
+            && g.stride == 1
+            && g.pad == 1
+            && g.c_in.is_multiple_of(32)
+            && g.ow >= BLOCK + 2
+            && g.oh >= 3
+    }
+
+    /// Whether the block of output pixels `p ..+ 32` lies in one row, away from the border.
+    fn block(g: &ConvGeom, p: usize) -> bool {
+        let (oy, ox) = ((p / g.ow) % g.oh, p % g.ow);
+        ox >= 1 && ox + BLOCK < g.ow && oy >= 1 && oy + 1 < g.oh
+    }
+
+    /// The first row of chunk `q` of the block from output pixel `p`: input pixel
+    /// `(oy + ky - 1, ox + kx - 1)` of the chunk's tap, from its channel `32 q mod c_in`.
+    fn chunk(xh: &[u16], g: &ConvGeom, p: usize, q: usize) -> *const u32 {
+        let (b, oy, ox) = (p / (g.oh * g.ow), (p / g.ow) % g.oh, p % g.ow);
+        let (tap, ch) = ((BLOCK * q) / g.c_in, (BLOCK * q) % g.c_in);
+        let (ky, kx) = (tap / 3, tap % 3);
+        let pixel = (b * g.h + oy + ky - 1) * g.w + ox + kx - 1;
+        xh[pixel * g.c_in + ch..].as_ptr().cast()
+    }
 }
 
 /// Writes one output row: `act(bias + product)` (the sum the f32 path forms by accumulating
@@ -609,7 +691,7 @@ impl FrozenConv {
                 xh.len()
             )
         }
-        let y = forward_rounded(xh, &g, packed, self.0.bias.as_deref(), act, rounded);
+        let y = forward_rounded(xh, &g, packed, self.0.bias.as_deref(), act, rounded, true);
         Ok((y, g.out_dims()))
     }
 
@@ -757,5 +839,54 @@ impl CustomOp3 for TrainConv {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, db) = self.grads(x, wk, grad)?;
         Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Blocks read in place give the bits of the im2col path: every geometry the in-place path
+    /// takes (with a border, partial tiles, two images), with and without a bias, both outputs.
+    #[test]
+    fn blocks_read_in_place_give_the_bits_of_im2col() {
+        if !direct_operands() {
+            eprintln!("no AMX tiles: the in-place path does not run here");
+            return;
+        }
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        for (n, h, w, ci, co) in [(1, 5, 34, 32, 16), (2, 9, 70, 64, 64), (1, 40, 37, 64, 48)] {
+            let g = ConvGeom::new(&[n, h, w, ci], co, 3, 1, 1).expect("geometry");
+            assert!(InPlace::of(&g));
+            let x: Vec<f32> = (0..n * h * w * ci).map(|_| next()).collect();
+            let wk: Vec<f32> = (0..9 * ci * co).map(|_| next() * 0.2).collect();
+            let bias: Vec<f32> = (0..co).map(|_| next()).collect();
+            let packed = PackedBf16::new(&wk, 9 * ci, co);
+            let words = round_to_words(&x);
+            let xh = &as_halves(&words)[..x.len()];
+            for b in [None, Some(bias.as_slice())] {
+                for rounded in [false, true] {
+                    let run = |allow| match forward_rounded(
+                        xh,
+                        &g,
+                        &packed,
+                        b,
+                        ConvOutput::Relu,
+                        rounded,
+                        allow,
+                    ) {
+                        Bf16Out::F32(v) => v.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                        Bf16Out::Rounded(v) => v,
+                    };
+                    assert_eq!(run(true), run(false), "{n}x{h}x{w}x{ci} -> {co}");
+                }
+            }
+        }
     }
 }
