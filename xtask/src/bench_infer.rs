@@ -287,15 +287,26 @@ fn measure(workload: Workload, side: usize, a: &InferArgs) -> Result<Vec<serde_j
     Ok(out)
 }
 
-/// PyTorch's taef2 encoder on the whole image at `side` in `dtype` (`float32` or `bf16`), in
-/// `reps` fresh processes of scripts/bench_torch.sh: the parsed JSON lines.
-fn measure_torch(side: usize, dtype: &str, a: &InferArgs) -> Result<Vec<serde_json::Value>> {
-    let script = crate::project_root().join("scripts").join("bench_torch.sh");
+/// The folder of the taef2 weights, for PyTorch to load the same encoder.
+fn torch_vae_dir(a: &InferArgs) -> Result<PathBuf> {
     let weights = VaeWeights::resolve(a.vae.as_deref())?;
-    let vae_dir = weights
+    let dir = weights
         .encoder()
         .parent()
         .context("the encoder's weights have no directory")?;
+    Ok(dir.to_path_buf())
+}
+
+/// PyTorch's taef2 encoder (weights from `vae_dir`) on the whole image at `side` in `dtype`
+/// (`float32` or `bf16`), in `reps` fresh processes of scripts/bench_torch.sh: the parsed JSON
+/// lines.
+fn measure_torch(
+    side: usize,
+    dtype: &str,
+    vae_dir: &Path,
+    a: &InferArgs,
+) -> Result<Vec<serde_json::Value>> {
+    let script = crate::project_root().join("scripts").join("bench_torch.sh");
     let mut out = Vec::new();
     for _ in 0..a.reps.max(1) {
         let o = Command::new("bash")
@@ -390,7 +401,18 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
     );
     // PyTorch f32 encoder seconds and the default pipeline's, per side, for the ratio lines.
     let (mut torch_f32, mut default_secs) = (Vec::new(), Vec::new());
-    let mut torch_failed = false;
+    // Resolved once; `None` once PyTorch is skipped or has failed.
+    let mut torch_vae = if a.skip_torch {
+        None
+    } else {
+        match torch_vae_dir(&a) {
+            Ok(d) => Some(d),
+            Err(e) => {
+                eprintln!("  no PyTorch rows: {e:#}");
+                None
+            }
+        }
+    };
     for &side in &a.sides {
         for w in Workload::TIMED {
             let runs = if w == Workload::EncoderWhole && side > a.whole_max {
@@ -409,12 +431,12 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
                 kept.push_str(&format!("| {side} | {:.1} |\n", field(r, "kept_mib")));
             }
         }
-        if !torch_failed && !a.skip_torch && side <= a.whole_max {
+        if let (Some(vae_dir), true) = (torch_vae.clone(), side <= a.whole_max) {
             for (dtype, name) in [
                 ("float32", "pytorch-encoder-f32"),
                 ("bf16", "pytorch-encoder-bf16"),
             ] {
-                match measure_torch(side, dtype, &a) {
+                match measure_torch(side, dtype, &vae_dir, &a) {
                     Ok(r) => {
                         let (secs, per_mp, peak) = cells(&Some(r.clone()), side);
                         let row = format!("| {side} | {name} | {secs} | {per_mp} | {peak} |\n");
@@ -426,7 +448,7 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
                     }
                     Err(e) => {
                         eprintln!("  no PyTorch rows: {e:#}");
-                        torch_failed = true;
+                        torch_vae = None;
                         break;
                     }
                 }
