@@ -256,6 +256,7 @@ pub(crate) fn normalised(mut v: Vec<f32>) -> Vec<f32> {
 }
 
 /// Latents `(1, h, w, c)` copied to a row-major `h x w x c` buffer.
+#[derive(Clone)]
 pub(crate) struct LatentGrid {
     pub(crate) w: usize,
     pub(crate) h: usize,
@@ -294,6 +295,31 @@ impl LatentGrid {
             )));
         }
         Ok(grid)
+    }
+
+    /// The grid mirrored left-right: each row's cells in reverse order.
+    pub(crate) fn flip_columns(&mut self) {
+        let (w, c) = (self.w, self.c);
+        for row in self.data.chunks_exact_mut(w * c) {
+            for x in 0..w / 2 {
+                let (a, b) = row.split_at_mut((w - 1 - x) * c);
+                a[x * c..(x + 1) * c].swap_with_slice(&mut b[..c]);
+            }
+        }
+    }
+
+    /// Each value replaced by its mean with `other`'s, a grid of the same shape.
+    pub(crate) fn average_with(&mut self, other: &Self) -> Result<()> {
+        if (self.w, self.h, self.c) != (other.w, other.h, other.c) {
+            return Err(Error::Input(format!(
+                "cannot average latents of {}x{}x{} with {}x{}x{}",
+                self.w, self.h, self.c, other.w, other.h, other.c
+            )));
+        }
+        for (a, b) in self.data.iter_mut().zip(&other.data) {
+            *a = 0.5 * (*a + b);
+        }
+        Ok(())
     }
 
     pub(crate) fn cell(&self, idx: usize) -> &[f32] {
@@ -428,6 +454,42 @@ pub fn upsample_latent_grid(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_flipped_grid_reverses_each_row_of_cells_and_averages_cell_by_cell() {
+        // 3 x 2 cells of 2 channels: cell (x, y) holds (10 y + x, -(10 y + x)).
+        let data: Vec<f32> = (0..2)
+            .flat_map(|y| (0..3).flat_map(move |x| [(10 * y + x) as f32, -((10 * y + x) as f32)]))
+            .collect();
+        let grid = LatentGrid {
+            w: 3,
+            h: 2,
+            c: 2,
+            data,
+        };
+        let mut flipped = grid.clone();
+        flipped.flip_columns();
+        assert_eq!(flipped.cell(0), &[2.0, -2.0]);
+        assert_eq!(flipped.cell(1), &[1.0, -1.0]);
+        assert_eq!(flipped.cell(5), &[10.0, -10.0]);
+        let mut mean = grid.clone();
+        mean.average_with(&flipped).expect("same shape");
+        // Each row's mean with its reverse is its middle cell everywhere.
+        assert!(mean
+            .data
+            .chunks_exact(6)
+            .all(|row| row[0..2] == row[2..4] && row[2..4] == row[4..6]));
+        flipped.flip_columns();
+        assert_eq!(flipped.data, grid.data);
+        let other = LatentGrid {
+            w: 2,
+            h: 3,
+            c: 2,
+            data: vec![0.0; 12],
+        };
+        let err = mean.average_with(&other).expect_err("shapes differ");
+        assert!(err.to_string().contains("3x2x2 with 2x3x2"), "{err}");
+    }
 
     #[test]
     fn bilinear_keeps_constant_and_interpolates() {

@@ -4,7 +4,7 @@
 
 use image::RgbImage;
 use proptest::prelude::*;
-use spacer_model::{AnchorNet, Costmap};
+use spacer_model::{AnchorNet, Costmap, MirrorAverage};
 use spacer_prefs::{BradleyTerry, Patch, PreferenceContext, ScaledPreference};
 
 use crate::fixtures::{vae, workspace_root};
@@ -125,47 +125,76 @@ fn mirror_costs(c: &Costmap) -> Vec<f32> {
         .collect()
 }
 
+/// The largest difference between `net`'s costmap of the mirrored scene and its mirrored
+/// costmap of the scene.
+fn asymmetry(net: &AnchorNet, index: u64) -> f32 {
+    let vae = vae();
+    let bt = BradleyTerry::default();
+    let scene = held_out_scene(index);
+    let (w, _) = scene.image.dimensions();
+    let flipped: RgbImage = image::imageops::flip_horizontal(&scene.image);
+    let a = net
+        .costmap(&vae, &scene.image, &scene.context, &bt)
+        .expect("costmap");
+    let b = net
+        .costmap(&vae, &flipped, &mirrored(&scene.context, w), &bt)
+        .expect("mirrored costmap");
+    mirror_costs(&a)
+        .iter()
+        .zip(b.costs())
+        .map(|(p, q)| (p - q).abs())
+        .fold(0f32, f32::max)
+}
+
+/// The shipped metric with the mirror's size limit and kind set.
+fn with_mirror(net: &AnchorNet, limit: u64, average: MirrorAverage) -> AnchorNet {
+    let mut cfg = net.config().clone();
+    cfg.mirror_max_pixels = limit;
+    cfg.mirror_average = average;
+    AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts")
+}
+
 #[test]
 fn the_default_gives_a_mirrored_image_the_mirrored_costmap() {
     let net = shipped();
+    let cfg = net.config();
     assert!(
-        net.config().mirror_max_pixels > 0,
+        cfg.mirror_max_pixels > 0,
         "the shipped default averages over the mirror"
     );
-    let vae = vae();
-    let bt = BradleyTerry::default();
+    // Either mirror makes the costmap symmetric. The assignments' averages two assignments,
+    // the same numbers in either order, up to the order in which the box means and the
+    // edge-aware smoothing sum their windows. The latents' averages two encodings, which on a
+    // scene of whole cells are the same cells in either order at the image's own scale; at
+    // the extra scales the resizing of the mirrored image can round a few pixels the other
+    // way, which moves a few costs by a little under 1e-3 (against about 0.4 unmirrored).
+    let latent_bound = 2e-3;
+    let variants = [
+        ("shipped", net.clone(), latent_bound),
+        (
+            "assignment",
+            with_mirror(&net, u64::MAX, MirrorAverage::Assignment),
+            1e-4,
+        ),
+        (
+            "latents",
+            with_mirror(&net, u64::MAX, MirrorAverage::Latents),
+            latent_bound,
+        ),
+    ];
     for index in [3u64, 17] {
-        let scene = held_out_scene(index);
-        let (w, _) = scene.image.dimensions();
-        let flipped: RgbImage = image::imageops::flip_horizontal(&scene.image);
-        // How far `net`'s costmap of the mirrored scene is from the mirrored costmap.
-        let asymmetry = |net: &AnchorNet| {
-            let a = net
-                .costmap(&vae, &scene.image, &scene.context, &bt)
-                .expect("costmap");
-            let b = net
-                .costmap(&vae, &flipped, &mirrored(&scene.context, w), &bt)
-                .expect("mirrored costmap");
-            mirror_costs(&a)
-                .iter()
-                .zip(b.costs())
-                .map(|(p, q)| (p - q).abs())
-                .fold(0f32, f32::max)
-        };
-        // The two assignments are the same numbers in either order; only the edge-aware
-        // smoothing sums its window in the other direction.
-        let worst = asymmetry(&net);
+        for (name, n, bound) in &variants {
+            let worst = asymmetry(n, index);
+
+            assert!(
+                worst < *bound,
+                "scene {index}, {name} mirror: mirrored costmaps differ by {worst}"
+            );
+        }
+        // Without a mirror the encoder breaks the symmetry.
+        let worst = asymmetry(&with_mirror(&net, 0, MirrorAverage::Latents), index);
         assert!(
-            worst < 1e-4,
-            "scene {index}: mirrored costmaps differ by {worst}"
-        );
-        // Without the mirror average the encoder breaks the symmetry.
-        let mut cfg = net.config().clone();
-        cfg.mirror_max_pixels = 0;
-        let plain = AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts");
-        let worst = asymmetry(&plain);
-        assert!(
-            worst > 1e-3,
+            worst > 0.1,
             "scene {index}: unmirrored costmaps agree to {worst}"
         );
     }
@@ -179,20 +208,26 @@ fn an_image_above_the_mirror_limit_is_costed_unmirrored() {
     let scene = held_out_scene(5);
     let (w, h) = scene.image.dimensions();
     let pixels = u64::from(w) * u64::from(h);
-    let with_limit = |limit: u64| {
-        let mut cfg = net.config().clone();
-        cfg.mirror_max_pixels = limit;
-        AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts")
-    };
-    let (at, below, off) = (with_limit(pixels), with_limit(pixels - 1), with_limit(0));
-    let prepared = |n: &AnchorNet| n.prepare(&vae, &scene.image).expect("prepare");
-    // The mirror keeps the mirrored image's features too.
-    assert!(prepared(&at).bytes() > prepared(&below).bytes());
-    let costs = |n: &AnchorNet| {
-        n.costmap(&vae, &scene.image, &scene.context, &bt)
-            .expect("costmap")
-            .into_costs()
-    };
-    assert_eq!(costs(&below), costs(&off));
-    assert_ne!(costs(&at), costs(&off));
+    for average in [MirrorAverage::Assignment, MirrorAverage::Latents] {
+        let (at, below, off) = (
+            with_mirror(&net, pixels, average),
+            with_mirror(&net, pixels - 1, average),
+            with_mirror(&net, 0, average),
+        );
+        let prepared = |n: &AnchorNet| n.prepare(&vae, &scene.image).expect("prepare");
+        let (mirrored, plain) = (prepared(&at).bytes(), prepared(&below).bytes());
+        match average {
+            // The assignments' mirror keeps the mirrored image's features too.
+            MirrorAverage::Assignment => assert!(mirrored > plain, "{mirrored} <= {plain}"),
+            // The latents' mirror keeps one set of cells.
+            MirrorAverage::Latents => assert_eq!(mirrored, plain),
+        }
+        let costs = |n: &AnchorNet| {
+            n.costmap(&vae, &scene.image, &scene.context, &bt)
+                .expect("costmap")
+                .into_costs()
+        };
+        assert_eq!(costs(&below), costs(&off), "{average:?}");
+        assert_ne!(costs(&at), costs(&off), "{average:?}");
+    }
 }

@@ -201,6 +201,23 @@ fn a_prepared_image_refuses_what_does_not_fit_it() {
         .costmap_prepared(&vae, &prepared, &context(64, 48, 0.5), &bt)
         .expect_err("other mirroring");
     assert!(err.to_string().contains("mirroring"), "{err}");
+    // Nor one that averages something else over the mirror.
+    let mut cfg = net.config().clone();
+    cfg.mirror_max_pixels = u64::MAX;
+    let with_average = |average| {
+        let mut c = cfg.clone();
+        c.mirror_average = average;
+        AnchorNet::from_parts(c, net.metric().clone()).expect("parts")
+    };
+    let (latents, assignment) = (
+        with_average(spacer_model::MirrorAverage::Latents),
+        with_average(spacer_model::MirrorAverage::Assignment),
+    );
+    let by_latents = latents.prepare(&vae, &small).expect("prepare");
+    let err = assignment
+        .costmap_prepared(&vae, &by_latents, &context(64, 48, 0.5), &bt)
+        .expect_err("the other mirror");
+    assert!(err.to_string().contains("mirroring"), "{err}");
     // The paper network's preparation is for an image of its size only.
     let model = Spacer::load(
         workspace_root().join("data/checkpoints/spacer-default"),

@@ -2,8 +2,9 @@
 //!
 //! The metric is learned on synthetic scenes, and one metric cannot serve every survey equally:
 //! aerial tiles are told apart mostly by colour, off-road frames mostly by texture (the
-//! latents). These multipliers re-balance the two blocks at inference without retraining; the
-//! shipped values were chosen on the validation images.
+//! latents). These multipliers re-balance the two blocks at inference without retraining. With
+//! the latents averaged over the mirror (the shipped default) the validation images are best
+//! served by the metric as trained, so the shipped checkpoint sets none (`docs/MODEL.md`).
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -23,12 +24,6 @@ pub struct BlockWeights {
 }
 
 impl BlockWeights {
-    /// The shipped setting, chosen on the validation images (see `docs/MODEL.md`).
-    pub const RECOMMENDED: Self = Self {
-        latent: 1.2,
-        colour: 1.0,
-    };
-
     /// Whether both multipliers are finite and in (0, 10].
     pub fn is_valid(&self) -> bool {
         [self.latent, self.colour]

@@ -140,24 +140,33 @@ pub(crate) fn latent_centre(grid: &LatentGrid) -> Vec<f32> {
 }
 
 /// The features of an image whose own-scale latents are known: the extra scales of `cfg` are
-/// encoded with `vae`. Each latent block is centred on `centres` (one per block, e.g. those of
-/// the image a patch file belongs to) or, without them, on the block's own mean cell; the
-/// centres used are returned.
+/// encoded with `vae`. With `mirror`, every latent block is the mean of the image's encoding
+/// and its left-right mirror's, mirrored back. Each latent block is centred on `centres` (one
+/// per block, e.g. those of the image a patch file belongs to) or, without them, on the block's
+/// own mean cell; the centres used are returned.
 pub(crate) fn describe(
     vae: &TinyAutoencoder,
     image: &RgbImage,
     latents: &Tensor,
     cfg: &FeatureConfig,
     centres: Option<&[Vec<f32>]>,
+    mirror: bool,
 ) -> Result<(PixelFeatures, Vec<Vec<f32>>)> {
-    let mut grids = vec![(LatentGrid::from_tensor(latents)?, OWN_STRIDE_PX)];
+    let mut own = LatentGrid::from_tensor(latents)?;
+    if mirror {
+        own.average_with(&mirrored_back(vae, image)?)?;
+    }
+    let mut grids = vec![(own, OWN_STRIDE_PX)];
     for &scale in &cfg.extra_latent_scales {
         let w = ((image.width() as f32 * scale).round() as u32).max(LATENT_STRIDE as u32);
         let h = ((image.height() as f32 * scale).round() as u32).max(LATENT_STRIDE as u32);
         let resized = image::imageops::resize(image, w, h, image::imageops::FilterType::Triangle);
-        let z = encode_image(vae, &resized)?;
+        let mut grid = LatentGrid::from_tensor(&encode_image(vae, &resized)?)?;
+        if mirror {
+            grid.average_with(&mirrored_back(vae, &resized)?)?;
+        }
         let stride = OWN_STRIDE_PX * image.width() as f32 / w as f32;
-        grids.push((LatentGrid::from_tensor(&z)?, stride));
+        grids.push((grid, stride));
     }
     let centres: Vec<Vec<f32>> = match centres {
         Some(c) if c.len() == grids.len() => c.to_vec(),
@@ -181,6 +190,22 @@ pub(crate) fn describe(
         .collect();
     let feats = PixelFeatures::compute(image, &blocks, cfg)?;
     Ok((feats, centres))
+}
+
+/// The latents of `image`'s left-right mirror, mirrored back onto the cells of `image`'s own
+/// encoding. The image is first padded to whole cells the way [`encode_image`] pads it (the
+/// last column repeated), so that each mirrored cell covers exactly the pixels of the cell it
+/// lands on.
+fn mirrored_back(vae: &TinyAutoencoder, image: &RgbImage) -> Result<LatentGrid> {
+    let (w, h) = image.dimensions();
+    let padded_w = (w as usize).div_ceil(LATENT_STRIDE) * LATENT_STRIDE;
+    let mirrored = RgbImage::from_fn(padded_w as u32, h, |x, y| {
+        let src = (padded_w as u32 - 1 - x).min(w - 1);
+        *image.get_pixel(src, y)
+    });
+    let mut grid = LatentGrid::from_tensor(&encode_image(vae, &mirrored)?)?;
+    grid.flip_columns();
+    Ok(grid)
 }
 
 impl PixelFeatures {

@@ -13,7 +13,8 @@ mod smooth;
 pub use block_weights::BlockWeights;
 pub use features::{FeatureConfig, FeatureLayout, PixelFeatures};
 pub use net::{
-    AnchorConfig, AnchorNet, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+    AnchorConfig, AnchorNet, MirrorAverage, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION,
+    ANCHOR_WEIGHTS_FILE,
 };
 pub use prepared::AnchorPrepared;
 pub use sample::AnchorSample;

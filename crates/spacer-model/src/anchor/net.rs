@@ -35,7 +35,7 @@ pub const ANCHOR_CONFIG_FILE: &str = "anchor.json";
 /// edge-aware smoothing after it, nearly hard assignments err less than the trained ones.
 const RECOMMENDED_SHARPNESS: f32 = 4.0;
 /// The largest image averaged with its mirror by default: one whole-image encoder pass
-/// (1,024 x 1,024 pixels). Larger maps keep the large-map time and memory budget.
+/// (1,024 x 1,024 pixels). Larger maps keep the large-map time budget.
 const RECOMMENDED_MIRROR_MAX_PIXELS: u64 = 1 << 20;
 /// Name of the metric matrix in [`ANCHOR_WEIGHTS_FILE`].
 const METRIC_NAME: &str = "metric";
@@ -70,16 +70,34 @@ pub struct AnchorConfig {
     #[serde(default)]
     pub edge_smoothing: Option<EdgeSmoothing>,
     /// Test-time mirroring of images of at most this many pixels (0, and a config without
-    /// the field: none): the costmap is the mean of the image's assignment and its left-right
-    /// mirror's (mirrored back), before any smoothing. The encoder is not equivariant to the
-    /// mirror, so the two see different latents. It doubles the encoder's work and what a
-    /// prepared image keeps, so large maps are left unmirrored.
+    /// the field: none), in the way [`AnchorConfig::mirror_average`] says. The encoder is not
+    /// equivariant to the mirror, so the image and its mirror get different latents, which err
+    /// differently. It doubles the encoder's work, so large maps are left unmirrored.
     #[serde(default)]
     pub mirror_max_pixels: u64,
+    /// What is averaged over the mirror (a config without the field: the assignments, as
+    /// before the field existed; new configs: the latents).
+    #[serde(default)]
+    pub mirror_average: MirrorAverage,
     /// Inference-time multipliers of the metric's latent and colour blocks ([`BlockWeights`]);
     /// `None`, and a config without the field: the metric as trained. Training ignores them.
     #[serde(default)]
     pub block_weights: Option<BlockWeights>,
+}
+
+/// What [`AnchorConfig::mirror_max_pixels`] averages over an image and its left-right mirror.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MirrorAverage {
+    /// Every latent block is the mean of the image's encoding and its mirror's, mirrored back
+    /// onto the image's cells; the pixels are then assigned once. Chosen on `../shared/val`
+    /// (`docs/MODEL.md`).
+    Latents,
+    /// The costmap before smoothing is the mean of the image's assignment and its mirror's
+    /// (the mirror's features and patches mirrored), mirrored back: twice the assignment's
+    /// work and twice the features a prepared image keeps.
+    #[default]
+    Assignment,
 }
 
 fn default_sharpness() -> f32 {
@@ -102,7 +120,8 @@ impl Default for AnchorConfig {
             sharpness: RECOMMENDED_SHARPNESS,
             edge_smoothing: Some(EdgeSmoothing::RECOMMENDED),
             mirror_max_pixels: RECOMMENDED_MIRROR_MAX_PIXELS,
-            block_weights: Some(BlockWeights::RECOMMENDED),
+            mirror_average: MirrorAverage::Latents,
+            block_weights: None,
         }
     }
 }
@@ -345,12 +364,20 @@ impl AnchorNet {
                 grid.c, self.config.latent_dim
             )));
         }
-        let (features, centres) = describe(vae, image, latents, &self.config.features, None)?;
-        let mirror = if self.mirrors(width, height) {
+        let mirrored_latents = self.mirrors_latents(width, height);
+        let (features, centres) = describe(
+            vae,
+            image,
+            latents,
+            &self.config.features,
+            None,
+            mirrored_latents,
+        )?;
+        let mirror = if self.mirrors_assignment(width, height) {
             let mirrored = image::imageops::flip_horizontal(image);
             let latents = encode_image(vae, &mirrored)?;
             let (features, centres) =
-                describe(vae, &mirrored, &latents, &self.config.features, None)?;
+                describe(vae, &mirrored, &latents, &self.config.features, None, false)?;
             Some(Box::new(MirrorWork { features, centres }))
         } else {
             None
@@ -361,6 +388,7 @@ impl AnchorNet {
             height,
             features,
             centres,
+            mirrored_latents,
             mirror,
             image: image.clone(),
         })
@@ -384,7 +412,9 @@ impl AnchorNet {
                 "the image was prepared by an anchored model with other features; prepare it again with this one".into(),
             ));
         }
-        if self.mirrors(width, height) != prepared.mirror.is_some() {
+        if self.mirrors_assignment(width, height) != prepared.mirror.is_some()
+            || self.mirrors_latents(width, height) != prepared.mirrored_latents
+        {
             return Err(Error::Input(
                 "the image was prepared by an anchored model with another mirroring; prepare it again with this one".into(),
             ));
@@ -419,6 +449,7 @@ impl AnchorNet {
                 groups: &groups,
                 terrain_cost: &terrain_cost,
                 metric: &metric,
+                mirrored_latents: prepared.mirrored_latents,
             };
             self.assign(vae, feats, centres, &target, mirrored)
         };
@@ -462,10 +493,15 @@ impl AnchorNet {
             groups,
             terrain_cost,
             metric,
+            mirrored_latents,
         } = *target;
         let mut prototypes: Vec<f32> = Vec::new();
         for patch in patches {
-            prototypes.extend(self.patch_prototype(vae, feats, centres, patch, mirrored)?);
+            let look = PatchLook {
+                mirrored,
+                mirrored_latents,
+            };
+            prototypes.extend(self.patch_prototype(vae, feats, centres, patch, look)?);
         }
         let dim = feats.layout().dim();
         let (fw, fh) = (feats.width(), feats.height());
@@ -494,15 +530,25 @@ impl AnchorNet {
         u64::from(width) * u64::from(height) <= self.config.mirror_max_pixels
     }
 
+    /// Whether an image's latents are averaged with its mirror's.
+    fn mirrors_latents(&self, width: u32, height: u32) -> bool {
+        self.mirrors(width, height) && self.config.mirror_average == MirrorAverage::Latents
+    }
+
+    /// Whether an image's assignment is averaged with its mirror's.
+    fn mirrors_assignment(&self, width: u32, height: u32) -> bool {
+        self.mirrors(width, height) && self.config.mirror_average == MirrorAverage::Assignment
+    }
+
     /// A patch's prototype: its mean feature over its rectangle, or over a patch file (encoded
-    /// with `vae`, centred on this image's latent means; mirrored when `mirrored`).
+    /// with `vae`, centred on this image's latent means, seen as `look` says).
     fn patch_prototype(
         &self,
         vae: &TinyAutoencoder,
         feats: &PixelFeatures,
         centres: &[Vec<f32>],
         patch: &Patch,
-        mirrored: bool,
+        look: PatchLook,
     ) -> Result<Vec<f32>> {
         match patch {
             Patch::Rect {
@@ -516,11 +562,18 @@ impl AnchorNet {
             }
             Patch::File { path } => {
                 let mut img = read_rgb(path)?;
-                if mirrored {
+                if look.mirrored {
                     img = image::imageops::flip_horizontal(&img);
                 }
                 let latents = encode_image(vae, &img)?;
-                let (f, _) = describe(vae, &img, &latents, &self.config.features, Some(centres))?;
+                let (f, _) = describe(
+                    vae,
+                    &img,
+                    &latents,
+                    &self.config.features,
+                    Some(centres),
+                    look.mirrored_latents,
+                )?;
                 Ok(f.rect_mean(0, 0, f.width(), f.height()))
             }
         }
@@ -535,6 +588,16 @@ struct Assignment<'a> {
     groups: &'a TerrainGroups,
     terrain_cost: &'a [f32],
     metric: &'a Tensor,
+    /// Whether the image's latents are averaged with its mirror's (a patch file's are too).
+    mirrored_latents: bool,
+}
+
+/// How a patch file is seen: `mirrored` for the mirrored image's assignment, and with its
+/// latents averaged with its mirror's where the image's are.
+#[derive(Clone, Copy)]
+struct PatchLook {
+    mirrored: bool,
+    mirrored_latents: bool,
 }
 
 /// `patch` in the left-right mirror of an image `width` pixels wide.
@@ -717,13 +780,27 @@ mod tests {
         assert!(err.contains("block_weights"), "{err}");
         let mut json = serde_json::to_value(AnchorConfig::default()).expect("json");
         let fields = json.as_object_mut().expect("object");
-        for f in ["block_weights", "mirror_max_pixels", "sharpness"] {
+        for f in [
+            "block_weights",
+            "mirror_max_pixels",
+            "mirror_average",
+            "sharpness",
+        ] {
             fields.remove(f);
         }
         let old: AnchorConfig = serde_json::from_value(json).expect("an older config");
         assert_eq!(
-            (old.block_weights, old.mirror_max_pixels, old.sharpness),
-            (None, 0, 1.0)
+            (
+                old.block_weights,
+                old.mirror_max_pixels,
+                old.mirror_average,
+                old.sharpness
+            ),
+            (None, 0, MirrorAverage::Assignment, 1.0)
+        );
+        assert_eq!(
+            AnchorConfig::default().mirror_average,
+            MirrorAverage::Latents
         );
     }
 

@@ -23,7 +23,9 @@ pub struct AnchorPrepared {
     pub(super) features: PixelFeatures,
     /// The origin each latent block is centred on (file patches are centred on them too).
     pub(super) centres: Vec<Vec<f32>>,
-    /// The mirrored image's features, when the model averages over the mirror.
+    /// Whether the latent cells are the mean of the image's and its mirror's.
+    pub(super) mirrored_latents: bool,
+    /// The mirrored image's features, when the model averages its assignments over the mirror.
     pub(super) mirror: Option<Box<MirrorWork>>,
     /// The image itself, which guides the edge-aware smoothing.
     pub(super) image: RgbImage,

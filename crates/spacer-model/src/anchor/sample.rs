@@ -56,7 +56,7 @@ impl AnchorSample {
         }
         let latents = encode_image(vae, image)?;
         LatentGrid::covering(&latents, image.dimensions())?;
-        let (feats, _) = describe(vae, image, &latents, features, None)?;
+        let (feats, _) = describe(vae, image, &latents, features, None, false)?;
         let nodes = ContextNodes::of(context);
         let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
         let unit = unit_costs(&estimate.terrains, &estimate.costs);
