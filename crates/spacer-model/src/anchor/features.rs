@@ -197,15 +197,20 @@ pub(crate) fn describe(
 /// last column repeated), so that each mirrored cell covers exactly the pixels of the cell it
 /// lands on.
 fn mirrored_back(vae: &TinyAutoencoder, image: &RgbImage) -> Result<LatentGrid> {
-    let (w, h) = image.dimensions();
-    let padded_w = (w as usize).div_ceil(LATENT_STRIDE) * LATENT_STRIDE;
-    let mirrored = RgbImage::from_fn(padded_w as u32, h, |x, y| {
-        let src = (padded_w as u32 - 1 - x).min(w - 1);
-        *image.get_pixel(src, y)
-    });
-    let mut grid = LatentGrid::from_tensor(&encode_image(vae, &mirrored)?)?;
+    let mut grid = LatentGrid::from_tensor(&encode_image(vae, &padded_mirror(image))?)?;
     grid.flip_columns();
     Ok(grid)
+}
+
+/// The left-right mirror of `image` padded to whole cells the way [`encode_image`] pads it:
+/// the padding (the last column repeated) ends up on the left.
+fn padded_mirror(image: &RgbImage) -> RgbImage {
+    let (w, h) = image.dimensions();
+    let padded_w = (w as usize).div_ceil(LATENT_STRIDE) * LATENT_STRIDE;
+    RgbImage::from_fn(padded_w as u32, h, |x, y| {
+        let src = (padded_w as u32 - 1 - x).min(w - 1);
+        *image.get_pixel(src, y)
+    })
 }
 
 impl PixelFeatures {
@@ -747,6 +752,35 @@ mod tests {
         )
         .expect("features");
         assert!(feats.embedded(&wrong).is_err());
+    }
+
+    #[test]
+    fn the_padded_mirror_puts_each_cell_over_the_pixels_of_the_cell_it_mirrors() {
+        // 13 columns pad to 16: the mirror's first 3 columns are the padding (the last
+        // column), then the image's columns from the last to the first.
+        let image = RgbImage::from_fn(13, 2, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let m = padded_mirror(&image);
+        assert_eq!(m.dimensions(), (16, 2));
+        for y in 0..2 {
+            for x in 0..16 {
+                let want = if x < 3 { 12 } else { 15 - x };
+                assert_eq!(m.get_pixel(x, y).0, [want as u8, y as u8, 7], "({x}, {y})");
+            }
+        }
+        // The padded image's cell j (pixels 8j..8j+8, the padding repeating column 12) is the
+        // mirror's cell 1 - j, read backwards.
+        for j in 0..2u32 {
+            for k in 0..8u32 {
+                let padded = (8 * j + k).min(12);
+                assert_eq!(m.get_pixel(8 * (1 - j) + 7 - k, 0).0[0], padded as u8);
+            }
+        }
+        // A width of whole cells is mirrored as it is.
+        let whole = RgbImage::from_fn(16, 1, |x, _| image::Rgb([x as u8, 0, 0]));
+        assert_eq!(
+            padded_mirror(&whole),
+            image::imageops::flip_horizontal(&whole)
+        );
     }
 
     #[test]
