@@ -65,6 +65,10 @@ pub(crate) struct Args {
     /// Weight of the expected-cost error in the loss.
     #[arg(long)]
     cost_weight: Option<f64>,
+    /// Start a fresh run from this anchored checkpoint's metric (e.g.
+    /// data/checkpoints/spacer-anchored) instead of the diagonal one.
+    #[arg(long)]
+    init_from: Option<PathBuf>,
     /// Also score the kept network on the first `--synth-scenes` scenes of this synthetic
     /// folder (held-out scenes from the test textures): pair accuracy, Spearman, MAE.
     #[arg(long)]
@@ -151,6 +155,9 @@ fn config_of(args: &Args) -> anyhow::Result<AnchorTrainConfig> {
     }
     if let Some(v) = args.cost_weight {
         cfg.cost_weight = v;
+    }
+    if let Some(v) = &args.init_from {
+        cfg.init_from = Some(v.clone());
     }
     cfg.validate().context("the training config")?;
     Ok(cfg)

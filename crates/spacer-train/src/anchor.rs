@@ -4,7 +4,7 @@
 //! fitted by AdamW on a per-pixel cross-entropy plus the expected-cost error, with a
 //! caller-supplied validation (real labelled images) choosing the checkpoint kept.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use image::RgbImage;
@@ -79,6 +79,10 @@ pub struct AnchorTrainConfig {
     pub val_every: u64,
     /// Seed of the scenes, their degradations and the batches.
     pub seed: u64,
+    /// An anchored checkpoint whose metric a fresh run starts from, instead of the diagonal
+    /// one of `anchor.init_scales` (its features must be `anchor`'s).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
 }
 
 impl Default for AnchorTrainConfig {
@@ -106,6 +110,7 @@ impl Default for AnchorTrainConfig {
             cost_weight: 4.0,
             val_every: 250,
             seed: 0,
+            init_from: None,
         }
     }
 }
@@ -187,6 +192,7 @@ pub fn build_anchor_samples(
             .iter()
             .map(|&l| u32::from(l))
             .collect();
+        let (w, h) = image.dimensions();
         let sample = AnchorSample::from_scene(
             vae,
             &image,
@@ -194,6 +200,7 @@ pub fn build_anchor_samples(
             &labels,
             &bt,
             &cfg.anchor.features,
+            cfg.anchor.mirrors_latents(w, h),
             cfg.pixels_per_scene,
             &mut rng,
         )?;
@@ -452,7 +459,7 @@ fn anchor_start(
                 (net, state, Some(opt))
             }
             Err(_) => (
-                AnchorNet::init(cfg.anchor.clone())?,
+                initial_metric(cfg)?,
                 AnchorTrainState {
                     step: 0,
                     best_val: None,
@@ -462,6 +469,29 @@ fn anchor_start(
             ),
         },
     )
+}
+
+/// A fresh run's metric: the diagonal one of the config, or that of `init_from`'s checkpoint.
+fn initial_metric(cfg: &AnchorTrainConfig) -> Result<AnchorNet> {
+    let Some(dir) = &cfg.init_from else {
+        return Ok(AnchorNet::init(cfg.anchor.clone())?);
+    };
+    let start = AnchorNet::load(dir)?;
+    let (theirs, ours) = (&start.config().features, &cfg.anchor.features);
+    if theirs != ours || start.config().latent_dim != cfg.anchor.latent_dim {
+        return Err(Error::Config(format!(
+            "init_from {}: its features ({theirs:?}, {} latent channels) are not the run's \
+             ({ours:?}, {}); start from a checkpoint with the run's features",
+            dir.display(),
+            start.config().latent_dim,
+            cfg.anchor.latent_dim
+        )));
+    }
+    tracing::info!(from = %dir.display(), "starting from a checkpoint's metric");
+    Ok(AnchorNet::from_parts(
+        cfg.anchor.clone(),
+        start.metric().clone(),
+    )?)
 }
 
 /// One optimiser step after `step` on `cfg.batch_scenes` seeded scenes; returns the loss and

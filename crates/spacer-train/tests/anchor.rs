@@ -1,4 +1,5 @@
-//! Training the context-anchored metric: the loss falls, and a resumed run is bit-identical.
+//! Training the context-anchored metric: the loss falls, a resumed run is bit-identical, and a run
+//! can start from a checkpoint's metric.
 
 use spacer_model::AnchorNet;
 use spacer_synth::procedural_bank;
@@ -67,4 +68,40 @@ fn anchored_training_lowers_the_loss_and_resumes_bit_identical() {
         b.metric().to_vec2::<f32>().expect("b"),
         "a resumed run ends where an uninterrupted one does"
     );
+}
+
+#[test]
+fn a_run_from_a_checkpoint_starts_at_its_metric_and_refuses_other_features() {
+    let vae = vae();
+    let bank = procedural_bank(128, 3).expect("procedural bank");
+    let first = tiny_config(5);
+    let samples =
+        spacer_train::build_anchor_samples(&vae, &bank, &first, |_| {}).expect("training scenes");
+    let norm = |net: &AnchorNet| -> spacer_train::Result<f64> {
+        Ok(f64::from(
+            net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?,
+        ))
+    };
+    let mut validate = |net: &AnchorNet| norm(net).map(spacer_train::Validation::from);
+    let trained = tempfile::tempdir().expect("tmp");
+    spacer_train::train_anchor(&samples, &first, trained.path(), &mut validate)
+        .expect("a first run");
+    let start_dir = trained.path().join(spacer_train::ANCHOR_LAST_DIR);
+    let start = AnchorNet::load(&start_dir).expect("its last metric");
+    let diagonal = AnchorNet::init(first.anchor.clone()).expect("init");
+    assert_ne!(norm(&start).expect("norm"), norm(&diagonal).expect("norm"));
+
+    let mut cfg = tiny_config(2);
+    cfg.init_from = Some(start_dir.clone());
+    let run = tempfile::tempdir().expect("tmp");
+    let report = spacer_train::train_anchor(&samples, &cfg, run.path(), &mut validate)
+        .expect("a run from it");
+    let at_zero = report.log.iter().find(|r| r.step == 0).expect("step 0");
+    assert_eq!(at_zero.val, Some(norm(&start).expect("norm")));
+
+    cfg.anchor.features.spread_radius_px += 1;
+    let other = tempfile::tempdir().expect("tmp");
+    let err = spacer_train::train_anchor(&samples, &cfg, other.path(), &mut validate)
+        .expect_err("other features");
+    assert!(err.to_string().contains("init_from"), "{err}");
 }

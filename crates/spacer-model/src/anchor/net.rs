@@ -127,6 +127,23 @@ impl Default for AnchorConfig {
 }
 
 impl AnchorConfig {
+    /// Whether an image of `width` x `height` pixels has its latents averaged with its
+    /// mirror's ([`MirrorAverage::Latents`] within [`AnchorConfig::mirror_max_pixels`]).
+    pub fn mirrors_latents(&self, width: u32, height: u32) -> bool {
+        self.mirrors(width, height) && self.mirror_average == MirrorAverage::Latents
+    }
+
+    /// Whether an image of `width` x `height` pixels has its assignment averaged with its
+    /// mirror's.
+    fn mirrors_assignment(&self, width: u32, height: u32) -> bool {
+        self.mirrors(width, height) && self.mirror_average == MirrorAverage::Assignment
+    }
+
+    /// Whether an image of `width` x `height` pixels is averaged with its mirror.
+    fn mirrors(&self, width: u32, height: u32) -> bool {
+        u64::from(width) * u64::from(height) <= self.mirror_max_pixels
+    }
+
     /// Checks every field; the error names the field.
     pub fn validate(&self) -> Result<()> {
         if self.version != ANCHOR_CONFIG_VERSION {
@@ -364,7 +381,7 @@ impl AnchorNet {
                 grid.c, self.config.latent_dim
             )));
         }
-        let mirrored_latents = self.mirrors_latents(width, height);
+        let mirrored_latents = self.config.mirrors_latents(width, height);
         let (features, centres) = describe(
             vae,
             image,
@@ -373,7 +390,7 @@ impl AnchorNet {
             None,
             mirrored_latents,
         )?;
-        let mirror = if self.mirrors_assignment(width, height) {
+        let mirror = if self.config.mirrors_assignment(width, height) {
             let mirrored = image::imageops::flip_horizontal(image);
             let latents = encode_image(vae, &mirrored)?;
             let (features, centres) =
@@ -412,8 +429,8 @@ impl AnchorNet {
                 "the image was prepared by an anchored model with other features; prepare it again with this one".into(),
             ));
         }
-        if self.mirrors_assignment(width, height) != prepared.mirror.is_some()
-            || self.mirrors_latents(width, height) != prepared.mirrored_latents
+        if self.config.mirrors_assignment(width, height) != prepared.mirror.is_some()
+            || self.config.mirrors_latents(width, height) != prepared.mirrored_latents
         {
             return Err(Error::Input(
                 "the image was prepared by an anchored model with another mirroring; prepare it again with this one".into(),
@@ -523,21 +540,6 @@ impl AnchorNet {
             costs.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
         }
         Ok(costs)
-    }
-
-    /// Whether an image of `width` x `height` pixels is averaged with its mirror.
-    fn mirrors(&self, width: u32, height: u32) -> bool {
-        u64::from(width) * u64::from(height) <= self.config.mirror_max_pixels
-    }
-
-    /// Whether an image's latents are averaged with its mirror's.
-    fn mirrors_latents(&self, width: u32, height: u32) -> bool {
-        self.mirrors(width, height) && self.config.mirror_average == MirrorAverage::Latents
-    }
-
-    /// Whether an image's assignment is averaged with its mirror's.
-    fn mirrors_assignment(&self, width: u32, height: u32) -> bool {
-        self.mirrors(width, height) && self.config.mirror_average == MirrorAverage::Assignment
     }
 
     /// A patch's prototype: its mean feature over its rectangle, or over a patch file (encoded

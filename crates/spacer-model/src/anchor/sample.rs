@@ -32,7 +32,9 @@ pub struct AnchorSample {
 impl AnchorSample {
     /// Reduces a scene: `labels` holds each pixel's terrain id (row-major, the image's size),
     /// the context's patches must be rectangles in the image with terrain ids, and `pixels`
-    /// pixels whose terrain is in the context are drawn with `rng`.
+    /// pixels whose terrain is in the context are drawn with `rng`. With `mirror_latents` the
+    /// latents are averaged with the mirrored scene's, as [`crate::AnchorConfig::mirrors_latents`]
+    /// says inference does.
     ///
     /// `None` when the context names fewer than two terrains or fewer than `pixels / 4` pixels
     /// belong to its terrains (the scene teaches the metric nothing).
@@ -44,6 +46,7 @@ impl AnchorSample {
         labels: &[u32],
         bt: &BradleyTerry,
         features: &FeatureConfig,
+        mirror_latents: bool,
         pixels: usize,
         rng: &mut impl Rng,
     ) -> Result<Option<Self>> {
@@ -56,7 +59,7 @@ impl AnchorSample {
         }
         let latents = encode_image(vae, image)?;
         LatentGrid::covering(&latents, image.dimensions())?;
-        let (feats, _) = describe(vae, image, &latents, features, None, false)?;
+        let (feats, _) = describe(vae, image, &latents, features, None, mirror_latents)?;
         let nodes = ContextNodes::of(context);
         let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
         let unit = unit_costs(&estimate.terrains, &estimate.costs);
