@@ -187,10 +187,11 @@ pub(super) async fn read_body(
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
+    let mut body = body;
     if declared.is_some_and(|n| n > limit as u64) {
+        drain(&mut body, idle).await;
         return Err(too_big());
     }
-    let mut body = body;
     let mut bytes = Vec::new();
     loop {
         let frame = match tokio::time::timeout(idle, body.frame()).await {
@@ -214,6 +215,7 @@ pub(super) async fn read_body(
         };
         if let Ok(data) = frame.into_data() {
             if bytes.len().saturating_add(data.len()) > limit {
+                drain(&mut body, idle).await;
                 return Err(too_big());
             }
             bytes.extend_from_slice(&data);
@@ -226,6 +228,26 @@ pub(super) async fn read_body(
         ));
     }
     Ok(bytes)
+}
+
+/// The most bytes of a refused body that are read and dropped before the refusal is sent.
+const DRAIN_MAX_BYTES: usize = 64 * 1024 * 1024;
+
+/// Reads and drops what is left of a refused body (up to [`DRAIN_MAX_BYTES`], each piece within
+/// the idle timeout), so that a client still sending it can read the refusal instead of
+/// failing to write into a closed connection.
+async fn drain(body: &mut Body, idle: Duration) {
+    let mut seen = 0usize;
+    while seen <= DRAIN_MAX_BYTES {
+        match tokio::time::timeout(idle, body.frame()).await {
+            Ok(Some(Ok(frame))) => {
+                if let Ok(data) = frame.into_data() {
+                    seen = seen.saturating_add(data.len());
+                }
+            }
+            _ => return,
+        }
+    }
 }
 
 fn human_bytes(n: usize) -> String {
