@@ -61,6 +61,45 @@ fn parent_dir(path: &Path) -> &Path {
     }
 }
 
+/// A temporary file beside `path` that will be renamed onto it, with the permissions the
+/// destination will keep: an existing file's own, or else those of a file created the usual
+/// way (read and write for all, less the process's umask). The temporary file crate's default
+/// (owner only) would otherwise become the destination's.
+fn temporary_beside(path: &Path) -> Result<tempfile::NamedTempFile> {
+    let existing = std::fs::metadata(path)
+        .ok()
+        .filter(|m| m.is_file())
+        .map(|m| m.permissions());
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(".spacer-").suffix(".tmp");
+    if existing.is_none() {
+        if let Some(p) = creation_permissions() {
+            builder.permissions(p);
+        }
+    }
+    let tmp = builder
+        .tempfile_in(parent_dir(path))
+        .map_err(io_error("create a temporary file for", path))?;
+    if let Some(p) = existing {
+        std::fs::set_permissions(tmp.path(), p)
+            .map_err(io_error("copy the permissions of", path))?;
+    }
+    Ok(tmp)
+}
+
+/// The mode `File::create` asks for, 0o666, which the operating system masks by the umask
+/// when the file is created.
+#[cfg(unix)]
+fn creation_permissions() -> Option<std::fs::Permissions> {
+    use std::os::unix::fs::PermissionsExt;
+    Some(std::fs::Permissions::from_mode(0o666))
+}
+
+#[cfg(not(unix))]
+fn creation_permissions() -> Option<std::fs::Permissions> {
+    None
+}
+
 /// Writes `bytes` to `path` atomically.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic_with(path, |f| f.write_all(bytes))
@@ -74,11 +113,7 @@ pub fn write_atomic_with(
     path: &Path,
     write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
 ) -> Result<()> {
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".spacer-")
-        .suffix(".tmp")
-        .tempfile_in(parent_dir(path))
-        .map_err(io_error("create a temporary file for", path))?;
+    let mut tmp = temporary_beside(path)?;
     write(tmp.as_file_mut()).map_err(io_error("write", path))?;
     tmp.as_file_mut().flush().map_err(io_error("write", path))?;
     tmp.persist(path)
@@ -93,11 +128,7 @@ pub fn write_atomic_with(
 pub fn write_all_atomic(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
     let mut staged = Vec::with_capacity(files.len());
     for (path, bytes) in files {
-        let mut tmp = tempfile::Builder::new()
-            .prefix(".spacer-")
-            .suffix(".tmp")
-            .tempfile_in(parent_dir(path))
-            .map_err(io_error("create a temporary file for", path))?;
+        let mut tmp = temporary_beside(path)?;
         tmp.as_file_mut()
             .write_all(bytes)
             .and_then(|()| tmp.as_file().sync_all())
@@ -172,6 +203,25 @@ pub fn write_dir_atomic<E: From<Error>>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(unix)]
+    #[test]
+    fn a_new_file_gets_the_umask_mode_and_a_replaced_file_keeps_its_own() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mode = |p: &Path| std::fs::metadata(p).expect("metadata").permissions().mode() & 0o777;
+        let plain = dir.path().join("plain");
+        std::fs::File::create(&plain).expect("create");
+        let (new, several) = (dir.path().join("new.png"), dir.path().join("several"));
+        write_atomic(&new, b"1").expect("write");
+        write_all_atomic(&[(several.clone(), b"1".to_vec())]).expect("write all");
+        assert_eq!(mode(&new), mode(&plain));
+        assert_eq!(mode(&several), mode(&plain));
+        std::fs::set_permissions(&new, std::fs::Permissions::from_mode(0o640)).expect("chmod");
+        write_atomic(&new, b"2").expect("rewrite");
+        assert_eq!(mode(&new), 0o640);
+        assert_eq!(std::fs::read(&new).expect("read"), b"2");
+    }
 
     #[test]
     fn a_failed_write_leaves_the_old_file_and_no_temporary() {
