@@ -364,20 +364,16 @@ impl PixelFeatures {
 
     /// The mean feature over a pixel rectangle, clipped to the image (at least one pixel).
     pub fn rect_mean(&self, x: usize, y: usize, width: usize, height: usize) -> Vec<f32> {
+        mean_rows(&self.rect_clipped(x, y, width, height), self.layout.dim())
+    }
+
+    /// The features of a pixel rectangle clipped to the image (at least one pixel), row-major.
+    pub(crate) fn rect_clipped(&self, x: usize, y: usize, width: usize, height: usize) -> Vec<f32> {
         let x0 = x.min(self.width - 1);
         let y0 = y.min(self.height - 1);
         let x1 = (x + width).clamp(x0 + 1, self.width);
         let y1 = (y + height).clamp(y0 + 1, self.height);
-        let dim = self.layout.dim();
-        let mut sum = vec![0f64; dim];
-        let data = self.rect(x0, y0, x1 - x0, y1 - y0);
-        for px in data.chunks_exact(dim) {
-            for (s, v) in sum.iter_mut().zip(px) {
-                *s += f64::from(*v);
-            }
-        }
-        let n = ((x1 - x0) * (y1 - y0)) as f64;
-        sum.into_iter().map(|s| (s / n) as f32).collect()
+        self.rect(x0, y0, x1 - x0, y1 - y0)
     }
 }
 
@@ -522,6 +518,18 @@ impl EmbeddedFeatures<'_> {
             }
         }
     }
+}
+
+/// The mean of the rows of `data` (`dim` values each), summed in f64 in row order.
+pub(crate) fn mean_rows(data: &[f32], dim: usize) -> Vec<f32> {
+    let mut sum = vec![0f64; dim];
+    for row in data.chunks_exact(dim) {
+        for (s, v) in sum.iter_mut().zip(row) {
+            *s += f64::from(*v);
+        }
+    }
+    let n = (data.len() / dim).max(1) as f64;
+    sum.into_iter().map(|s| (s / n) as f32).collect()
 }
 
 /// Each latent cell minus `centre`, scaled to unit length (a zero cell stays zero).

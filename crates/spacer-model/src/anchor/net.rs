@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
 
 use super::block_weights::BlockWeights;
-use super::features::{box_mean, describe, FeatureConfig, FeatureLayout, PixelFeatures};
+use super::features::{box_mean, describe, mean_rows, FeatureConfig, FeatureLayout, PixelFeatures};
 use super::prepared::{AnchorPrepared, MirrorWork};
 use super::smooth::EdgeSmoothing;
 use crate::checkpoint::read_json;
@@ -37,6 +37,13 @@ const RECOMMENDED_SHARPNESS: f32 = 4.0;
 /// The largest image averaged with its mirror by default: one whole-image encoder pass
 /// (1,024 x 1,024 pixels). Larger maps keep the large-map time budget.
 const RECOMMENDED_MIRROR_MAX_PIXELS: u64 = 1 << 20;
+/// The spread power chosen on the validation images (`docs/MODEL.md`).
+const RECOMMENDED_SPREAD_POWER: f32 = 0.125;
+/// The largest [`AnchorConfig::spread_power`] a config may ask for.
+const MAX_SPREAD_POWER: f32 = 2.0;
+/// How far a patch's spread may lie from the context's mean spread, as a factor either way,
+/// before its weight stops growing: a patch of one flat colour would otherwise take over.
+const SPREAD_RATIO_LIMIT: f64 = 100.0;
 /// Name of the metric matrix in [`ANCHOR_WEIGHTS_FILE`].
 const METRIC_NAME: &str = "metric";
 
@@ -83,6 +90,13 @@ pub struct AnchorConfig {
     /// `None`, and a config without the field: the metric as trained. Training ignores them.
     #[serde(default)]
     pub block_weights: Option<BlockWeights>,
+    /// Per-patch temperature at inference: each patch's logits are multiplied by
+    /// `(spread / mean spread)^-spread_power`, where a patch's spread is the mean squared
+    /// metric distance of its pixels to its prototype and the mean is over the context's
+    /// patches. A terrain clicked on a uniform patch gets a narrower kernel, a textured one a
+    /// wider one. 0, and a config without the field: every patch alike. Training ignores it.
+    #[serde(default)]
+    pub spread_power: f32,
 }
 
 /// What [`AnchorConfig::mirror_max_pixels`] averages over an image and its left-right mirror.
@@ -122,6 +136,7 @@ impl Default for AnchorConfig {
             mirror_max_pixels: RECOMMENDED_MIRROR_MAX_PIXELS,
             mirror_average: MirrorAverage::Latents,
             block_weights: None,
+            spread_power: RECOMMENDED_SPREAD_POWER,
         }
     }
 }
@@ -156,6 +171,13 @@ impl AnchorConfig {
             return Err(Error::Config(format!(
                 "anchor sharpness {} must be a positive number",
                 self.sharpness
+            )));
+        }
+        if !(self.spread_power.is_finite() && (0.0..=MAX_SPREAD_POWER).contains(&self.spread_power))
+        {
+            return Err(Error::Config(format!(
+                "anchor spread_power {} must be in [0, {MAX_SPREAD_POWER}]",
+                self.spread_power
             )));
         }
         if let Some(e) = &self.edge_smoothing {
@@ -512,18 +534,30 @@ impl AnchorNet {
             metric,
             mirrored_latents,
         } = *target;
-        let mut prototypes: Vec<f32> = Vec::new();
-        for patch in patches {
-            let look = PatchLook {
-                mirrored,
-                mirrored_latents,
-            };
-            prototypes.extend(self.patch_prototype(vae, feats, centres, patch, look)?);
-        }
+        let look = PatchLook {
+            mirrored,
+            mirrored_latents,
+        };
         let dim = feats.layout().dim();
+        let mut prototypes: Vec<f32> = Vec::new();
+        let mut spreads: Vec<f64> = Vec::new();
+        for patch in patches {
+            let pixels = self.patch_pixels(vae, feats, centres, patch, look)?;
+            let prototype = mean_rows(&pixels, dim);
+            if self.config.spread_power != 0.0 {
+                spreads.push(metric_spread(&pixels, &prototype, metric)?);
+            }
+            prototypes.extend(prototype);
+        }
         let (fw, fh) = (feats.width(), feats.height());
         let protos = Tensor::from_vec(prototypes, (patches.len(), dim), &Device::Cpu)?;
         let p = protos.matmul(&metric.t()?)?;
+        let patch_weights = if self.config.spread_power != 0.0 {
+            let w = spread_weights(&spreads, self.config.spread_power);
+            Some(Tensor::from_vec(w, (1, patches.len()), &Device::Cpu)?)
+        } else {
+            None
+        };
         let c = Tensor::from_slice(terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
         let embedded = feats.embedded(metric)?;
         let out = metric.dim(0)?;
@@ -532,7 +566,11 @@ impl AnchorNet {
         for y0 in (0..fh).step_by(rows) {
             let y1 = (y0 + rows).min(fh);
             let e = Tensor::from_vec(embedded.rows(y0, y1), ((y1 - y0) * fw, out), &Device::Cpu)?;
-            let mut logits = groups.terrain_logits(&embedded_logits(&e, &p)?)?;
+            let mut patch_logits = embedded_logits(&e, &p)?;
+            if let Some(w) = &patch_weights {
+                patch_logits = patch_logits.broadcast_mul(w)?;
+            }
+            let mut logits = groups.terrain_logits(&patch_logits)?;
             if self.config.sharpness != 1.0 {
                 logits = (logits * f64::from(self.config.sharpness))?;
             }
@@ -542,9 +580,10 @@ impl AnchorNet {
         Ok(costs)
     }
 
-    /// A patch's prototype: its mean feature over its rectangle, or over a patch file (encoded
-    /// with `vae`, centred on this image's latent means, seen as `look` says).
-    fn patch_prototype(
+    /// The features of a patch's pixels, row-major: its rectangle's (clipped to the image), or
+    /// a patch file's (encoded with `vae`, centred on this image's latent means, seen as
+    /// `look` says). Its prototype is their mean.
+    fn patch_pixels(
         &self,
         vae: &TinyAutoencoder,
         feats: &PixelFeatures,
@@ -560,7 +599,7 @@ impl AnchorNet {
                 height,
             } => {
                 let (x, y, w, h) = (*x as usize, *y as usize, *width as usize, *height as usize);
-                Ok(feats.rect_mean(x, y, w, h))
+                Ok(feats.rect_clipped(x, y, w, h))
             }
             Patch::File { path } => {
                 let mut img = read_rgb(path)?;
@@ -576,10 +615,40 @@ impl AnchorNet {
                     Some(centres),
                     look.mirrored_latents,
                 )?;
-                Ok(f.rect_mean(0, 0, f.width(), f.height()))
+                Ok(f.rect(0, 0, f.width(), f.height()))
             }
         }
     }
+}
+
+/// A patch's spread: the mean over its pixels of `|W (x - prototype)|^2`.
+fn metric_spread(pixels: &[f32], prototype: &[f32], metric: &Tensor) -> Result<f64> {
+    let dim = prototype.len();
+    let n = pixels.len() / dim;
+    let centred: Vec<f32> = pixels
+        .chunks_exact(dim)
+        .flat_map(|row| row.iter().zip(prototype).map(|(v, m)| v - m))
+        .collect();
+    let e = Tensor::from_vec(centred, (n, dim), &Device::Cpu)?.matmul(&metric.t()?)?;
+    let total = e.sqr()?.sum_all()?.to_scalar::<f32>()?;
+    Ok(f64::from(total) / n.max(1) as f64)
+}
+
+/// Each patch's logit multiplier, `(spread / mean spread)^-power`, with the ratio held within
+/// [`SPREAD_RATIO_LIMIT`] either way; all 1 where the spreads are all zero.
+pub(crate) fn spread_weights(spreads: &[f64], power: f32) -> Vec<f32> {
+    let mean = spreads.iter().sum::<f64>() / spreads.len().max(1) as f64;
+    spreads
+        .iter()
+        .map(|s| {
+            if mean > 0.0 {
+                let ratio = (s / mean).clamp(1.0 / SPREAD_RATIO_LIMIT, SPREAD_RATIO_LIMIT);
+                ratio.powf(-f64::from(power)) as f32
+            } else {
+                1.0
+            }
+        })
+        .collect()
 }
 
 /// What a costmap assigns the pixels to: the context's patches, grouped into terrains, each
@@ -803,6 +872,53 @@ mod tests {
         assert_eq!(
             AnchorConfig::default().mirror_average,
             MirrorAverage::Latents
+        );
+    }
+
+    #[test]
+    fn spread_weights_are_relative_to_the_mean_spread_and_bounded() {
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert_eq!(spread_weights(&[2.0, 2.0, 2.0], 0.5), vec![1.0; 3]);
+        // Mean 2.5: ratios 0.4 and 1.6; the uniform patch's kernel narrows, the varied one's widens.
+        let w = spread_weights(&[1.0, 4.0], 0.5);
+        assert!(close(&w, &[0.4f32.powf(-0.5), 1.6f32.powf(-0.5)]), "{w:?}");
+        assert!(w[0] > 1.0 && w[1] < 1.0);
+        // A flat patch is held at a hundredth of the mean spread.
+        let w = spread_weights(&[0.0, 2.0], 1.0);
+        assert!(close(&w, &[100.0, 0.5]), "{w:?}");
+        assert_eq!(spread_weights(&[0.0, 0.0], 1.0), vec![1.0; 2]);
+        assert_eq!(spread_weights(&[3.0, 5.0], 0.0), vec![1.0; 2]);
+    }
+
+    #[test]
+    fn a_patch_spread_is_its_mean_squared_metric_distance_to_its_prototype() {
+        let metric = Tensor::new(&[[2f32, 0.0], [0.0, 1.0]], &Device::Cpu).expect("metric");
+        let flat = metric_spread(&[0.5, 0.5, 0.5, 0.5], &[0.5, 0.5], &metric).expect("flat");
+        assert_eq!(flat, 0.0);
+        // Two pixels at the prototype plus and minus (0.1, 0.3): |W d|^2 = 0.04 + 0.09.
+        let pixels = [0.6f32, 0.8, 0.4, 0.2];
+        let proto = mean_rows(&pixels, 2);
+        let spread = metric_spread(&pixels, &proto, &metric).expect("spread");
+        assert!((spread - 0.13).abs() < 1e-6, "{spread}");
+    }
+
+    #[test]
+    fn a_spread_power_out_of_range_is_a_config_error_and_older_configs_have_none() {
+        for bad in [-0.1, 2.5, f32::NAN] {
+            let cfg = AnchorConfig {
+                spread_power: bad,
+                ..AnchorConfig::default()
+            };
+            let err = cfg.validate().expect_err("out of range").to_string();
+            assert!(err.contains("spread_power"), "{err}");
+        }
+        let mut json = serde_json::to_value(AnchorConfig::default()).expect("json");
+        json.as_object_mut().expect("object").remove("spread_power");
+        let old: AnchorConfig = serde_json::from_value(json).expect("an older config");
+        assert_eq!(old.spread_power, 0.0);
+        assert_eq!(
+            AnchorConfig::default().spread_power,
+            RECOMMENDED_SPREAD_POWER
         );
     }
 
