@@ -38,11 +38,12 @@ const RECOMMENDED_SHARPNESS: f32 = 4.0;
 /// (1,024 x 1,024 pixels). Larger maps keep the large-map time budget.
 const RECOMMENDED_MIRROR_MAX_PIXELS: u64 = 1 << 20;
 /// The spread power chosen on the validation images (`docs/MODEL.md`).
-const RECOMMENDED_SPREAD_POWER: f32 = 0.125;
+const RECOMMENDED_SPREAD_POWER: f32 = 0.25;
 /// The largest [`AnchorConfig::spread_power`] a config may ask for.
 const MAX_SPREAD_POWER: f32 = 2.0;
-/// How far a patch's spread may lie from the context's mean spread, as a factor either way,
-/// before its weight stops growing: a patch of one flat colour would otherwise take over.
+/// How far a patch's spread along one embedded axis may lie from the context's mean spread
+/// along it, as a factor either way, before its weight stops growing: a patch of one flat
+/// colour would otherwise take over.
 const SPREAD_RATIO_LIMIT: f64 = 100.0;
 /// Name of the metric matrix in [`ANCHOR_WEIGHTS_FILE`].
 const METRIC_NAME: &str = "metric";
@@ -90,11 +91,13 @@ pub struct AnchorConfig {
     /// `None`, and a config without the field: the metric as trained. Training ignores them.
     #[serde(default)]
     pub block_weights: Option<BlockWeights>,
-    /// Per-patch temperature at inference: each patch's logits are multiplied by
-    /// `(spread / mean spread)^-spread_power`, where a patch's spread is the mean squared
-    /// metric distance of its pixels to its prototype and the mean is over the context's
-    /// patches. A terrain clicked on a uniform patch gets a narrower kernel, a textured one a
-    /// wider one. 0, and a config without the field: every patch alike. Training ignores it.
+    /// Per-patch kernel widths at inference: along each axis `d` of the embedded space
+    /// (`W f`), a patch's squared distance is weighed by `(v_d / mean v_d)^-spread_power`,
+    /// where `v_d`, the patch's spread along `d`, is the mean of `(W (f(x) - f_j))_d^2` over
+    /// its own pixels and the mean is over the context's patches. A terrain clicked on a
+    /// patch that varies little along an axis gets a narrower kernel along it, a textured
+    /// one a wider one. 0, and a config without the field: every patch and axis alike.
+    /// Training ignores it.
     #[serde(default)]
     pub spread_power: f32,
 }
@@ -540,21 +543,21 @@ impl AnchorNet {
         };
         let dim = feats.layout().dim();
         let mut prototypes: Vec<f32> = Vec::new();
-        let mut spreads: Vec<f64> = Vec::new();
+        let mut spreads: Vec<Vec<f32>> = Vec::new();
         for patch in patches {
             let pixels = self.patch_pixels(vae, feats, centres, patch, look)?;
             let prototype = mean_rows(&pixels, dim);
             if self.config.spread_power != 0.0 {
-                spreads.push(metric_spread(&pixels, &prototype, metric)?);
+                spreads.push(metric_spreads(&pixels, &prototype, metric)?);
             }
             prototypes.extend(prototype);
         }
         let (fw, fh) = (feats.width(), feats.height());
         let protos = Tensor::from_vec(prototypes, (patches.len(), dim), &Device::Cpu)?;
         let p = protos.matmul(&metric.t()?)?;
-        let patch_weights = if self.config.spread_power != 0.0 {
+        let axis_weights = if self.config.spread_power != 0.0 {
             let w = spread_weights(&spreads, self.config.spread_power);
-            Some(Tensor::from_vec(w, (1, patches.len()), &Device::Cpu)?)
+            Some(Tensor::from_vec(w, p.dims2()?, &Device::Cpu)?)
         } else {
             None
         };
@@ -566,10 +569,10 @@ impl AnchorNet {
         for y0 in (0..fh).step_by(rows) {
             let y1 = (y0 + rows).min(fh);
             let e = Tensor::from_vec(embedded.rows(y0, y1), ((y1 - y0) * fw, out), &Device::Cpu)?;
-            let mut patch_logits = embedded_logits(&e, &p)?;
-            if let Some(w) = &patch_weights {
-                patch_logits = patch_logits.broadcast_mul(w)?;
-            }
+            let patch_logits = match &axis_weights {
+                Some(w) => weighted_logits(&e, &p, w)?,
+                None => embedded_logits(&e, &p)?,
+            };
             let mut logits = groups.terrain_logits(&patch_logits)?;
             if self.config.sharpness != 1.0 {
                 logits = (logits * f64::from(self.config.sharpness))?;
@@ -621,8 +624,9 @@ impl AnchorNet {
     }
 }
 
-/// A patch's spread: the mean over its pixels of `|W (x - prototype)|^2`.
-fn metric_spread(pixels: &[f32], prototype: &[f32], metric: &Tensor) -> Result<f64> {
+/// A patch's spreads: along each axis of the embedded space, the mean over its pixels of
+/// `(W (x - prototype))_d^2`.
+fn metric_spreads(pixels: &[f32], prototype: &[f32], metric: &Tensor) -> Result<Vec<f32>> {
     let dim = prototype.len();
     let n = pixels.len() / dim;
     let centred: Vec<f32> = pixels
@@ -630,25 +634,40 @@ fn metric_spread(pixels: &[f32], prototype: &[f32], metric: &Tensor) -> Result<f
         .flat_map(|row| row.iter().zip(prototype).map(|(v, m)| v - m))
         .collect();
     let e = Tensor::from_vec(centred, (n, dim), &Device::Cpu)?.matmul(&metric.t()?)?;
-    let total = e.sqr()?.sum_all()?.to_scalar::<f32>()?;
-    Ok(f64::from(total) / n.max(1) as f64)
+    Ok(e.sqr()?.mean(0)?.to_vec1::<f32>()?)
 }
 
-/// Each patch's logit multiplier, `(spread / mean spread)^-power`, with the ratio held within
-/// [`SPREAD_RATIO_LIMIT`] either way; all 1 where the spreads are all zero.
-pub(crate) fn spread_weights(spreads: &[f64], power: f32) -> Vec<f32> {
-    let mean = spreads.iter().sum::<f64>() / spreads.len().max(1) as f64;
-    spreads
-        .iter()
-        .map(|s| {
-            if mean > 0.0 {
-                let ratio = (s / mean).clamp(1.0 / SPREAD_RATIO_LIMIT, SPREAD_RATIO_LIMIT);
-                ratio.powf(-f64::from(power)) as f32
-            } else {
-                1.0
-            }
-        })
-        .collect()
+/// Each patch's weight along each embedded axis, `(v_jd / mean_j v_jd)^-power`, row-major
+/// `(patches, axes)`, with the ratio held within [`SPREAD_RATIO_LIMIT`] either way; 1 along
+/// an axis where every patch's spread is zero.
+pub(crate) fn spread_weights(spreads: &[Vec<f32>], power: f32) -> Vec<f32> {
+    let axes = spreads.first().map_or(0, Vec::len);
+    let mut weights = vec![1f32; spreads.len() * axes];
+    for d in 0..axes {
+        let mean = spreads.iter().map(|v| f64::from(v[d])).sum::<f64>() / spreads.len() as f64;
+        if mean <= 0.0 {
+            continue;
+        }
+        for (j, v) in spreads.iter().enumerate() {
+            let ratio =
+                (f64::from(v[d]) / mean).clamp(1.0 / SPREAD_RATIO_LIMIT, SPREAD_RATIO_LIMIT);
+            weights[j * axes + d] = ratio.powf(-f64::from(power)) as f32;
+        }
+    }
+    weights
+}
+
+/// Minus the weighted squared distance of every embedded pixel `e` `(n, d)` to every embedded
+/// prototype `p` `(k, d)`, `-sum_d w_jd (e_d - p_jd)^2` with `w` `(k, d)`: `(n, k)`.
+pub(crate) fn weighted_logits(e: &Tensor, p: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let wp = (w * p)?;
+    let e2 = e.sqr()?.matmul(&w.t()?)?;
+    let p2 = (&wp * p)?.sum_keepdim(1)?.t()?;
+    let cross = e.matmul(&wp.t()?)?;
+    Ok(cross
+        .affine(2.0, 0.0)?
+        .broadcast_sub(&e2)?
+        .broadcast_sub(&p2)?)
 }
 
 /// What a costmap assigns the pixels to: the context's patches, grouped into terrains, each
@@ -876,30 +895,64 @@ mod tests {
     }
 
     #[test]
-    fn spread_weights_are_relative_to_the_mean_spread_and_bounded() {
+    fn spread_weights_are_relative_to_the_mean_spread_along_each_axis_and_bounded() {
         let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
-        assert_eq!(spread_weights(&[2.0, 2.0, 2.0], 0.5), vec![1.0; 3]);
-        // Mean 2.5: ratios 0.4 and 1.6; the uniform patch's kernel narrows, the varied one's widens.
-        let w = spread_weights(&[1.0, 4.0], 0.5);
-        assert!(close(&w, &[0.4f32.powf(-0.5), 1.6f32.powf(-0.5)]), "{w:?}");
-        assert!(w[0] > 1.0 && w[1] < 1.0);
-        // A flat patch is held at a hundredth of the mean spread.
-        let w = spread_weights(&[0.0, 2.0], 1.0);
-        assert!(close(&w, &[100.0, 0.5]), "{w:?}");
-        assert_eq!(spread_weights(&[0.0, 0.0], 1.0), vec![1.0; 2]);
-        assert_eq!(spread_weights(&[3.0, 5.0], 0.0), vec![1.0; 2]);
+        // Axis 0: mean 2.5, ratios 0.4 and 1.6 (the uniform patch narrows, the varied one
+        // widens). Axis 1: alike. Axis 2: a flat patch, held at a hundredth of the mean.
+        // Axis 3: zero for every patch.
+        let spreads = [vec![1.0, 3.0, 0.0, 0.0], vec![4.0, 3.0, 2.0, 0.0]];
+        let w = spread_weights(&spreads, 0.5);
+        let want = [
+            0.4f32.powf(-0.5),
+            1.0,
+            10.0,
+            1.0,
+            1.6f32.powf(-0.5),
+            1.0,
+            2f32.sqrt().recip(),
+            1.0,
+        ];
+        assert!(close(&w, &want), "{w:?}");
+        assert_eq!(spread_weights(&spreads, 0.0), vec![1.0; 8]);
     }
 
     #[test]
-    fn a_patch_spread_is_its_mean_squared_metric_distance_to_its_prototype() {
+    fn a_patch_spread_is_its_mean_squared_metric_distance_along_each_axis() {
         let metric = Tensor::new(&[[2f32, 0.0], [0.0, 1.0]], &Device::Cpu).expect("metric");
-        let flat = metric_spread(&[0.5, 0.5, 0.5, 0.5], &[0.5, 0.5], &metric).expect("flat");
-        assert_eq!(flat, 0.0);
-        // Two pixels at the prototype plus and minus (0.1, 0.3): |W d|^2 = 0.04 + 0.09.
+        let flat = metric_spreads(&[0.5, 0.5, 0.5, 0.5], &[0.5, 0.5], &metric).expect("flat");
+        assert_eq!(flat, vec![0.0, 0.0]);
+        // Two pixels at the prototype plus and minus (0.1, 0.3): W d = (0.2, 0.3).
         let pixels = [0.6f32, 0.8, 0.4, 0.2];
         let proto = mean_rows(&pixels, 2);
-        let spread = metric_spread(&pixels, &proto, &metric).expect("spread");
-        assert!((spread - 0.13).abs() < 1e-6, "{spread}");
+        let spread = metric_spreads(&pixels, &proto, &metric).expect("spread");
+        assert!(
+            (spread[0] - 0.04).abs() < 1e-6 && (spread[1] - 0.09).abs() < 1e-6,
+            "{spread:?}"
+        );
+    }
+
+    #[test]
+    fn weighted_logits_weigh_each_axis_of_each_patch() {
+        let t =
+            |v: &[f32], r: usize, c: usize| Tensor::from_slice(v, (r, c), &Device::Cpu).expect("t");
+        let e = t(&[1.0, 2.0, 0.0, -1.0], 2, 2);
+        let p = t(&[0.0, 0.0, 1.0, 1.0], 2, 2);
+        let ones = t(&[1.0; 4], 2, 2);
+        let plain = embedded_logits(&e, &p)
+            .and_then(|l| Ok(l.to_vec2::<f32>()?))
+            .expect("plain");
+        let same = weighted_logits(&e, &p, &ones)
+            .and_then(|l| Ok(l.to_vec2::<f32>()?))
+            .expect("ones");
+        assert_eq!(plain, same);
+        // Patch 0 weighs axis 1 by 0.5, patch 1 axis 0 by 3.
+        let w = t(&[1.0, 0.5, 3.0, 1.0], 2, 2);
+        let l = weighted_logits(&e, &p, &w)
+            .and_then(|l| Ok(l.to_vec2::<f32>()?))
+            .expect("weighted");
+        // Pixel (1, 2): patch 0: 1 + 0.5 * 4 = 3; patch 1: 3 * 0 + 1 = 1.
+        // Pixel (0, -1): patch 0: 0 + 0.5 * 1 = 0.5; patch 1: 3 * 1 + 4 = 7.
+        assert_eq!(l, vec![vec![-3.0, -1.0], vec![-0.5, -7.0]]);
     }
 
     #[test]
