@@ -97,7 +97,8 @@ pub struct AnchorConfig {
     /// its own pixels and the mean is over the context's patches. A terrain clicked on a
     /// patch that varies little along an axis gets a narrower kernel along it, a textured
     /// one a wider one. 0, and a config without the field: every patch and axis alike.
-    /// Training ignores it.
+    /// Training's loss ignores it; the validation that picks a run's kept step scores
+    /// costmaps with it.
     #[serde(default)]
     pub spread_power: f32,
 }
