@@ -23,6 +23,13 @@ fn tiny_config(steps: u64) -> AnchorTrainConfig {
     cfg
 }
 
+/// The metric's squared norm: a stand-in validation determined by the weights alone.
+fn metric_norm(net: &AnchorNet) -> spacer_train::Result<f64> {
+    Ok(f64::from(
+        net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?,
+    ))
+}
+
 #[test]
 fn anchored_training_lowers_the_loss_and_resumes_bit_identical() {
     let vae = vae();
@@ -34,7 +41,7 @@ fn anchored_training_lowers_the_loss_and_resumes_bit_identical() {
     // A stand-in validation: the metric's squared norm, so that the kept checkpoint is
     // determined by the weights alone; one further figure rides along into the log.
     let mut validate = |net: &AnchorNet| -> spacer_train::Result<spacer_train::Validation> {
-        let norm = f64::from(net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?);
+        let norm = metric_norm(net)?;
         let mut v = spacer_train::Validation::from(norm);
         v.metrics.insert("norm".into(), norm);
         Ok(v)
@@ -77,11 +84,7 @@ fn a_run_from_a_checkpoint_starts_at_its_metric_and_refuses_other_features() {
     let first = tiny_config(5);
     let samples =
         spacer_train::build_anchor_samples(&vae, &bank, &first, |_| {}).expect("training scenes");
-    let norm = |net: &AnchorNet| -> spacer_train::Result<f64> {
-        Ok(f64::from(
-            net.metric().sqr()?.sum_all()?.to_scalar::<f32>()?,
-        ))
-    };
+    let norm = metric_norm;
     let mut validate = |net: &AnchorNet| norm(net).map(spacer_train::Validation::from);
     let trained = tempfile::tempdir().expect("tmp");
     spacer_train::train_anchor(&samples, &first, trained.path(), &mut validate)
