@@ -164,7 +164,11 @@ pub fn plan_on_image(
     progress: &Progress,
 ) -> Result<PlanRun> {
     plan_with(engine, req, progress, || {
-        engine.method.costmap(req.image, req.context, progress)
+        let method = &engine.method;
+        match method.planning_costmap(req.image, req.context, progress)? {
+            Some(c) => Ok(c),
+            None => method.costmap(req.image, req.context, progress),
+        }
     })
 }
 
@@ -178,9 +182,11 @@ pub fn plan_on_prepared_image(
     progress: &Progress,
 ) -> Result<PlanRun> {
     plan_with(engine, req, progress, || {
-        engine
-            .method
-            .costmap_prepared(req.image, prepared, req.context, progress)
+        let method = &engine.method;
+        match method.planning_costmap_prepared(req.image, prepared, req.context, progress)? {
+            Some(c) => Ok(c),
+            None => method.costmap_prepared(req.image, prepared, req.context, progress),
+        }
     })
 }
 

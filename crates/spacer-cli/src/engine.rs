@@ -89,6 +89,30 @@ pub trait CostmapMethod: Send + Sync {
         let _ = prepared;
         self.costmap(image, context, progress)
     }
+    /// The costmap of `image` under `context` as a planner is given it, where that differs
+    /// from [`CostmapMethod::costmap`]; `None` (the default): plan on that one. SPACER gives a
+    /// planner each pixel's expected cost over the terrains it may be
+    /// ([`spacer_model::AnchorNet::for_planning`]).
+    fn planning_costmap(
+        &self,
+        image: &RgbImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<Option<Costmap>> {
+        let _ = (image, context, progress);
+        Ok(None)
+    }
+    /// [`CostmapMethod::planning_costmap`] from the image's [`CostmapMethod::prepare`].
+    fn planning_costmap_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<Option<Costmap>> {
+        let _ = (image, prepared, context, progress);
+        Ok(None)
+    }
 }
 
 /// What a [`CostmapMethod`] keeps of an image between costmaps ([`CostmapMethod::prepare`]):

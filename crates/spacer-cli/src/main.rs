@@ -151,6 +151,11 @@ struct CostmapArgs {
     /// Also write a colour picture of the costmap over the image.
     #[arg(long)]
     render: Option<PathBuf>,
+    /// Write the costmap a planner is given (what `spacer plan` plans on): each pixel's
+    /// expected cost over the terrains it may be, softer than the default costmap, whose
+    /// pixels lie nearly at their most likely terrain's cost. For an external planner.
+    #[arg(long)]
+    for_planning: bool,
 }
 
 #[derive(Args)]
@@ -306,7 +311,18 @@ fn costmap(args: CostmapArgs) -> anyhow::Result<()> {
     args.engine.check()?;
     let (image, context) = load_inputs(&args.input)?;
     let engine = args.engine.engine()?;
-    let raster = engine.method.costmap(&image, &context, &Progress::new())?;
+    let progress = Progress::new();
+    let planning = if args.for_planning {
+        engine
+            .method
+            .planning_costmap(&image, &context, &progress)?
+    } else {
+        None
+    };
+    let raster = match planning {
+        Some(c) => c,
+        None => engine.method.costmap(&image, &context, &progress)?,
+    };
     let cfg = ExportConfig {
         resolution_m: cfg.resolution_m * f64::from(image.width()) / f64::from(raster.width()),
         ..cfg

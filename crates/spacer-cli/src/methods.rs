@@ -298,6 +298,8 @@ impl CostmapMethod for NearestPatchMethod {
 /// SPACER's context-anchored costmap ([`spacer_model::AnchorNet`]).
 pub(crate) struct AnchorMethod {
     net: spacer_model::AnchorNet,
+    /// The same metric at the planning sharpness: the costmaps a planner is given.
+    planning: spacer_model::AnchorNet,
     vae: spacer_nn::TinyAutoencoder,
     bt: BradleyTerry,
 }
@@ -319,7 +321,18 @@ impl AnchorMethod {
             }
         };
         let vae = load_autoencoder(vae_dir)?;
-        Ok(Self { net, vae, bt })
+        let planning = net.for_planning();
+        Ok(Self {
+            net,
+            planning,
+            vae,
+            bt,
+        })
+    }
+
+    /// Whether the planning costmaps differ from the costmaps.
+    fn plans_apart(&self) -> bool {
+        self.planning.config() != self.net.config()
     }
 
     fn steps<'a>(&self, progress: &'a Progress) -> Steps<'a> {
@@ -377,6 +390,48 @@ impl CostmapMethod for AnchorMethod {
                     .costmap_prepared(&self.vae, work, context, &self.bt)
             },
         )
+    }
+
+    fn planning_costmap(
+        &self,
+        image: &RgbImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<Option<Costmap>> {
+        if !self.plans_apart() {
+            return Ok(None);
+        }
+        self.steps(progress)
+            .costmap(0.05, "encoding the image", || {
+                self.planning.costmap(&self.vae, image, context, &self.bt)
+            })
+            .map(Some)
+    }
+
+    fn planning_costmap_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<Option<Costmap>> {
+        if !self.plans_apart() {
+            return Ok(None);
+        }
+        self.steps(progress)
+            .costmap_prepared(
+                image,
+                prepared,
+                (
+                    0.5,
+                    "assigning the pixels to the clicked terrains for the planner",
+                ),
+                |work| {
+                    self.planning
+                        .costmap_prepared(&self.vae, work, context, &self.bt)
+                },
+            )
+            .map(Some)
     }
 }
 

@@ -254,6 +254,43 @@ fn spacer_checkpoint_is_the_default_method() {
     );
     let anchored = spacer_plan::CostGrid::load_npy(&dir.path().join("a.npy")).expect("npy");
     assert_eq!((anchored.width(), anchored.height()), (256, 256));
+    // The costmap a planner is given: softer, and what `spacer plan` plans on and writes.
+    costmap(&["--for-planning"], "p.npy");
+    let planning = spacer_plan::CostGrid::load_npy(&dir.path().join("p.npy")).expect("npy");
+    assert_eq!((planning.width(), planning.height()), (256, 256));
+    assert_ne!(
+        anchored.costs(),
+        planning.costs(),
+        "the planner's costmap is its own"
+    );
+    let manifest = crate::support::example_manifest();
+    let point = |v: &serde_json::Value| format!("{},{}", v[0], v[1]);
+    let out = spacer()
+        .current_dir(crate::support::workspace_root())
+        .arg("plan")
+        .arg("--image")
+        .arg(example_dir().join("terrain.png"))
+        .arg("--prefs")
+        .arg(example_dir().join("prefs.json"))
+        .args(["--start", &point(&manifest["start"])])
+        .args(["--goal", &point(&manifest["goal"])])
+        .arg("--out")
+        .arg(dir.path().join("path.json"))
+        .arg("--costmap-out")
+        .arg(dir.path().join("planned.npy"))
+        .output()
+        .expect("run spacer plan");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let planned = spacer_plan::CostGrid::load_npy(&dir.path().join("planned.npy")).expect("npy");
+    assert_eq!(
+        planned.costs(),
+        planning.costs(),
+        "plan writes what it planned on"
+    );
     let stderr = costmap(&["--method", "spacer-paper"], "c.npy");
     assert!(
         stderr.contains("costmaps by the paper's network"),

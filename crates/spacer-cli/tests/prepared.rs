@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use serde_json::{json, Value};
 use spacer_cli::{
-    build_engine, CostmapMethod, Engine, EngineOptions, LatticePlanner, MethodChoice, Progress,
-    StoreLimits,
+    build_engine, CostmapMethod, Engine, EngineOptions, LatticePlanner, MethodChoice, PathPlanner,
+    Progress, StoreLimits,
 };
 use spacer_model::Costmap;
 
@@ -260,4 +260,73 @@ fn every_method_makes_the_one_shot_costmap_from_a_prepared_image() {
 fn example_context_parsed() -> spacer_prefs::PreferenceContext {
     spacer_prefs::PreferenceContext::from_json_str(&example_context().to_string(), None)
         .expect("the example context")
+}
+
+#[test]
+fn plans_are_made_on_the_planning_costmap_and_the_server_keeps_it_beside_the_costmap() {
+    let method = shipped_method(MethodChoice::Spacer, None);
+    let bytes = std::fs::read(example_dir().join("terrain.png")).expect("terrain.png");
+    let image = image::load_from_memory(&bytes).expect("png").to_rgb8();
+    let context_json = example_context();
+    let context = spacer_prefs::PreferenceContext::from_json_str(&context_json.to_string(), None)
+        .expect("context");
+    let progress = Progress::new();
+    let planning = method
+        .planning_costmap(&image, &context, &progress)
+        .expect("planning costmap")
+        .expect("SPACER gives a planner costmaps of its own");
+    let prepared = method.prepare(&image, &progress).expect("prepare");
+    let kept = method
+        .planning_costmap_prepared(&image, &prepared, &context, &progress)
+        .expect("planning costmap")
+        .expect("SPACER gives a planner costmaps of its own");
+    assert_eq!(bits(&kept), bits(&planning), "kept against fresh encoding");
+    let sharp = method
+        .costmap(&image, &context, &progress)
+        .expect("costmap");
+    assert_ne!(bits(&sharp), bits(&planning));
+    let nearest = shipped_method(MethodChoice::NearestPatch, None);
+    assert!(nearest
+        .planning_costmap(&image, &context, &progress)
+        .expect("nearest patch")
+        .is_none());
+
+    // The server exports the costmap and plans on the planning costmap.
+    let planner = LatticePlanner::default();
+    let engine = Engine {
+        method: method.clone(),
+        planner: Arc::new(LatticePlanner::default()),
+    };
+    let server = TestServer::start_with(engine, |cfg| cfg.cell_size_m = 0.1);
+    let image_id = upload(&server, &bytes);
+    let result = costmap(&server, image_id, &context_json);
+    let id = result["costmap_id"].as_u64().expect("costmap id");
+    let npy = get(&server.url(&format!("/api/costmaps/{id}/export/map.npy")));
+    assert_eq!(npy.status, 200);
+    assert!(
+        npy_bits(&npy.body) == bits(&sharp).1,
+        "the export is the costmap"
+    );
+    let manifest = example_manifest();
+    let job = post_json(
+        &server.url("/api/plan"),
+        &json!({ "costmap_id": id, "start": manifest["start"], "goal": manifest["goal"] }),
+    );
+    assert_eq!(job.status, 202, "{}", job.error_text());
+    let planned = wait_job(&server, job.json()["job_id"].as_u64().expect("job id"));
+    let point = |v: &Value| {
+        (
+            v[0].as_u64().expect("x") as u32,
+            v[1].as_u64().expect("y") as u32,
+        )
+    };
+    let (start, goal) = (point(&manifest["start"]), point(&manifest["goal"]));
+    let on = |raster: &Costmap| planner.plan(raster, 0.1, start, goal).expect("path").cost;
+    let cost = planned["cost"].as_f64().expect("cost");
+    assert_eq!(
+        cost,
+        on(&planning),
+        "the server's path is planned on the planning costmap"
+    );
+    assert_ne!(cost, on(&sharp));
 }

@@ -294,8 +294,8 @@ fn q2_section(md: &mut String, r: &EvalResults, methods: &[MethodId]) {
         md,
         "Environments (each set's `preferences.json`, its first ordering): {}. Means over every \
          deployment (image x strength x start/goal pair); Hausdorff distance in planning-grid \
-         cells. A method that found no path is counted in `unreached` and left out of the \
-         mean.\n",
+         cells. SPACER plans on the costmap it gives a planner (`spacer plan`'s). A method \
+         that found no path is counted in `unreached` and left out of the mean.\n",
         described.join(", ")
     );
     let metric = |q: &Q2Record, k: usize| match k {

@@ -1,6 +1,6 @@
 //! The context-anchored costmap: properties of the shipped checkpoint
-//! (`data/checkpoints/spacer-anchored`: strength monotonicity, pair swap, the mirror average's
-//! symmetry and its size limit).
+//! (`data/checkpoints/spacer-anchored`: strength monotonicity and pair swap of its costmaps
+//! and of the costmaps it gives a planner, the mirror average's symmetry and its size limit).
 
 use image::RgbImage;
 use proptest::prelude::*;
@@ -15,9 +15,21 @@ fn shipped() -> AnchorNet {
         .expect("the shipped anchored checkpoint loads")
 }
 
+/// The shipped checkpoint's two defaults: its costmaps and the costmaps it gives a planner.
+fn shipped_defaults() -> [(&'static str, AnchorNet); 2] {
+    let net = shipped();
+    let planning = net.for_planning();
+    [("costmap", net), ("planning", planning)]
+}
+
 #[test]
 fn raising_a_strength_of_the_default_never_shrinks_that_gap() {
-    let net = shipped();
+    for (kind, net) in shipped_defaults() {
+        raising_a_strength_never_shrinks_that_gap(kind, &net);
+    }
+}
+
+fn raising_a_strength_never_shrinks_that_gap(kind: &str, net: &AnchorNet) {
     let vae = vae();
     let bt = BradleyTerry::default();
     let mut runner = runner();
@@ -50,7 +62,7 @@ fn raising_a_strength_of_the_default_never_shrinks_that_gap() {
             };
             prop_assert!(
                 g1 / spread(&strong) >= g0 / spread(&weak) - 1e-4,
-                "scene {index} pair {i}: strength {low} -> {} changed the gap {g0:.4} -> {g1:.4}",
+                "{kind}, scene {index} pair {i}: strength {low} -> {} changed the gap {g0:.4} -> {g1:.4}",
                 low + raise
             );
             Ok(())
@@ -60,7 +72,12 @@ fn raising_a_strength_of_the_default_never_shrinks_that_gap() {
 
 #[test]
 fn swapping_a_pair_flips_the_sign_of_its_gap_in_the_default() {
-    let net = shipped();
+    for (kind, net) in shipped_defaults() {
+        swapping_a_pair_flips_the_sign_of_its_gap(kind, &net);
+    }
+}
+
+fn swapping_a_pair_flips_the_sign_of_its_gap(kind: &str, net: &AnchorNet) {
     let vae = vae();
     let bt = BradleyTerry::default();
     let mut runner = runner();
@@ -86,7 +103,7 @@ fn swapping_a_pair_flips_the_sign_of_its_gap_in_the_default() {
             let (ga, gb) = (gap(&a, &labels, &forward), gap(&b, &labels, &forward));
             prop_assert!(
                 ga > 0.0 && gb < 0.0,
-                "scene {index}: gap {ga:.4} forward, {gb:.4} swapped"
+                "{kind}, scene {index}: gap {ga:.4} forward, {gb:.4} swapped"
             );
             Ok(())
         })
@@ -229,5 +246,48 @@ fn an_image_above_the_mirror_limit_is_costed_unmirrored() {
         };
         assert_eq!(costs(&below), costs(&off), "{average:?}");
         assert_ne!(costs(&at), costs(&off), "{average:?}");
+    }
+}
+
+#[test]
+fn the_planning_costmap_is_the_softer_one_from_the_same_prepared_image() {
+    let net = shipped();
+    let planning = net.for_planning();
+    assert!(
+        planning.config().sharpness < net.config().sharpness,
+        "the shipped planning sharpness is below the costmap's"
+    );
+    let vae = vae();
+    let bt = BradleyTerry::default();
+    for index in [3, 11] {
+        let scene = held_out_scene(index);
+        let prepared = net.prepare(&vae, &scene.image).expect("prepare");
+        let sharp = net
+            .costmap_prepared(&vae, &prepared, &scene.context, &bt)
+            .expect("costmap");
+        let soft = planning
+            .costmap_prepared(&vae, &prepared, &scene.context, &bt)
+            .expect("planning costmap");
+        let fresh = planning
+            .costmap(&vae, &scene.image, &scene.context, &bt)
+            .expect("planning costmap");
+        assert_eq!(soft.costs(), fresh.costs(), "scene {index}");
+        // Softer assignments pull every pixel towards the mean of the terrains' costs, so
+        // the costs spread less around their mean.
+        let spread = |c: &Costmap| {
+            let n = c.costs().len() as f64;
+            let mean = c.costs().iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+            c.costs()
+                .iter()
+                .map(|&v| (f64::from(v) - mean).powi(2))
+                .sum::<f64>()
+                / n
+        };
+        assert!(
+            spread(&soft) < spread(&sharp),
+            "scene {index}: variance {} planning against {} costmap",
+            spread(&soft),
+            spread(&sharp)
+        );
     }
 }

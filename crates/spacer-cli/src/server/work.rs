@@ -62,13 +62,28 @@ fn prepared_work(
 
 pub(super) struct StoredCostmap {
     pub(super) raster: Costmap,
+    /// The costmap a planner is given, where it differs from `raster`
+    /// ([`crate::CostmapMethod::planning_costmap`]).
+    pub(super) planning: Option<Costmap>,
     pub(super) image_id: u64,
     pub(super) png: Vec<u8>,
 }
 
 impl Weigh for StoredCostmap {
     fn bytes(&self) -> usize {
-        std::mem::size_of_val(self.raster.costs()) + self.png.len()
+        std::mem::size_of_val(self.raster.costs())
+            + self
+                .planning
+                .as_ref()
+                .map_or(0, |c| std::mem::size_of_val(c.costs()))
+            + self.png.len()
+    }
+}
+
+impl StoredCostmap {
+    /// The costmap paths are planned on.
+    pub(super) fn for_planning(&self) -> &Costmap {
+        self.planning.as_ref().unwrap_or(&self.raster)
     }
 }
 
@@ -161,6 +176,7 @@ fn compute_costmap(
 ) -> Result<(u64, Arc<StoredCostmap>, Value)> {
     let method = &app.engine.method;
     let raster = method.costmap_prepared(&stored.image, prepared, context, progress)?;
+    let planning = method.planning_costmap_prepared(&stored.image, prepared, context, progress)?;
     let png = png_bytes_rgba(&colorize(&raster))?;
     let (lo, hi) = raster.finite_range().unwrap_or((f32::NAN, f32::NAN));
     let pairs = pair_report(
@@ -183,6 +199,7 @@ fn compute_costmap(
     });
     let costmap = Arc::new(StoredCostmap {
         raster,
+        planning,
         image_id,
         png,
     });
@@ -263,7 +280,7 @@ pub(super) fn spawn_plan_job(
                 return Err(gone("costmap"));
             };
             progress.set(0.1, "planning the path");
-            let (path, px) = plan_px(&app, &costmap.raster, image_size, start, goal)?;
+            let (path, px) = plan_px(&app, costmap.for_planning(), image_size, start, goal)?;
             Ok(path_json(&path, &px))
         }),
     )?;
@@ -329,7 +346,7 @@ fn propose(
     )?;
     progress.set((i as f32 + 0.6) / n as f32, &label("path"));
     let size = stored.image.dimensions();
-    let (path, px) = plan_px(app, &costmap.raster, size, round.start, round.goal)?;
+    let (path, px) = plan_px(app, costmap.for_planning(), size, round.start, round.goal)?;
     let centre = |p: (u32, u32)| (p.0 as f32 + 0.5, p.1 as f32 + 0.5);
     let overlay = render_overlay(
         &stored.image,

@@ -18,6 +18,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 pub use config::{default_out_dir, EvalConfig};
+use spacer_model::AnchorNet;
 
 use crate::error::Result;
 use crate::methods::{MethodId, MethodSet};
@@ -60,6 +61,11 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
         bt: models.bt,
         refine: cfg.refine,
     };
+    let anchor_planning = models.anchor.as_ref().map(AnchorNet::for_planning);
+    let planning = MethodSet {
+        anchor: anchor_planning.as_ref(),
+        ..methods
+    };
     let available: Vec<MethodId> = methods
         .available()
         .into_iter()
@@ -70,6 +76,7 @@ pub fn run_eval(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let inputs = Inputs {
         cfg,
         methods: &methods,
+        planning: &planning,
         available: &available,
         sets: &sets,
         bt: models.bt,

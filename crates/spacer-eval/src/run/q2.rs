@@ -108,7 +108,7 @@ fn q2_image(
     let label = format!("q2/{}/{}/{}", env.name, query.setting_label, p.image.stem);
     let mut rng = rng_for(cfg.seed, &label);
     let Some((_, outs)) = run_methods(
-        inputs.methods,
+        inputs.planning,
         p,
         query.costs,
         ContextLength::Chain,

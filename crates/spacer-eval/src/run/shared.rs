@@ -64,6 +64,9 @@ impl Timer {
 pub(super) struct Inputs<'a> {
     pub(super) cfg: &'a EvalConfig,
     pub(super) methods: &'a MethodSet<'a>,
+    /// The same methods as a planner is given them: SPACER's costmaps at its planning
+    /// sharpness ([`spacer_model::AnchorNet::for_planning`]). Q2 plans on these.
+    pub(super) planning: &'a MethodSet<'a>,
     /// The methods asked for that can run.
     pub(super) available: &'a [MethodId],
     pub(super) sets: &'a [(EvalSet, Vec<Prepared>)],

@@ -34,6 +34,9 @@ pub const ANCHOR_CONFIG_FILE: &str = "anchor.json";
 /// The inference sharpness chosen on the validation images (`docs/MODEL.md`): with the
 /// edge-aware smoothing after it, nearly hard assignments err less than the trained ones.
 const RECOMMENDED_SHARPNESS: f32 = 4.0;
+/// The sharpness of the costmaps a planner is given, chosen on the validation images'
+/// planning environments (`docs/MODEL.md`, "Costs for a planner").
+const RECOMMENDED_PLANNING_SHARPNESS: f32 = 0.25;
 /// The largest image averaged with its mirror by default: one whole-image encoder pass
 /// (1,024 x 1,024 pixels). Larger maps keep the large-map time budget.
 const RECOMMENDED_MIRROR_MAX_PIXELS: u64 = 1 << 20;
@@ -72,6 +75,13 @@ pub struct AnchorConfig {
     /// assignment concentrates on its nearest terrain).
     #[serde(default = "default_sharpness")]
     pub sharpness: f32,
+    /// The sharpness of the costmaps made for a planner ([`AnchorNet::for_planning`]); `None`,
+    /// and a config without the field: [`AnchorConfig::sharpness`]. A path's cost is the sum
+    /// of its cells' costs, so a planner is best served by each pixel's expected cost over
+    /// the terrains it may be; the costmap's error is lowest with each pixel at nearly its
+    /// most likely terrain's cost.
+    #[serde(default)]
+    pub planning_sharpness: Option<f32>,
     /// Edge-aware smoothing of the final costmap (`None`, and a config without the field:
     /// none). New configs get [`EdgeSmoothing::RECOMMENDED`], and every inference setting
     /// below its recommended value.
@@ -136,6 +146,7 @@ impl Default for AnchorConfig {
             init_chroma_scale: default_chroma_scale(),
             smooth_radius_px: 0,
             sharpness: RECOMMENDED_SHARPNESS,
+            planning_sharpness: Some(RECOMMENDED_PLANNING_SHARPNESS),
             edge_smoothing: Some(EdgeSmoothing::RECOMMENDED),
             mirror_max_pixels: RECOMMENDED_MIRROR_MAX_PIXELS,
             mirror_average: MirrorAverage::Latents,
@@ -176,6 +187,13 @@ impl AnchorConfig {
                 "anchor sharpness {} must be a positive number",
                 self.sharpness
             )));
+        }
+        if let Some(p) = self.planning_sharpness {
+            if !p.is_finite() || p <= 0.0 {
+                return Err(Error::Config(format!(
+                    "anchor planning_sharpness {p} must be a positive number (or absent: the sharpness)"
+                )));
+            }
         }
         if !(self.spread_power.is_finite() && (0.0..=MAX_SPREAD_POWER).contains(&self.spread_power))
         {
@@ -342,6 +360,19 @@ impl AnchorNet {
     /// The config.
     pub fn config(&self) -> &AnchorConfig {
         &self.config
+    }
+
+    /// The same metric with the sharpness of [`AnchorConfig::planning_sharpness`]: the
+    /// costmaps a planner is given. An image prepared by either serves both.
+    pub fn for_planning(&self) -> Self {
+        let mut config = self.config.clone();
+        if let Some(p) = config.planning_sharpness {
+            config.sharpness = p;
+        }
+        Self {
+            config,
+            metric: self.metric.clone(),
+        }
     }
 
     /// The metric matrix `(dim, dim)`.
@@ -855,6 +886,39 @@ mod tests {
         assert_eq!(
             AnchorConfig::default().edge_smoothing,
             Some(EdgeSmoothing::RECOMMENDED)
+        );
+    }
+
+    #[test]
+    fn a_planning_sharpness_out_of_range_is_a_config_error_and_older_configs_plan_as_they_map() {
+        for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            let cfg = AnchorConfig {
+                planning_sharpness: Some(bad),
+                ..AnchorConfig::default()
+            };
+            let err = cfg
+                .validate()
+                .expect_err("bad planning sharpness")
+                .to_string();
+            assert!(err.contains("planning_sharpness"), "{err}");
+        }
+        let mut json = serde_json::to_value(AnchorConfig::default()).expect("json");
+        json.as_object_mut()
+            .expect("object")
+            .remove("planning_sharpness");
+        let old: AnchorConfig = serde_json::from_value(json).expect("an older config");
+        assert_eq!(old.planning_sharpness, None);
+        let net = AnchorNet::init(old.clone()).expect("net");
+        assert_eq!(net.for_planning().config(), &old);
+        let net = AnchorNet::init(AnchorConfig::default()).expect("net");
+        let planning = net.for_planning();
+        assert_eq!(planning.config().sharpness, RECOMMENDED_PLANNING_SHARPNESS);
+        assert_eq!(
+            AnchorConfig {
+                sharpness: RECOMMENDED_SHARPNESS,
+                ..planning.config().clone()
+            },
+            AnchorConfig::default()
         );
     }
 
