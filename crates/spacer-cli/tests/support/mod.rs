@@ -435,7 +435,13 @@ impl EncoderRuns {
     pub(crate) fn loading<T>(&self, load: impl FnOnce() -> T) -> T {
         use tracing_subscriber::layer::SubscriberExt;
         let subscriber = tracing_subscriber::registry().with(self.clone());
-        tracing::subscriber::with_default(subscriber, load)
+        let loaded = tracing::subscriber::with_default(subscriber, load);
+        // A span's callsite caches whether any subscriber wants it. Another test that runs an
+        // encoder with no subscriber at the moment this one is made can leave the encoder's
+        // span cached as wanted by none, and then no run would be counted: recompute the cache
+        // now that this subscriber exists (it lives on in the encoders it loaded).
+        tracing::callsite::rebuild_interest_cache();
+        loaded
     }
 
     pub(crate) fn get(&self) -> usize {
