@@ -63,8 +63,9 @@ enum Workload {
     EncoderTiled,
     /// The default costmap (context-anchored, features at three scales).
     Default,
-    /// The default costmap after a change of strength, from the image's prepared work
-    /// (`AnchorNet::costmap_prepared`; only that call is timed).
+    /// What `spacer serve` makes after a change of strength, from the image's prepared work:
+    /// the default costmap and the planner's (`AnchorNet::costmap_pair_prepared`; only that
+    /// call is timed).
     ContextChange,
     /// The training-free nearest-patch costmap.
     NearestPatch,
@@ -187,9 +188,10 @@ fn child(spec: &str, a: &InferArgs) -> Result<()> {
     Ok(())
 }
 
-/// Prepares the image for the default costmap (untimed), then times one costmap under the
-/// context with its first strength changed, and checks it against the one-shot costmap bit for
-/// bit, so that the row can never be fast by being wrong. Prints `{"secs", "peak_mib",
+/// Prepares the image for the default costmap (untimed), then times the costmap and the
+/// planner's costmap under the context with its first strength changed, as `spacer serve`
+/// makes them, and checks both against the one-shot costmaps bit for bit, so that the row can
+/// never be fast by being wrong. Prints `{"secs", "peak_mib",
 /// "kept_mib"}`: the peak counts from the end of the preparation (the kernel's peak is reset
 /// then), `kept_mib` is what the preparation keeps.
 fn context_change(
@@ -209,18 +211,22 @@ fn context_change(
         pair.strength = 0.9;
     }
     let t0 = Instant::now();
-    let costmap = net.costmap_prepared(vae, &prepared, &changed, &bt)?;
+    let (costmap, planning) = net.costmap_pair_prepared(vae, &prepared, &changed, &bt)?;
     let secs = t0.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
-    let once = net.costmap(vae, image, &changed, &bt)?;
-    let same_bits = costmap.costs().len() == once.costs().len()
-        && costmap
-            .costs()
-            .iter()
-            .zip(once.costs())
-            .all(|(p, q)| p.to_bits() == q.to_bits());
-    if !same_bits {
+    let same_bits = |a: &spacer_model::Costmap, b: &spacer_model::Costmap| {
+        a.costs().len() == b.costs().len()
+            && a.costs()
+                .iter()
+                .zip(b.costs())
+                .all(|(p, q)| p.to_bits() == q.to_bits())
+    };
+    if !same_bits(&costmap, &net.costmap(vae, image, &changed, &bt)?) {
         bail!("the costmap from the prepared image differs from the one-shot costmap");
+    }
+    let once = net.for_planning().costmap(vae, image, &changed, &bt)?;
+    if !same_bits(&planning, &once) {
+        bail!("the planner's costmap from the prepared image differs from the one-shot one");
     }
     println!(
         "{{\"secs\": {secs}, \"peak_mib\": {peak}, \"kept_mib\": {}}}",
@@ -468,8 +474,9 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
         }
     }
     md.push_str(
-        "\ncontext-change: seconds of the costmap alone, after the image was prepared; peak \
-         from the end of the preparation. What the preparation keeps per image:\n",
+        "\ncontext-change: seconds of the costmap and the planner's costmap (one pass, as \
+         `spacer serve` makes them), after the image was prepared; peak from the end of the \
+         preparation. What the preparation keeps per image:\n",
     );
     md.push_str(&kept);
     if !torch_f32.is_empty() {

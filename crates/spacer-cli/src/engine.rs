@@ -113,6 +113,20 @@ pub trait CostmapMethod: Send + Sync {
         let _ = (image, prepared, context, progress);
         Ok(None)
     }
+    /// [`CostmapMethod::costmap_prepared`] and [`CostmapMethod::planning_costmap_prepared`]
+    /// together, each bit for bit as made alone; a method may share their work (SPACER's
+    /// differ only in the sharpness applied to the same logits).
+    fn costmaps_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<(Costmap, Option<Costmap>)> {
+        let costmap = self.costmap_prepared(image, prepared, context, progress)?;
+        let planning = self.planning_costmap_prepared(image, prepared, context, progress)?;
+        Ok((costmap, planning))
+    }
 }
 
 /// What a [`CostmapMethod`] keeps of an image between costmaps ([`CostmapMethod::prepare`]):

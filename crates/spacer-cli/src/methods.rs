@@ -433,6 +433,33 @@ impl CostmapMethod for AnchorMethod {
             )
             .map(Some)
     }
+
+    fn costmaps_prepared(
+        &self,
+        image: &RgbImage,
+        prepared: &PreparedImage,
+        context: &PreferenceContext,
+        progress: &Progress,
+    ) -> Result<(Costmap, Option<Costmap>)> {
+        if !self.plans_apart() {
+            let costmap = self.costmap_prepared(image, prepared, context, progress)?;
+            return Ok((costmap, None));
+        }
+        let mut pair = None;
+        let costmap = self.steps(progress).costmap_prepared(
+            image,
+            prepared,
+            (0.5, "assigning the pixels to the clicked terrains"),
+            |work| {
+                let (costmap, planning) = self
+                    .net
+                    .costmap_pair_prepared(&self.vae, work, context, &self.bt)?;
+                pair = Some(planning);
+                Ok(costmap)
+            },
+        )?;
+        Ok((costmap, pair))
+    }
 }
 
 /// The training run's config beside an anchored checkpoint (in its folder or the one above).

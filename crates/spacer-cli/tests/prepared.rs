@@ -285,6 +285,20 @@ fn plans_are_made_on_the_planning_costmap_and_the_server_keeps_it_beside_the_cos
         .costmap(&image, &context, &progress)
         .expect("costmap");
     assert_ne!(bits(&sharp), bits(&planning));
+    let (both_sharp, both_planning) = method
+        .costmaps_prepared(&image, &prepared, &context, &progress)
+        .expect("both costmaps");
+    assert_eq!(
+        bits(&both_sharp),
+        bits(&sharp),
+        "made together: the costmap"
+    );
+    let both_planning = both_planning.expect("SPACER gives a planner costmaps of its own");
+    assert_eq!(
+        bits(&both_planning),
+        bits(&planning),
+        "made together: the planner's"
+    );
     let nearest = shipped_method(MethodChoice::NearestPatch, None);
     assert!(nearest
         .planning_costmap(&image, &context, &progress)

@@ -272,6 +272,19 @@ fn the_planning_costmap_is_the_softer_one_from_the_same_prepared_image() {
             .costmap(&vae, &scene.image, &scene.context, &bt)
             .expect("planning costmap");
         assert_eq!(soft.costs(), fresh.costs(), "scene {index}");
+        let (pair_sharp, pair_soft) = net
+            .costmap_pair_prepared(&vae, &prepared, &scene.context, &bt)
+            .expect("both costmaps");
+        assert_eq!(
+            pair_sharp.costs(),
+            sharp.costs(),
+            "scene {index}: one pass, costmap"
+        );
+        assert_eq!(
+            pair_soft.costs(),
+            soft.costs(),
+            "scene {index}: one pass, planning"
+        );
         // Softer assignments pull every pixel towards the mean of the terrains' costs, so
         // the costs spread less around their mean.
         let spread = |c: &Costmap| {

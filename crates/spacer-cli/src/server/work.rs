@@ -175,8 +175,8 @@ fn compute_costmap(
     progress: &Progress,
 ) -> Result<(u64, Arc<StoredCostmap>, Value)> {
     let method = &app.engine.method;
-    let raster = method.costmap_prepared(&stored.image, prepared, context, progress)?;
-    let planning = method.planning_costmap_prepared(&stored.image, prepared, context, progress)?;
+    let (raster, planning) =
+        method.costmaps_prepared(&stored.image, prepared, context, progress)?;
     let png = png_bytes_rgba(&colorize(&raster))?;
     let (lo, hi) = raster.finite_range().unwrap_or((f32::NAN, f32::NAN));
     let pairs = pair_report(

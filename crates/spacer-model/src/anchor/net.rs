@@ -477,6 +477,42 @@ impl AnchorNet {
         context: &PreferenceContext,
         bt: &BradleyTerry,
     ) -> Result<Costmap> {
+        let mut maps = self.costmaps_at(vae, prepared, context, bt, &[self.config.sharpness])?;
+        Ok(maps.remove(0))
+    }
+
+    /// The costmap and the planner's costmap of a prepared image under `context`, bit for bit
+    /// [`AnchorNet::costmap_prepared`] of this net and of [`AnchorNet::for_planning`], from one
+    /// pass over the pixels: the two differ only in the sharpness applied to the same logits.
+    pub fn costmap_pair_prepared(
+        &self,
+        vae: &TinyAutoencoder,
+        prepared: &AnchorPrepared,
+        context: &PreferenceContext,
+        bt: &BradleyTerry,
+    ) -> Result<(Costmap, Costmap)> {
+        let planning = self.for_planning().config.sharpness;
+        let mut maps = self.costmaps_at(
+            vae,
+            prepared,
+            context,
+            bt,
+            &[self.config.sharpness, planning],
+        )?;
+        let planning = maps.remove(1);
+        Ok((maps.remove(0), planning))
+    }
+
+    /// The costmaps of a prepared image under `context`, one for each of `sharpness` in its
+    /// place of [`AnchorConfig::sharpness`].
+    fn costmaps_at(
+        &self,
+        vae: &TinyAutoencoder,
+        prepared: &AnchorPrepared,
+        context: &PreferenceContext,
+        bt: &BradleyTerry,
+        sharpness: &[f32],
+    ) -> Result<Vec<Costmap>> {
         let (width, height) = (prepared.width, prepared.height);
         context.validate(Some((width, height)))?;
         if prepared.features_config != self.config.features
@@ -525,35 +561,42 @@ impl AnchorNet {
                 metric: &metric,
                 mirrored_latents: prepared.mirrored_latents,
             };
-            self.assign(vae, feats, centres, &target, mirrored)
+            self.assign(vae, feats, centres, &target, mirrored, sharpness)
         };
-        let mut costs = assign(&prepared.features, &prepared.centres, false)?;
+        let mut all = assign(&prepared.features, &prepared.centres, false)?;
         if let Some(m) = &prepared.mirror {
-            let back = assign(&m.features, &m.centres, true)?;
+            let backs = assign(&m.features, &m.centres, true)?;
             let w = width as usize;
-            for (row, mrow) in costs.chunks_exact_mut(w).zip(back.chunks_exact(w)) {
-                for (c, b) in row.iter_mut().zip(mrow.iter().rev()) {
-                    *c = 0.5 * (*c + b);
+            for (costs, back) in all.iter_mut().zip(&backs) {
+                for (row, mrow) in costs.chunks_exact_mut(w).zip(back.chunks_exact(w)) {
+                    for (c, b) in row.iter_mut().zip(mrow.iter().rev()) {
+                        *c = 0.5 * (*c + b);
+                    }
                 }
             }
         }
-        let costs = smooth(
-            costs,
-            width as usize,
-            height as usize,
-            self.config.smooth_radius_px,
-        );
-        let costs = match &self.config.edge_smoothing {
-            Some(e) => e.apply(&costs, &prepared.image),
-            None => costs,
-        };
-        Costmap::new(width, height, costs)
+        all.into_iter()
+            .map(|costs| {
+                let costs = smooth(
+                    costs,
+                    width as usize,
+                    height as usize,
+                    self.config.smooth_radius_px,
+                );
+                let costs = match &self.config.edge_smoothing {
+                    Some(e) => e.apply(&costs, &prepared.image),
+                    None => costs,
+                };
+                Costmap::new(width, height, costs)
+            })
+            .collect()
     }
 
     /// Every pixel's expected cost: its soft assignment to the terrains of `patches` (grouped
     /// by `groups`) times `terrain_cost`, a block of rows at a time, so that the features and
-    /// the (pixels x patches) logits stay small whatever the image's size. `mirrored`: the
-    /// features are the mirrored image's, and a patch file is mirrored too.
+    /// the (pixels x patches) logits stay small whatever the image's size; one costmap for each
+    /// of `sharpness`, from the same logits. `mirrored`: the features are the mirrored image's,
+    /// and a patch file is mirrored too.
     fn assign(
         &self,
         vae: &TinyAutoencoder,
@@ -561,7 +604,8 @@ impl AnchorNet {
         centres: &[Vec<f32>],
         target: &Assignment<'_>,
         mirrored: bool,
-    ) -> Result<Vec<f32>> {
+        sharpness: &[f32],
+    ) -> Result<Vec<Vec<f32>>> {
         let Assignment {
             patches,
             groups,
@@ -596,7 +640,7 @@ impl AnchorNet {
         let c = Tensor::from_slice(terrain_cost, (terrain_cost.len(), 1), &Device::Cpu)?;
         let embedded = feats.embedded(metric)?;
         let out = metric.dim(0)?;
-        let mut costs = Vec::with_capacity(fw * fh);
+        let mut costs = vec![Vec::with_capacity(fw * fh); sharpness.len()];
         let rows = ((1 << 15) / fw).max(1);
         for y0 in (0..fh).step_by(rows) {
             let y1 = (y0 + rows).min(fh);
@@ -605,12 +649,15 @@ impl AnchorNet {
                 Some(w) => weighted_logits(&e, &p, w)?,
                 None => embedded_logits(&e, &p)?,
             };
-            let mut logits = groups.terrain_logits(&patch_logits)?;
-            if self.config.sharpness != 1.0 {
-                logits = (logits * f64::from(self.config.sharpness))?;
+            let logits = groups.terrain_logits(&patch_logits)?;
+            for (out, &s) in costs.iter_mut().zip(sharpness) {
+                let prob = if s != 1.0 {
+                    candle_nn::ops::softmax_last_dim(&(&logits * f64::from(s))?)?
+                } else {
+                    candle_nn::ops::softmax_last_dim(&logits)?
+                };
+                out.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
             }
-            let prob = candle_nn::ops::softmax_last_dim(&logits)?;
-            costs.extend(prob.matmul(&c)?.flatten_all()?.to_vec1::<f32>()?);
         }
         Ok(costs)
     }
