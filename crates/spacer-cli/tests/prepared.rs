@@ -321,6 +321,12 @@ fn plans_are_made_on_the_planning_costmap_and_the_server_keeps_it_beside_the_cos
         npy_bits(&npy.body) == bits(&sharp).1,
         "the export is the costmap"
     );
+    let npy = get(&server.url(&format!("/api/costmaps/{id}/export/map.npy?planning=1")));
+    assert_eq!(npy.status, 200);
+    assert!(
+        npy_bits(&npy.body) == bits(&planning).1,
+        "the planning export is the planner's costmap"
+    );
     let manifest = example_manifest();
     let job = post_json(
         &server.url("/api/plan"),

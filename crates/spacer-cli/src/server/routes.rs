@@ -231,13 +231,19 @@ fn plan(app: &Arc<App>, body: &Value) -> HttpResult<Reply> {
 
 fn export(app: &App, id: &str, file: &str, query: &str) -> HttpResult<Reply> {
     let costmap = get_costmap(app, parse_id(id, "costmap")?)?;
-    let nav2 = query_param(query, "nav2").is_some_and(|v| v == "1" || v == "true");
+    let flag = |name: &str| query_param(query, name).is_some_and(|v| v == "1" || v == "true");
     let cfg = ExportConfig {
         resolution_m: app.cfg.cell_size_m,
-        nav2,
+        nav2: flag("nav2"),
         ..ExportConfig::default()
     };
-    let (content_type, bytes) = write_costmap_bytes(file, &costmap.raster, &cfg)?;
+    // `planning=1`: the costmap a planner is given, as `spacer costmap --for-planning` writes.
+    let raster = if flag("planning") {
+        costmap.for_planning()
+    } else {
+        &costmap.raster
+    };
+    let (content_type, bytes) = write_costmap_bytes(file, raster, &cfg)?;
     Ok(Reply::Bytes(content_type, bytes, Some(sanitize_name(file))))
 }
 
