@@ -297,7 +297,8 @@ pub struct DemoOutputs {
     pub costmap_png: PathBuf,
     /// The costmap values as a 16-bit PNG.
     pub costmap_png16: PathBuf,
-    /// The image with the costmap and the path.
+    /// The image with the path over the costmap it was planned on (the planner's costmap,
+    /// [`crate::CostmapMethod::planning_costmap`]).
     pub overlay_png: PathBuf,
     /// The path JSON.
     pub path_json: PathBuf,
@@ -323,7 +324,13 @@ pub fn run_demo(engine: &Engine, manifest_path: &Path, out_dir: &Path) -> Result
         goal_px: (manifest.goal[0], manifest.goal[1]),
         resolution_m: manifest.resolution_m,
     };
-    let run = plan_on_image(engine, &req, &Progress::new())?;
+    let progress = Progress::new();
+    // The image is encoded once for the costmap and the planner's costmap.
+    let prepared = engine.method.prepare(&image, &progress)?;
+    let costmap = engine
+        .method
+        .costmap_prepared(&image, &prepared, &context, &progress)?;
+    let run = plan_on_prepared_image(engine, &req, &prepared, &progress)?;
     let outputs = DemoOutputs {
         costmap_png: out_dir.join("costmap.png"),
         costmap_png16: out_dir.join("costmap-16bit.png"),
@@ -332,11 +339,8 @@ pub fn run_demo(engine: &Engine, manifest_path: &Path, out_dir: &Path) -> Result
         method: run.file.method.clone(),
         length_m: run.file.length_m,
     };
-    write_atomic(
-        &outputs.costmap_png,
-        &png_bytes_rgba(&colorize(&run.raster))?,
-    )?;
-    write_atomic(&outputs.costmap_png16, &crate::png16_bytes(&run.raster)?)?;
+    write_atomic(&outputs.costmap_png, &png_bytes_rgba(&colorize(&costmap))?)?;
+    write_atomic(&outputs.costmap_png16, &crate::png16_bytes(&costmap)?)?;
     write_atomic(
         &outputs.overlay_png,
         &png_bytes_rgb(&overlay_of(&image, &run))?,
