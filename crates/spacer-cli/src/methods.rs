@@ -332,7 +332,8 @@ impl AnchorMethod {
 
     /// Whether the planning costmaps differ from the costmaps.
     fn plans_apart(&self) -> bool {
-        self.planning.config() != self.net.config()
+        let c = self.net.config();
+        c.planning_sharpness() != c.sharpness
     }
 
     fn steps<'a>(&self, progress: &'a Progress) -> Steps<'a> {

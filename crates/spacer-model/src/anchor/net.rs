@@ -157,6 +157,12 @@ impl Default for AnchorConfig {
 }
 
 impl AnchorConfig {
+    /// The sharpness of the costmaps a planner is given: [`AnchorConfig::planning_sharpness`],
+    /// or without one [`AnchorConfig::sharpness`].
+    pub fn planning_sharpness(&self) -> f32 {
+        self.planning_sharpness.unwrap_or(self.sharpness)
+    }
+
     /// Whether an image of `width` x `height` pixels has its latents averaged with its
     /// mirror's ([`MirrorAverage::Latents`] within [`AnchorConfig::mirror_max_pixels`]).
     pub fn mirrors_latents(&self, width: u32, height: u32) -> bool {
@@ -366,9 +372,7 @@ impl AnchorNet {
     /// costmaps a planner is given. An image prepared by either serves both.
     pub fn for_planning(&self) -> Self {
         let mut config = self.config.clone();
-        if let Some(p) = config.planning_sharpness {
-            config.sharpness = p;
-        }
+        config.sharpness = self.config.planning_sharpness();
         Self {
             config,
             metric: self.metric.clone(),
@@ -491,7 +495,7 @@ impl AnchorNet {
         context: &PreferenceContext,
         bt: &BradleyTerry,
     ) -> Result<(Costmap, Costmap)> {
-        let planning = self.for_planning().config.sharpness;
+        let planning = self.config.planning_sharpness();
         let mut maps = self.costmaps_at(
             vae,
             prepared,
