@@ -73,6 +73,26 @@ fn with_strength(context: &Value, pair: usize, strength: f64) -> Value {
     c
 }
 
+/// An encoder's span, made at one callsite however many threads make it.
+fn encoder_span() -> tracing::Span {
+    tracing::trace_span!("taesd", part = "encoder")
+}
+
+#[test]
+fn the_encoder_counter_counts_a_span_another_thread_met_first() {
+    let runs = EncoderRuns::default();
+    let span = runs.loading(|| {
+        // A thread with no subscriber meets the callsite first, as a concurrent test's
+        // encoder can.
+        std::thread::spawn(|| drop(encoder_span()))
+            .join()
+            .expect("the other thread");
+        encoder_span()
+    });
+    span.in_scope(|| {});
+    assert_eq!(runs.get(), 1, "the counter missed the encoder's run");
+}
+
 #[test]
 fn a_changed_context_runs_no_encoder_and_gives_the_fresh_costmap() {
     let runs = EncoderRuns::default();

@@ -434,14 +434,15 @@ impl EncoderRuns {
     /// it loads are counted wherever they run.
     pub(crate) fn loading<T>(&self, load: impl FnOnce() -> T) -> T {
         use tracing_subscriber::layer::SubscriberExt;
+        // While a single subscriber is registered, tracing works out a callsite's interest
+        // from the default subscriber of whichever thread meets the callsite first. Another
+        // test's thread, which has none, can then mark the encoder's span as wanted by nobody,
+        // and its runs would go uncounted. A second registered subscriber that lives as long
+        // as the process makes tracing ask every registered subscriber instead.
+        static SECOND: OnceLock<tracing::Dispatch> = OnceLock::new();
+        SECOND.get_or_init(|| tracing::Dispatch::new(tracing::subscriber::NoSubscriber::default()));
         let subscriber = tracing_subscriber::registry().with(self.clone());
-        let loaded = tracing::subscriber::with_default(subscriber, load);
-        // A span's callsite caches whether any subscriber wants it. Another test that runs an
-        // encoder with no subscriber at the moment this one is made can leave the encoder's
-        // span cached as wanted by none, and then no run would be counted: recompute the cache
-        // now that this subscriber exists (it lives on in the encoders it loaded).
-        tracing::callsite::rebuild_interest_cache();
-        loaded
+        tracing::subscriber::with_default(subscriber, load)
     }
 
     pub(crate) fn get(&self) -> usize {
