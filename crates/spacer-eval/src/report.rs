@@ -361,6 +361,14 @@ fn q2_section(md: &mut String, r: &EvalResults, methods: &[MethodId]) {
 /// Every table cell where SPACER is not the best (oracle aside).
 fn losses_section(md: &mut String, r: &EvalResults, methods: &[MethodId]) {
     let _ = writeln!(md, "## Where SPACER loses\n");
+    let _ = writeln!(
+        md,
+        "A Q2 line also gives SPACER's figure minus the other method's, deployment by \
+         deployment (the same image, strength, start and goal), as a mean with its standard \
+         error over the deployments both reached. A mean within about two standard errors of \
+         zero is within the spread of the paths: one path that takes another corridor moves an \
+         environment's Hausdorff mean by several cells.\n"
+    );
     let losses = spacer_losses(r);
     if !methods.contains(&MethodId::Spacer) {
         let _ = writeln!(md, "SPACER was not evaluated (no checkpoint).\n");
@@ -423,14 +431,21 @@ pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
         }
     }
     // Q2.
-    let mut q2: BTreeMap<(String, usize, MethodId), Vec<f64>> = BTreeMap::new();
+    let mut q2: BTreeMap<(String, usize, MethodId), BTreeMap<Deployment, f64>> = BTreeMap::new();
     for q in &r.q2 {
         for (k, v) in [q.hausdorff_cells, q.rho_star, q.rho_hat]
             .iter()
             .enumerate()
         {
-            if let Some(v) = v {
-                q2.entry((q.env.clone(), k, q.method)).or_default().push(*v);
+            if let Some(v) = v.filter(|v| v.is_finite()) {
+                let values = q2.entry((q.env.clone(), k, q.method)).or_default();
+                // Two sets may name an environment alike and hold images of one stem: the
+                // n-th such deployment of one method pairs with the n-th of another.
+                let mut key = Deployment::of(q);
+                while values.contains_key(&key) {
+                    key.repeat += 1;
+                }
+                values.insert(key, v);
             }
         }
     }
@@ -438,20 +453,27 @@ pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
     let mut keys: Vec<(String, usize)> = q2.keys().map(|(e, k, _)| (e.clone(), *k)).collect();
     keys.dedup();
     for (env, k) in keys {
-        let Some(sp) = q2
-            .get(&(env.clone(), k, MethodId::Spacer))
-            .and_then(|v| mean(v))
-        else {
+        let Some(spacer) = q2.get(&(env.clone(), k, MethodId::Spacer)) else {
+            continue;
+        };
+        let Some(sp) = map_mean(spacer) else {
             continue;
         };
         for m in MethodId::ALL {
             if matches!(m, MethodId::Spacer | MethodId::Oracle) {
                 continue;
             }
-            if let Some(v) = q2.get(&(env.clone(), k, m)).and_then(|v| mean(v)) {
+            let Some(other) = q2.get(&(env.clone(), k, m)) else {
+                continue;
+            };
+            if let Some(v) = map_mean(other) {
                 if v < sp - 1e-9 {
+                    let paired = match paired_difference(spacer, other) {
+                        Some(d) => format!("; {d}"),
+                        None => String::new(),
+                    };
                     out.push(format!(
-                        "Q2 {env} {}: {} {v:.2} < SPACER {sp:.2}",
+                        "Q2 {env} {}: {} {v:.2} < SPACER {sp:.2}{paired}",
                         names[k],
                         m.label()
                     ));
@@ -460,6 +482,76 @@ pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
         }
     }
     out
+}
+
+/// One Q2 deployment of an environment: the image, the swept strength and the start/goal pair.
+/// Every method plans the same deployments, so two methods can be compared path by path.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+struct Deployment {
+    image: String,
+    strength_bits: u32,
+    pair: usize,
+    /// How many deployments of the same image, strength and pair came before this one.
+    repeat: usize,
+}
+
+impl Deployment {
+    fn of(q: &Q2Record) -> Self {
+        Deployment {
+            image: q.image.clone(),
+            strength_bits: q.strength.to_bits(),
+            pair: q.pair,
+            repeat: 0,
+        }
+    }
+}
+
+fn map_mean(values: &BTreeMap<Deployment, f64>) -> Option<f64> {
+    let v: Vec<f64> = values.values().copied().collect();
+    mean(&v)
+}
+
+/// SPACER's figure minus another method's, deployment by deployment.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PairedDifference {
+    /// The mean difference.
+    mean: f64,
+    /// Its standard error, `sd / sqrt(n)` (`None` for a single deployment).
+    std_error: Option<f64>,
+    /// Deployments where both have a figure.
+    n: usize,
+}
+
+impl std::fmt::Display for PairedDifference {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "SPACER minus it, deployment by deployment, {:+.2}",
+            self.mean
+        )?;
+        if let Some(se) = self.std_error {
+            write!(f, " ± {se:.2}")?;
+        }
+        write!(f, " over {}", self.n)
+    }
+}
+
+/// The mean of `a - b` over the deployments both have, with its standard error.
+fn paired_difference(
+    a: &BTreeMap<Deployment, f64>,
+    b: &BTreeMap<Deployment, f64>,
+) -> Option<PairedDifference> {
+    let d: Vec<f64> = a
+        .iter()
+        .filter_map(|(key, x)| b.get(key).map(|y| x - y))
+        .collect();
+    let n = d.len();
+    let mean = mean(&d)?;
+    let std_error = (n >= 2).then(|| {
+        let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+        (var / n as f64).sqrt()
+    });
+    Some(PairedDifference { mean, std_error, n })
 }
 
 /// The runtimes table and the lines under it.
@@ -655,4 +747,69 @@ pub fn q1_summary_lines(r: &EvalResults) -> Vec<String> {
         lines.push(line);
     }
     lines
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn deployments(values: &[(&str, f32, usize, f64)]) -> BTreeMap<Deployment, f64> {
+        values
+            .iter()
+            .map(|&(image, strength, pair, v)| {
+                (
+                    Deployment {
+                        image: image.into(),
+                        strength_bits: strength.to_bits(),
+                        pair,
+                        repeat: 0,
+                    },
+                    v,
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn paired_differences_match_deployments_and_give_the_standard_error() {
+        let a = deployments(&[
+            ("x", 0.1, 0, 5.0),
+            ("x", 0.1, 1, 7.0),
+            ("y", 0.5, 0, 2.0),
+            ("y", 0.9, 0, 40.0),
+        ]);
+        // The last of `a` has no partner, and `b` has one that `a` lacks.
+        let b = deployments(&[
+            ("x", 0.1, 0, 4.0),
+            ("x", 0.1, 1, 4.0),
+            ("y", 0.5, 0, 4.0),
+            ("z", 0.5, 0, 0.0),
+        ]);
+        let d = paired_difference(&a, &b).expect("three paired");
+        // Differences 1, 3, -2: mean 2/3, sample variance 19/3, standard error sqrt(19/9).
+        assert_eq!(d.n, 3);
+        assert!((d.mean - 2.0 / 3.0).abs() < 1e-12, "{d:?}");
+        let se = d.std_error.expect("three deployments");
+        assert!((se - (19.0f64 / 9.0).sqrt()).abs() < 1e-12, "{d:?}");
+        assert_eq!(
+            d.to_string(),
+            "SPACER minus it, deployment by deployment, +0.67 ± 1.45 over 3"
+        );
+    }
+
+    #[test]
+    fn one_paired_deployment_has_no_standard_error_and_none_has_no_difference() {
+        let a = deployments(&[("x", 0.1, 0, 5.0)]);
+        let b = deployments(&[("x", 0.1, 0, 8.0), ("x", 0.1, 1, 1.0)]);
+        let d = paired_difference(&a, &b).expect("one paired");
+        assert_eq!((d.n, d.mean, d.std_error), (1, -3.0, None));
+        assert_eq!(
+            d.to_string(),
+            "SPACER minus it, deployment by deployment, -3.00 over 1"
+        );
+        assert_eq!(
+            paired_difference(&a, &deployments(&[("y", 0.1, 0, 1.0)])),
+            None
+        );
+    }
 }
