@@ -432,20 +432,27 @@ pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
     }
     // Q2.
     let mut q2: BTreeMap<(String, usize, MethodId), BTreeMap<Deployment, f64>> = BTreeMap::new();
+    // Two sets may name an environment alike and hold images of one stem: the n-th such
+    // deployment of one method pairs with the n-th of another, reached or not.
+    let mut seen: BTreeMap<(String, MethodId, Deployment), usize> = BTreeMap::new();
     for q in &r.q2 {
+        let first = Deployment::of(q);
+        let count = seen
+            .entry((q.env.clone(), q.method, first.clone()))
+            .or_insert(0);
+        let key = Deployment {
+            repeat: *count,
+            ..first
+        };
+        *count += 1;
         for (k, v) in [q.hausdorff_cells, q.rho_star, q.rho_hat]
             .iter()
             .enumerate()
         {
             if let Some(v) = v.filter(|v| v.is_finite()) {
-                let values = q2.entry((q.env.clone(), k, q.method)).or_default();
-                // Two sets may name an environment alike and hold images of one stem: the
-                // n-th such deployment of one method pairs with the n-th of another.
-                let mut key = Deployment::of(q);
-                while values.contains_key(&key) {
-                    key.repeat += 1;
-                }
-                values.insert(key, v);
+                q2.entry((q.env.clone(), k, q.method))
+                    .or_default()
+                    .insert(key.clone(), v);
             }
         }
     }
@@ -794,6 +801,63 @@ mod tests {
         assert_eq!(
             d.to_string(),
             "SPACER minus it, deployment by deployment, +0.67 ± 1.45 over 3"
+        );
+    }
+
+    fn record(method: MethodId, h: Option<f64>) -> Q2Record {
+        Q2Record {
+            env: "E1".into(),
+            image: "a".into(),
+            strength: 0.5,
+            pair: 0,
+            start: (0, 0),
+            goal: (9, 9),
+            method,
+            hausdorff_cells: h,
+            rho_star: h,
+            rho_hat: h,
+        }
+    }
+
+    #[test]
+    fn repeated_deployments_pair_in_order_even_where_one_was_not_reached() {
+        // Two sets that both name an environment E1 and hold an image `a`: SPACER did not
+        // reach the goal of the first, so its one figure belongs with nearest colour's second.
+        let q2 = vec![
+            record(MethodId::Spacer, None),
+            record(MethodId::NearestColour, Some(2.0)),
+            record(MethodId::Spacer, Some(10.0)),
+            record(MethodId::NearestColour, Some(5.0)),
+        ];
+        let r = EvalResults {
+            version: 1,
+            seed: 0,
+            quick: true,
+            questions: vec![Question::Q2],
+            random_orderings: 0,
+            beta: 5.0,
+            checkpoint: None,
+            anchor: None,
+            max_side: 64,
+            plan_max_side: 16,
+            missing: vec![],
+            missing_ablations: vec![],
+            sets: vec![],
+            q1: vec![],
+            q2,
+            q3_context: vec![],
+            q3_checkpoints: vec![],
+            seg_baseline: None,
+            figures: vec![],
+        };
+        let losses = spacer_losses(&r);
+        assert!(
+            losses.contains(
+                &"Q2 E1 Hausdorff: Nearest colour (training-free) 3.50 < SPACER 10.00; \
+                  SPACER minus it, deployment by deployment, +5.00 over 1"
+                    .to_string()
+            ),
+            "{losses:#?}"
         );
     }
 
