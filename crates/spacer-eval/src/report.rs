@@ -363,11 +363,12 @@ fn losses_section(md: &mut String, r: &EvalResults, methods: &[MethodId]) {
     let _ = writeln!(md, "## Where SPACER loses\n");
     let _ = writeln!(
         md,
-        "A Q2 line also gives SPACER's figure minus the other method's, deployment by \
-         deployment (the same image, strength, start and goal), as a mean with its standard \
-         error over the deployments both reached. A mean within about two standard errors of \
-         zero is within the spread of the paths: one path that takes another corridor moves an \
-         environment's Hausdorff mean by several cells.\n"
+        "Each line also gives SPACER's figure minus the other method's case by case, as a \
+         mean with its standard error: image by image for Q1 (the same clicks and orderings), \
+         deployment by deployment for Q2 (the same image, strength, start and goal, where \
+         both reached the goal). A mean within about two standard errors of zero is within the \
+         spread of the cases: one path that takes another corridor moves an environment's \
+         Hausdorff mean by several cells.\n"
     );
     let losses = spacer_losses(r);
     if !methods.contains(&MethodId::Spacer) {
@@ -400,30 +401,51 @@ fn figures_section(md: &mut String, r: &EvalResults) {
 pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
     let mut out = Vec::new();
     // Q1 totals.
-    let mut q1: BTreeMap<(String, String, MethodId), Vec<f64>> = BTreeMap::new();
+    let mut q1: BTreeMap<(String, String, MethodId), BTreeMap<Case, f64>> = BTreeMap::new();
+    // An image has one case per fixed ordering and one per random ordering: the n-th of one
+    // method pairs with the n-th of another.
+    let mut seen: BTreeMap<(String, String, MethodId, String), usize> = BTreeMap::new();
     for q in &r.q1 {
-        q1.entry((q.set.clone(), q.setting.clone(), q.method))
-            .or_default()
-            .push(q.total);
+        let count = seen
+            .entry((q.set.clone(), q.setting.clone(), q.method, q.image.clone()))
+            .or_insert(0);
+        let key = Case {
+            image: q.image.clone(),
+            strength_bits: 0,
+            pair: 0,
+            repeat: *count,
+        };
+        *count += 1;
+        if q.total.is_finite() {
+            q1.entry((q.set.clone(), q.setting.clone(), q.method))
+                .or_default()
+                .insert(key, q.total);
+        }
     }
     let mut keys: Vec<(String, String)> =
         q1.keys().map(|(s, p, _)| (s.clone(), p.clone())).collect();
     keys.dedup();
     for (set, p) in keys {
-        let Some(sp) = q1
-            .get(&(set.clone(), p.clone(), MethodId::Spacer))
-            .and_then(|v| mean(v))
-        else {
+        let Some(spacer) = q1.get(&(set.clone(), p.clone(), MethodId::Spacer)) else {
+            continue;
+        };
+        let Some(sp) = map_mean(spacer) else {
             continue;
         };
         for m in MethodId::ALL {
             if matches!(m, MethodId::Spacer | MethodId::Oracle) {
                 continue;
             }
-            if let Some(v) = q1.get(&(set.clone(), p.clone(), m)).and_then(|v| mean(v)) {
+            let Some(other) = q1.get(&(set.clone(), p.clone(), m)) else {
+                continue;
+            };
+            if let Some(v) = map_mean(other) {
                 if v < sp {
+                    let paired = paired_difference(spacer, other)
+                        .map(|d| format!("; {}", d.describe("image by image", 4)))
+                        .unwrap_or_default();
                     out.push(format!(
-                        "Q1 {set} {p}: {} total MAE {v:.4} < SPACER {sp:.4}",
+                        "Q1 {set} {p}: {} total MAE {v:.4} < SPACER {sp:.4}{paired}",
                         m.label()
                     ));
                 }
@@ -431,16 +453,16 @@ pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
         }
     }
     // Q2.
-    let mut q2: BTreeMap<(String, usize, MethodId), BTreeMap<Deployment, f64>> = BTreeMap::new();
+    let mut q2: BTreeMap<(String, usize, MethodId), BTreeMap<Case, f64>> = BTreeMap::new();
     // Two sets may name an environment alike and hold images of one stem: the n-th such
     // deployment of one method pairs with the n-th of another, reached or not.
-    let mut seen: BTreeMap<(String, MethodId, Deployment), usize> = BTreeMap::new();
+    let mut seen: BTreeMap<(String, MethodId, Case), usize> = BTreeMap::new();
     for q in &r.q2 {
-        let first = Deployment::of(q);
+        let first = Case::of(q);
         let count = seen
             .entry((q.env.clone(), q.method, first.clone()))
             .or_insert(0);
-        let key = Deployment {
+        let key = Case {
             repeat: *count,
             ..first
         };
@@ -475,10 +497,9 @@ pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
             };
             if let Some(v) = map_mean(other) {
                 if v < sp - 1e-9 {
-                    let paired = match paired_difference(spacer, other) {
-                        Some(d) => format!("; {d}"),
-                        None => String::new(),
-                    };
+                    let paired = paired_difference(spacer, other)
+                        .map(|d| format!("; {}", d.describe("deployment by deployment", 2)))
+                        .unwrap_or_default();
                     out.push(format!(
                         "Q2 {env} {}: {} {v:.2} < SPACER {sp:.2}{paired}",
                         names[k],
@@ -491,20 +512,22 @@ pub(crate) fn spacer_losses(r: &EvalResults) -> Vec<String> {
     out
 }
 
-/// One Q2 deployment of an environment: the image, the swept strength and the start/goal pair.
-/// Every method plans the same deployments, so two methods can be compared path by path.
+/// One case that every method is scored on, so that two methods can be compared case by
+/// case: a Q2 deployment (the image, the swept strength and the start/goal pair), or a Q1
+/// costmap of an image under one setting (strength and pair 0).
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
-struct Deployment {
+struct Case {
     image: String,
     strength_bits: u32,
     pair: usize,
-    /// How many deployments of the same image, strength and pair came before this one.
+    /// How many cases of the same image, strength and pair came before this one.
     repeat: usize,
 }
 
-impl Deployment {
+impl Case {
+    /// The Q2 deployment of `q`.
     fn of(q: &Q2Record) -> Self {
-        Deployment {
+        Case {
             image: q.image.clone(),
             strength_bits: q.strength.to_bits(),
             pair: q.pair,
@@ -513,41 +536,36 @@ impl Deployment {
     }
 }
 
-fn map_mean(values: &BTreeMap<Deployment, f64>) -> Option<f64> {
+fn map_mean(values: &BTreeMap<Case, f64>) -> Option<f64> {
     let v: Vec<f64> = values.values().copied().collect();
     mean(&v)
 }
 
-/// SPACER's figure minus another method's, deployment by deployment.
+/// SPACER's figure minus another method's, case by case.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct PairedDifference {
     /// The mean difference.
     mean: f64,
-    /// Its standard error, `sd / sqrt(n)` (`None` for a single deployment).
+    /// Its standard error, `sd / sqrt(n)` (`None` for a single case).
     std_error: Option<f64>,
-    /// Deployments where both have a figure.
+    /// Cases where both have a figure.
     n: usize,
 }
 
-impl std::fmt::Display for PairedDifference {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "SPACER minus it, deployment by deployment, {:+.2}",
-            self.mean
-        )?;
+impl PairedDifference {
+    /// `"SPACER minus it, {per}, +m ± se over n"`, with `digits` decimals.
+    fn describe(&self, per: &str, digits: usize) -> String {
+        let mut s = format!("SPACER minus it, {per}, {:+.digits$}", self.mean);
         if let Some(se) = self.std_error {
-            write!(f, " ± {se:.2}")?;
+            let _ = write!(s, " ± {se:.digits$}");
         }
-        write!(f, " over {}", self.n)
+        let _ = write!(s, " over {}", self.n);
+        s
     }
 }
 
-/// The mean of `a - b` over the deployments both have, with its standard error.
-fn paired_difference(
-    a: &BTreeMap<Deployment, f64>,
-    b: &BTreeMap<Deployment, f64>,
-) -> Option<PairedDifference> {
+/// The mean of `a - b` over the cases both have, with its standard error.
+fn paired_difference(a: &BTreeMap<Case, f64>, b: &BTreeMap<Case, f64>) -> Option<PairedDifference> {
     let d: Vec<f64> = a
         .iter()
         .filter_map(|(key, x)| b.get(key).map(|y| x - y))
@@ -759,13 +777,14 @@ pub fn q1_summary_lines(r: &EvalResults) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::records::Q1Record;
 
-    fn deployments(values: &[(&str, f32, usize, f64)]) -> BTreeMap<Deployment, f64> {
+    fn deployments(values: &[(&str, f32, usize, f64)]) -> BTreeMap<Case, f64> {
         values
             .iter()
             .map(|&(image, strength, pair, v)| {
                 (
-                    Deployment {
+                    Case {
                         image: image.into(),
                         strength_bits: strength.to_bits(),
                         pair,
@@ -799,8 +818,61 @@ mod tests {
         let se = d.std_error.expect("three deployments");
         assert!((se - (19.0f64 / 9.0).sqrt()).abs() < 1e-12, "{d:?}");
         assert_eq!(
-            d.to_string(),
+            d.describe("deployment by deployment", 2),
             "SPACER minus it, deployment by deployment, +0.67 ± 1.45 over 3"
+        );
+    }
+
+    fn results(q1: Vec<Q1Record>, q2: Vec<Q2Record>) -> EvalResults {
+        EvalResults {
+            version: 1,
+            seed: 0,
+            quick: true,
+            questions: vec![Question::Q1, Question::Q2],
+            random_orderings: 2,
+            beta: 5.0,
+            checkpoint: None,
+            anchor: None,
+            max_side: 64,
+            plan_max_side: 16,
+            missing: vec![],
+            missing_ablations: vec![],
+            sets: vec![],
+            q1,
+            q2,
+            q3_context: vec![],
+            q3_checkpoints: vec![],
+            seg_baseline: None,
+            figures: vec![],
+        }
+    }
+
+    #[test]
+    fn q1_losses_pair_each_image_s_random_orderings_in_order() {
+        let q1 = |method, total| Q1Record {
+            set: "s".into(),
+            setting: "R".into(),
+            image: "a".into(),
+            method,
+            total,
+            per_class: vec![],
+            n_pairs: 1,
+            random: None,
+        };
+        let records = vec![
+            q1(MethodId::Spacer, 0.3),
+            q1(MethodId::Spacer, 0.1),
+            q1(MethodId::NearestColour, 0.1),
+            q1(MethodId::NearestColour, 0.2),
+        ];
+        // Differences 0.2 and -0.1: mean 0.05, standard error 0.15.
+        assert_eq!(
+            spacer_losses(&results(records, vec![])),
+            vec![
+                "Q1 s R: Nearest colour (training-free) total MAE 0.1500 < SPACER 0.2000; \
+                 SPACER minus it, image by image, +0.0500 ± 0.1500 over 2"
+                    .to_string()
+            ]
         );
     }
 
@@ -829,28 +901,7 @@ mod tests {
             record(MethodId::Spacer, Some(10.0)),
             record(MethodId::NearestColour, Some(5.0)),
         ];
-        let r = EvalResults {
-            version: 1,
-            seed: 0,
-            quick: true,
-            questions: vec![Question::Q2],
-            random_orderings: 0,
-            beta: 5.0,
-            checkpoint: None,
-            anchor: None,
-            max_side: 64,
-            plan_max_side: 16,
-            missing: vec![],
-            missing_ablations: vec![],
-            sets: vec![],
-            q1: vec![],
-            q2,
-            q3_context: vec![],
-            q3_checkpoints: vec![],
-            seg_baseline: None,
-            figures: vec![],
-        };
-        let losses = spacer_losses(&r);
+        let losses = spacer_losses(&results(vec![], q2));
         assert!(
             losses.contains(
                 &"Q2 E1 Hausdorff: Nearest colour (training-free) 3.50 < SPACER 10.00; \
@@ -868,8 +919,8 @@ mod tests {
         let d = paired_difference(&a, &b).expect("one paired");
         assert_eq!((d.n, d.mean, d.std_error), (1, -3.0, None));
         assert_eq!(
-            d.to_string(),
-            "SPACER minus it, deployment by deployment, -3.00 over 1"
+            d.describe("image by image", 4),
+            "SPACER minus it, image by image, -3.0000 over 1"
         );
         assert_eq!(
             paired_difference(&a, &deployments(&[("y", 0.1, 0, 1.0)])),
