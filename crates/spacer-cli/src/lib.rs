@@ -15,6 +15,7 @@ mod methods;
 mod planner;
 mod precision;
 mod render;
+mod report;
 mod server;
 
 pub use allocator::keep_freed_memory;
@@ -38,6 +39,7 @@ pub use methods::{
 pub use planner::{LatticePlanner, DEFAULT_COST_PER_M};
 pub use precision::{PrecisionChoice, PrecisionFlag};
 pub use render::{png_bytes_rgb, render_overlay, OverlayConfig};
+pub use report::{error_report, exit_status};
 pub use server::{
     start_server, ServeConfig, ServeLimits, ServerHandle, StoreLimits, MAX_UPLOAD_BYTES,
 };

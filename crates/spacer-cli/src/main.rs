@@ -561,7 +561,11 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    spacer_cli::exit_status(run())
+}
+
+fn run() -> anyhow::Result<()> {
     spacer_cli::keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -214,6 +214,41 @@ fn bad_input_gives_a_message_not_a_panic() {
     }
 }
 
+/// An error is printed with each of its causes once: a preference file whose pair names one
+/// patch twice says where, what is wrong and how it is wrong, each line a single time, and the
+/// exit status is a failure.
+#[test]
+fn an_error_and_its_causes_are_each_printed_once() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let prefs = dir.path().join("same.json");
+    let patch = r#"{"kind": "rect", "x": 8, "y": 8, "width": 16, "height": 16}"#;
+    std::fs::write(
+        &prefs,
+        format!(
+            r#"{{"version": 1, "pairs": [{{"preferred": {patch}, "other": {patch}, "strength": 0.5}}]}}"#
+        ),
+    )
+    .expect("write prefs");
+    let out = spacer()
+        .env("RUST_BACKTRACE", "0")
+        .args(["costmap", "--method", "nearest-patch", "--image"])
+        .arg(example_dir().join("terrain.png"))
+        .arg("--prefs")
+        .arg(&prefs)
+        .arg("--out")
+        .arg(dir.path().join("c.png"))
+        .output()
+        .expect("run spacer");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.starts_with("Error: loading "), "{stderr}");
+    assert!(stderr.contains("same.json"), "{stderr}");
+    let problem = "is the same patch as `preferred`";
+    assert_eq!(stderr.matches(problem).count(), 1, "{stderr}");
+    assert_eq!(stderr.matches("Caused by:").count(), 1, "{stderr}");
+    assert!(!dir.path().join("c.png").exists());
+}
+
 /// The shipped context-anchored checkpoint is the default method and gives a costmap of the
 /// image's size; the paper's network and its refinement stay reachable by `--method`.
 #[test]
