@@ -279,6 +279,9 @@ fn load_inputs(input: &InputArgs) -> anyhow::Result<(image::RgbImage, Preference
     let image = load_image(&input.image)?;
     let context = load_context(&input.prefs, Some(image.dimensions()))
         .with_context(|| format!("loading {}", input.prefs.display()))?;
+    for warning in spacer_model::context_warnings(&context)? {
+        eprintln!("spacer: warning: {}: {warning}", input.prefs.display());
+    }
     Ok((image, context))
 }
 

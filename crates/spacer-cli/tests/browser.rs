@@ -291,12 +291,33 @@ fn page_end_to_end_in_headless_chromium() {
         let f = |k: &str| p[k].as_f64().expect("rect field");
         (f("x") + f("width") / 2.0, f("y") + f("height") / 2.0)
     };
-    for pair in ctx["pairs"].as_array().expect("pairs").iter().take(2) {
+    // The second pair's preferred patch is the first pair's other one, clicked off its centre:
+    // a click inside a patch in use reuses it, which links the two pairs.
+    for (i, pair) in ctx["pairs"]
+        .as_array()
+        .expect("pairs")
+        .iter()
+        .take(2)
+        .enumerate()
+    {
         for side in ["preferred", "other"] {
             let (x, y) = centre(&pair[side]);
-            driver.click_image(x, y);
+            let (dx, dy) = if i == 1 && side == "preferred" {
+                (5.0, -5.0)
+            } else {
+                (0.0, 0.0)
+            };
+            driver.click_image(x + dx, y + dy);
         }
     }
+    assert_eq!(
+        driver.script(
+            "return JSON.stringify(state.pairs[1].preferred) === JSON.stringify(state.pairs[0].other);",
+            json!([])
+        ),
+        json!(true),
+        "the off-centre click reuses the patch"
+    );
     assert_eq!(
         driver.script(
             "return document.querySelectorAll('#pairs li.pair').length;",
@@ -307,6 +328,14 @@ fn page_end_to_end_in_headless_chromium() {
     let first = driver.wait_for(
         "a costmap",
         "return document.getElementById('view').dataset.costmap;",
+    );
+    assert_eq!(
+        driver.script(
+            "return document.getElementById('warnings').hidden;",
+            json!([])
+        ),
+        json!(true),
+        "a linked context has no warning"
     );
 
     // Move the first pair's strength slider: a click near its right end sets a strong preference.
@@ -389,5 +418,26 @@ fn page_end_to_end_in_headless_chromium() {
         ),
         json!(2)
     );
+
+    // A third pair that shares no patch with the others: the page shows the server's warning.
+    driver.click("#mode-pairs");
+    driver.script(
+        "document.getElementById('view').scrollIntoView({ block: 'start' });",
+        json!([]),
+    );
+    driver.click_image(20.0, 20.0);
+    driver.click_image(100.0, 20.0);
+    let warning = driver.wait_for(
+        "the unlinked-pairs warning",
+        "const w = document.getElementById('warnings'); return w.hidden ? '' : w.textContent;",
+    );
+    assert!(
+        warning
+            .as_str()
+            .unwrap_or_default()
+            .contains("groups that no pair links (pairs 0, 1; pair 2)"),
+        "{warning}"
+    );
+    driver.screenshot(&artifact_dir().join("spacer-serve-warning.png"));
     println!("screenshots in {}", artifact_dir().display());
 }

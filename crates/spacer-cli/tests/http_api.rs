@@ -63,6 +63,8 @@ fn page_costmap_plan_and_exports() {
         );
         assert!(a < b, "preferred {a} should cost less than other {b}");
     }
+    // The example's pairs share patches, so the context is linked and consistent.
+    assert_eq!(costmap["warnings"], json!([]));
     let png = get(&server.url(costmap["url"].as_str().expect("url")));
     assert_eq!(png.status, 200);
     let picture = image::load_from_memory(&png.body).expect("costmap PNG decodes");
@@ -105,6 +107,32 @@ fn page_costmap_plan_and_exports() {
     let npy = get(&server.url(&format!("{base}/map.npy")));
     assert!(npy.body.starts_with(b"\x93NUMPY"));
     assert_eq!(get(&server.url(&format!("{base}/map.tiff"))).status, 400);
+}
+
+/// A context whose pairs share no patch still gets its costmap, with a warning that says its
+/// groups' levels cannot be compared and which pairs form each group.
+#[test]
+fn an_unlinked_context_is_answered_with_a_warning() {
+    let server = TestServer::start(spacer_cli::MAX_UPLOAD_BYTES);
+    let image_id = upload_example(&server);
+    let mut context = example_context();
+    // Move the second pair's preferred patch (the first pair's other patch) by a few pixels.
+    let x = context["pairs"][1]["preferred"]["x"].as_u64().expect("x");
+    context["pairs"][1]["preferred"]["x"] = json!(x - 3);
+    context["pairs"].as_array_mut().expect("pairs").truncate(2);
+    let job = post_json(
+        &server.url("/api/costmap"),
+        &json!({ "image_id": image_id, "context": context }),
+    );
+    assert_eq!(job.status, 202, "{}", job.error_text());
+    let costmap = wait_job(&server, job.json()["job_id"].as_u64().expect("job id"));
+    let warnings = costmap["warnings"].as_array().expect("warnings");
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    let text = warnings[0].as_str().expect("text");
+    assert!(
+        text.starts_with("the pairs form 2 groups that no pair links (pair 0; pair 1)"),
+        "{text}"
+    );
 }
 
 #[test]

@@ -67,7 +67,7 @@ pub use metrics::{
 };
 pub use model::SpacerNet;
 pub use nearest_patch::{
-    encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents,
+    context_warnings, encode_image, nearest_patch_costmap, nearest_patch_costmap_from_latents,
     nearest_patch_costmap_prepared, patch_costs, upsample_latent_grid, NearestPatchPrepared,
     PatchCosts,
 };

@@ -177,6 +177,82 @@ pub fn patch_costs(context: &PreferenceContext, bt: &BradleyTerry) -> Result<Pat
     })
 }
 
+/// What an operator should know about `context` before trusting a costmap made from it, one
+/// sentence each; empty for a context whose pairs are linked and consistent.
+///
+/// - Pairs that no chain of pairs links form separate groups: the Bradley-Terry inverse fixes
+///   each group's costs only up to its own constant, so the costmap's levels between groups
+///   are arbitrary.
+/// - Pairs whose orderings go round a loop (each preferring the next terrain) contradict each
+///   other: their costs are a least-squares compromise that orders none of them as asked.
+///
+/// Terrains are linked as the costmaps link them ([`patch_costs`]): by the terrain ids of the
+/// pairs, or else by a patch used in more than one pair.
+pub fn context_warnings(context: &PreferenceContext) -> Result<Vec<String>> {
+    let nodes = ContextNodes::of(context);
+    let estimate = infer_costs(
+        &nodes.terrain_pairs,
+        &BradleyTerry::default(),
+        &InferenceConfig::default(),
+    )?;
+    let mut warnings = Vec::new();
+    if estimate.components.len() > 1 {
+        let groups: Vec<String> = estimate
+            .components
+            .iter()
+            .map(|component| {
+                let pairs: Vec<usize> = nodes
+                    .terrain_pairs
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, p)| {
+                        p.preferred_terrain
+                            .is_some_and(|t| component.binary_search(&t).is_ok())
+                    })
+                    .map(|(i, _)| i)
+                    .collect();
+                pair_list(&pairs)
+            })
+            .collect();
+        warnings.push(format!(
+            "the pairs form {} groups that no pair links ({}): costs are compared only within a \
+             group, so the costmap's levels between groups are arbitrary; add a pair between \
+             the groups, use one patch in two pairs, or give the clicks of one terrain the same \
+             `preferred_terrain` / `other_terrain` id",
+            estimate.components.len(),
+            groups.join("; ")
+        ));
+    }
+    for cycle in &estimate.cycles {
+        let mut pairs = cycle.pairs.clone();
+        pairs.sort_unstable();
+        pairs.dedup();
+        if let [pair] = pairs[..] {
+            warnings.push(format!(
+                "pair {pair} prefers a terrain to itself (both sides have one terrain id), \
+                 which no costs can meet; check its terrain ids"
+            ));
+            continue;
+        }
+        warnings.push(format!(
+            "{} contradict each other (each prefers the next terrain round a loop): their costs \
+             are a least-squares compromise that cannot order them all as asked; check which \
+             side of each is preferred",
+            pair_list(&pairs)
+        ));
+    }
+    Ok(warnings)
+}
+
+/// "pair 3" or "pairs 0, 2, 5" (indices into the context).
+fn pair_list(pairs: &[usize]) -> String {
+    let list: Vec<String> = pairs.iter().map(usize::to_string).collect();
+    match list.len() {
+        1 => format!("pair {}", list[0]),
+        _ => format!("pairs {}", list.join(", ")),
+    }
+}
+
 /// The terrain nodes of a context: its distinct patches, the terrain of each, and the pairs
 /// with a terrain id on both sides. A side without a terrain id is its own terrain, numbered
 /// above every given id; identical patches without ids share one terrain.
@@ -454,6 +530,85 @@ pub fn upsample_latent_grid(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn rect(x: u32) -> Patch {
+        Patch::Rect {
+            x,
+            y: 0,
+            width: 4,
+            height: 4,
+        }
+    }
+
+    /// A context of pairs `(preferred patch, other patch, strength)`, patches by their x.
+    fn context(pairs: &[(u32, u32, f32)]) -> PreferenceContext {
+        PreferenceContext::new(
+            pairs
+                .iter()
+                .map(|&(a, b, s)| ScaledPreference::new(rect(a), rect(b), s))
+                .collect(),
+        )
+        .expect("a valid context")
+    }
+
+    #[test]
+    fn a_linked_consistent_context_has_no_warning() {
+        // A chain through shared patches, and a redundant pair that agrees with it.
+        let chain = context(&[(0, 10, 0.5), (10, 20, 0.5), (0, 20, 0.8)]);
+        assert_eq!(
+            context_warnings(&chain).expect("checked"),
+            Vec::<String>::new()
+        );
+        // Distinct clicks linked by their terrain ids.
+        let ids = PreferenceContext::new(vec![
+            ScaledPreference::new(rect(0), rect(10), 0.5).with_terrains(1, 2),
+            ScaledPreference::new(rect(30), rect(20), 0.5).with_terrains(2, 3),
+        ])
+        .expect("a valid context");
+        assert_eq!(
+            context_warnings(&ids).expect("checked"),
+            Vec::<String>::new()
+        );
+    }
+
+    #[test]
+    fn unlinked_pairs_are_named_group_by_group() {
+        // Pairs 0 and 2 share patch 10; pair 1 shares nothing.
+        let warnings = context_warnings(&context(&[(0, 10, 0.5), (30, 40, 0.5), (10, 20, 0.5)]))
+            .expect("checked");
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(
+            warnings[0]
+                .starts_with("the pairs form 2 groups that no pair links (pairs 0, 2; pair 1)"),
+            "{}",
+            warnings[0]
+        );
+    }
+
+    #[test]
+    fn a_loop_of_orderings_names_its_pairs() {
+        let warnings = context_warnings(&context(&[(0, 10, 0.5), (10, 20, 0.3), (20, 0, 0.4)]))
+            .expect("checked");
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(
+            warnings[0].starts_with("pairs 0, 1, 2 contradict each other"),
+            "{}",
+            warnings[0]
+        );
+        // The same terrain id on both sides of a pair.
+        let same = PreferenceContext::new(vec![
+            ScaledPreference::new(rect(0), rect(10), 0.5).with_terrains(1, 2),
+            ScaledPreference::new(rect(20), rect(30), 0.5).with_terrains(2, 2),
+        ])
+        .expect("a valid context");
+        let warnings = context_warnings(&same).expect("checked");
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(
+            warnings[0].starts_with("pair 1 prefers a terrain to itself"),
+            "{}",
+            warnings[0]
+        );
+    }
 
     #[test]
     fn a_flipped_grid_reverses_each_row_of_cells_and_averages_cell_by_cell() {

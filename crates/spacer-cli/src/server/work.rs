@@ -185,6 +185,11 @@ fn compute_costmap(
         context,
         &method.bradley_terry(),
     );
+    let warnings =
+        spacer_model::context_warnings(context).map_err(|source| crate::Error::Model {
+            method: method.name(),
+            source: Box::new(source),
+        })?;
     let id = app.new_id();
     let summary = json!({
         "costmap_id": id,
@@ -195,6 +200,7 @@ fn compute_costmap(
         "method": method.name(),
         "url": format!("/api/costmaps/{id}.png"),
         "pairs": pairs,
+        "warnings": warnings,
         "image_name": stored.name,
     });
     let costmap = Arc::new(StoredCostmap {
