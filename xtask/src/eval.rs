@@ -68,6 +68,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     tracing::info!(?precision, "frozen layers' precision");
     let root = crate::project_root();
     let eval_dir = resolve_eval_dir(args.eval_dir.as_deref(), &root);
+    if !eval_dir.is_dir() {
+        anyhow::bail!(
+            "the evaluation folder {} is not a folder: pass --eval-dir DIR or set SPACER_EVAL_DIR \
+             to a folder of labelled sets (each with images/, labels/, legend.tsv and \
+             preferences.json; docs/EVAL.md)",
+            eval_dir.display()
+        );
+    }
     let mut cfg = if args.quick {
         EvalConfig::quick(&root, eval_dir, args.seed)
     } else {
