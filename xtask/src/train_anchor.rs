@@ -366,13 +366,15 @@ fn synth_report(args: &Args, net: &AnchorNet, vae: &TinyAutoencoder) -> anyhow::
     let m = spacer_train::evaluate_anchor(net, vae, dir, args.synth_scenes)
         .with_context(|| format!("scoring on the synthetic scenes in {}", dir.display()))?;
     println!(
-        "synthetic ({} scenes of {}, {:.0} s): pair accuracy {:.3}, Spearman {:.3}, MAE {:.4}",
+        "synthetic ({} scenes of {}, {:.0} s): pair accuracy {:.3}, Spearman {:.3}, MAE {:.4}, \
+         raw Spearman {:.3}",
         m.scenes,
         dir.display(),
         started.elapsed().as_secs_f64(),
         m.pair_accuracy,
         m.spearman,
-        m.mae
+        m.mae,
+        m.spearman_raw
     );
     Ok(())
 }

@@ -8,8 +8,9 @@ use crate::error::{Error, Result};
 
 /// The nearest-colour costmap of `image` under `context`, at the image's size, row-major.
 ///
-/// 1. The context's terrains get costs from spacer-prefs' context-level inverse, min/max
-///    mapped to [0, 1], by the same function as [`spacer_model::nearest_patch_costmap`]
+/// 1. The context's terrains get costs from spacer-prefs' context-level inverse (each linked
+///    group's cheapest terrain at 0, the gaps its strengths ask for, a group wider than 1
+///    scaled to end at 1), by the same function as [`spacer_model::nearest_patch_costmap`]
 ///    ([`spacer_model::patch_costs`]): a side without a terrain id is its own terrain
 ///    (identical patches share one).
 /// 2. Each distinct patch is described by its mean RGB in [0, 1]: over the pixels of a
@@ -132,15 +133,21 @@ mod tests {
         .expect("context");
         let costs = nearest_colour_costmap(&image(), &ctx, &bt).expect("costmap");
         assert_eq!(costs.len(), 16 * 8);
+        // The grass costs the gap its strength asks for: logit(0.8) / 5.
+        let grass = (0.8f32 / 0.2).ln() / 5.0;
         for y in 0..8 {
             for x in 0..16 {
-                let want = if x < 8 { 1.0 } else { 0.0 };
-                assert_eq!(costs[y * 16 + x], want, "pixel ({x}, {y})");
+                let want = if x < 8 { grass } else { 0.0 };
+                let got = costs[y * 16 + x];
+                assert!(
+                    (got - want).abs() < 1e-6,
+                    "pixel ({x}, {y}): {got}, want {want}"
+                );
             }
         }
         // The grass patch covers the blue pixel (mean pulled towards blue), which is still
         // nearer to the grass patch than to the grey road.
-        assert_eq!(costs[3 * 16 + 3], 1.0);
+        assert!((costs[3 * 16 + 3] - grass).abs() < 1e-6);
     }
 
     #[test]
@@ -164,9 +171,13 @@ mod tests {
         ])
         .expect("context");
         let costs = nearest_colour_costmap(&img, &ctx, &bt).expect("costmap");
+        // Least squares on the gaps a = logit(0.65) / 5 (red to green, green to blue) and
+        // c = logit(0.755) / 5 (red to blue), red at 0: blue 2 (a + c) / 3, green half of it.
+        let gap = |s: f32| ((1.0 + s) / (1.0 - s)).ln() / 5.0;
+        let blue = 2.0 * (gap(0.3) + gap(0.51)) / 3.0;
         assert_eq!(costs[0], 0.0);
-        assert!((costs[12] - 0.5).abs() < 0.05, "green {}", costs[12]);
-        assert_eq!(costs[23], 1.0);
+        assert!((costs[12] - blue / 2.0).abs() < 1e-5, "green {}", costs[12]);
+        assert!((costs[23] - blue).abs() < 1e-5, "blue {}", costs[23]);
         // A context that does not fit the image is an error, not a panic.
         let outside = PreferenceContext::new(vec![ScaledPreference::new(
             Patch::rect(20, 0, 8, 8),

@@ -164,8 +164,7 @@ pub struct PatchCosts {
 /// The [`PatchCosts`] of a context under `bt`.
 pub fn patch_costs(context: &PreferenceContext, bt: &BradleyTerry) -> Result<PatchCosts> {
     let nodes = ContextNodes::of(context);
-    let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
-    let unit = unit_costs(&estimate.terrains, &estimate.costs);
+    let unit = context_costs(&nodes.terrain_pairs, bt)?;
     let costs = nodes
         .patch_terrain
         .iter()
@@ -304,7 +303,36 @@ impl ContextNodes {
     }
 }
 
-/// Min/max maps terrain costs to [0, 1] (all 0.5 when every cost is equal).
+/// The [0, 1] cost of each terrain of `pairs` (terrain ids on both sides) under `bt`: the
+/// context-level inverse's costs with each linked group's cheapest terrain at 0, so that every
+/// gap is the one its strength asks for, `logit((alpha + 1) / 2) / beta`. Only a group whose
+/// costs span more than 1 is scaled to end at 1 ([`spacer_prefs::CostEstimate::unit_costs`]).
+/// What the costmaps of a context are made from: a stronger preference is a larger gap, even
+/// in a context of a single pair.
+pub(crate) fn context_costs(
+    pairs: &[ScaledPreference],
+    bt: &BradleyTerry,
+) -> Result<BTreeMap<u32, f32>> {
+    let config = InferenceConfig {
+        map_to_unit: true,
+        ..InferenceConfig::default()
+    };
+    let estimate = infer_costs(pairs, bt, &config)?;
+    let Some(unit) = estimate.unit_costs else {
+        return Err(Error::Input(
+            "the context-level inverse gave no unit costs".into(),
+        ));
+    };
+    Ok(estimate
+        .terrains
+        .iter()
+        .zip(unit)
+        .map(|(&t, c)| (t, c as f32))
+        .collect())
+}
+
+/// Min/max maps terrain costs to [0, 1] (all 0.5 when every cost is equal): the costs the
+/// anchored metric is trained against.
 pub(crate) fn unit_costs(terrains: &[u32], costs: &[f64]) -> BTreeMap<u32, f32> {
     let min = costs.iter().cloned().fold(f64::INFINITY, f64::min);
     let max = costs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);

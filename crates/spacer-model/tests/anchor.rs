@@ -48,8 +48,8 @@ fn raising_a_strength_never_shrinks_that_gap(kind: &str, net: &AnchorNet) {
                 gap(&weak, &labels, &ctx.pairs[i]),
                 gap(&strong, &labels, &ctx.pairs[i]),
             );
-            // Only the context's costs change: the relative gap of this pair grows. With one
-            // pair both ends map to 0 and 1 whatever the strength, so compare relative to the
+            // Only the context's costs change: the relative gap of this pair grows. A context
+            // whose costs span more than 1 is scaled to end at 1, so compare relative to the
             // costmap's spread.
             let spread = |c: &Costmap| {
                 let (lo, hi) = c
@@ -68,6 +68,43 @@ fn raising_a_strength_never_shrinks_that_gap(kind: &str, net: &AnchorNet) {
             Ok(())
         })
         .expect("strength monotonicity");
+}
+
+/// With a single pair the costmap's range is the gap the strength asks for: the terrains cost
+/// 0 and `logit((alpha + 1) / 2) / beta`, and every pixel a mix of the two. So a stronger
+/// preference is a costlier other terrain, and a planner detours further for it.
+#[test]
+fn one_pair_spans_the_gap_its_strength_asks_for() {
+    let vae = vae();
+    let scene = held_out_scene(3);
+    let labels = labels(&scene);
+    let bt = BradleyTerry { beta: 5.0 };
+    for (kind, net) in shipped_defaults() {
+        let mut last_gap = 0.0;
+        for strength in [0.1f32, 0.4, 0.7, 0.95] {
+            let mut pair = scene.context.pairs[0].clone();
+            pair.strength = strength;
+            let ctx = PreferenceContext::new(vec![pair.clone()]).expect("context");
+            let costmap = net.costmap(&vae, &scene.image, &ctx, &bt).expect("costmap");
+            let want = bt.gap_from_strength(strength);
+            let (lo, hi) = costmap
+                .costs()
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+                    (a.min(v), b.max(v))
+                });
+            assert!(
+                lo >= 0.0 && hi <= want * (1.0 + 1e-5),
+                "{kind}, strength {strength}: costs {lo}..{hi}, the terrains cost 0 and {want}"
+            );
+            let g = gap(&costmap, &labels, &pair);
+            assert!(
+                g > last_gap && g < f64::from(want),
+                "{kind}, strength {strength}: gap {g}, the one before {last_gap}, asked {want}"
+            );
+            last_gap = g;
+        }
+    }
 }
 
 #[test]

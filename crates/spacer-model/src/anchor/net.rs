@@ -13,7 +13,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor, Var};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-use spacer_prefs::{infer_costs, BradleyTerry, InferenceConfig, Patch, PreferenceContext};
+use spacer_prefs::{BradleyTerry, Patch, PreferenceContext};
 
 use super::block_weights::BlockWeights;
 use super::features::{box_mean, describe, mean_rows, FeatureConfig, FeatureLayout, PixelFeatures};
@@ -21,7 +21,7 @@ use super::prepared::{AnchorPrepared, MirrorWork};
 use super::smooth::EdgeSmoothing;
 use crate::checkpoint::read_json;
 use crate::checkpoint::save_safetensors_atomic;
-use crate::nearest_patch::{encode_image, read_rgb, unit_costs, ContextNodes, LatentGrid};
+use crate::nearest_patch::{context_costs, encode_image, read_rgb, ContextNodes, LatentGrid};
 use crate::{Costmap, Error, Result};
 use spacer_nn::TinyAutoencoder;
 
@@ -534,8 +534,7 @@ impl AnchorNet {
             ));
         }
         let nodes = ContextNodes::of(context);
-        let estimate = infer_costs(&nodes.terrain_pairs, bt, &InferenceConfig::default())?;
-        let unit = unit_costs(&estimate.terrains, &estimate.costs);
+        let unit = context_costs(&nodes.terrain_pairs, bt)?;
         let groups = TerrainGroups::of(&nodes.patch_terrain);
         let terrain_cost: Vec<f32> = groups
             .terrains
