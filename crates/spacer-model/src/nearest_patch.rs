@@ -4,8 +4,9 @@
 //! The baseline of the evaluation (and a fallback for the CLI when no checkpoint exists). It uses
 //! the same frozen encoder as SPACER but learns nothing:
 //! 1. The context's terrains get costs from spacer-prefs' context-level inverse
-//!    ([`spacer_prefs::infer_costs`], least squares), min/max mapped to [0, 1]. A side without a
-//!    terrain id is its own terrain (identical patches share one).
+//!    ([`spacer_prefs::infer_costs`], least squares), each linked group's cheapest terrain at 0
+//!    so that the gaps are the ones the strengths ask for (a group wider than 1 scaled to end at
+//!    1). A side without a terrain id is its own terrain (identical patches share one).
 //! 2. Each patch is described by the mean of its latent cells: for a [`Patch::Rect`] the cells of
 //!    the image's own latents that the rectangle overlaps (so the patch is seen in context, not
 //!    encoded as a tiny crop whose borders would dominate), for a [`Patch::File`] the mean of the
@@ -150,9 +151,10 @@ pub fn nearest_patch_costmap_prepared(
 }
 
 /// The distinct patches of a context and the [0, 1] cost of each one's terrain: the
-/// context-level inverse ([`spacer_prefs::infer_costs`], least squares) of its pairs, min/max
-/// mapped to [0, 1] (0.5 everywhere when every cost is equal). A side without a terrain id is
-/// its own terrain; identical patches share one. What the training-free costmaps start from.
+/// context-level inverse ([`spacer_prefs::infer_costs`], least squares) of its pairs, with the
+/// gaps its strengths ask for (`context_costs`: each linked group's cheapest terrain at 0, 0
+/// everywhere when every cost is equal). A side without a terrain id is its own terrain;
+/// identical patches share one. What the training-free costmaps start from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PatchCosts {
     /// The distinct patches, in order of first appearance.
@@ -183,7 +185,7 @@ pub fn patch_costs(context: &PreferenceContext, bt: &BradleyTerry) -> Result<Pat
 ///   each group's costs only up to its own constant, so the costmap's levels between groups
 ///   are arbitrary.
 /// - Pairs whose orderings go round a loop (each preferring the next terrain) contradict each
-///   other: their costs are a least-squares compromise that orders none of them as asked.
+///   other: their costs are a least-squares compromise that cannot order them all as asked.
 ///
 /// Terrains are linked as the costmaps link them ([`patch_costs`]): by the terrain ids of the
 /// pairs, or else by a patch used in more than one pair.
