@@ -49,8 +49,8 @@ mod views;
 
 pub use anchor::{
     AnchorConfig, AnchorNet, AnchorPrepared, AnchorSample, BlockWeights, EdgeSmoothing,
-    FeatureConfig, FeatureLayout, MirrorAverage, PixelFeatures, ANCHOR_CONFIG_FILE,
-    ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
+    ExtraScalesBySide, FeatureConfig, FeatureLayout, MirrorAverage, PixelFeatures,
+    ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION, ANCHOR_WEIGHTS_FILE,
 };
 pub use checkpoint::{
     read_config, read_json, read_weights, save_safetensors_atomic, CheckpointConfig,

@@ -1,10 +1,11 @@
 //! The context-anchored costmap: properties of the shipped checkpoint
 //! (`data/checkpoints/spacer-anchored`: strength monotonicity and pair swap of its costmaps
-//! and of the costmaps it gives a planner, the mirror average's symmetry and its size limit).
+//! and of the costmaps it gives a planner, the mirror average's symmetry and its size limit,
+//! the extra scales' reference side).
 
 use image::RgbImage;
 use proptest::prelude::*;
-use spacer_model::{AnchorNet, Costmap, MirrorAverage};
+use spacer_model::{AnchorNet, Costmap, ExtraScalesBySide, MirrorAverage};
 use spacer_prefs::{BradleyTerry, Patch, PreferenceContext, ScaledPreference};
 
 use crate::fixtures::{vae, workspace_root};
@@ -340,4 +341,42 @@ fn the_planning_costmap_is_the_softer_one_from_the_same_prepared_image() {
             spread(&sharp)
         );
     }
+}
+
+/// The shipped checkpoint with its extra scales replaced by `scales`, shrinking with the side
+/// above `reference` px (`None`: the scales as they are at every size).
+fn with_scales(net: &AnchorNet, scales: &[f32], reference: Option<u32>) -> AnchorNet {
+    let mut cfg = net.config().clone();
+    cfg.features.extra_latent_scales = scales.to_vec();
+    cfg.features.extra_scales_by_side = reference.map(|reference_px| ExtraScalesBySide {
+        reference_px,
+        up_to_px: 4 * reference_px,
+    });
+    AnchorNet::from_parts(cfg, net.metric().clone()).expect("parts")
+}
+
+#[test]
+fn an_image_above_the_reference_side_is_encoded_at_the_scaled_extra_scales() {
+    let net = shipped();
+    let scales = net.config().features.extra_latent_scales.clone();
+    let vae = vae();
+    let bt = BradleyTerry::default();
+    // A held-out scene with a reference side of half its own (an even side): the extra
+    // scales are encoded at half of what they say.
+    let scene = held_out_scene(3);
+    let side = scene.image.width().max(scene.image.height());
+    let costs = |n: &AnchorNet| {
+        n.costmap(&vae, &scene.image, &scene.context, &bt)
+            .expect("costmap")
+            .into_costs()
+    };
+    let halved: Vec<f32> = scales.iter().map(|s| s * 0.5).collect();
+    let referenced = costs(&with_scales(&net, &scales, Some(side / 2)));
+    assert_eq!(referenced, costs(&with_scales(&net, &halved, None)));
+    assert_ne!(referenced, costs(&with_scales(&net, &scales, None)));
+    // At or above the image's side the reference changes nothing.
+    assert_eq!(
+        costs(&with_scales(&net, &scales, Some(side))),
+        costs(&with_scales(&net, &scales, None))
+    );
 }

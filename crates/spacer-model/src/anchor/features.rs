@@ -29,6 +29,10 @@ pub struct FeatureConfig {
     /// image at half size, so each latent sees twice the context; 2: twice the detail).
     #[serde(default)]
     pub extra_latent_scales: Vec<f32>,
+    /// Extra scales that shrink as the image grows ([`ExtraScalesBySide`]); `None` (and a
+    /// config without the field): the extra scales as they are at every size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extra_scales_by_side: Option<ExtraScalesBySide>,
     /// Half-width of the box over which the colour block averages RGB (0: the pixel itself).
     pub colour_radius_px: u32,
     /// Half-width of the box over which the spread block takes each channel's standard
@@ -44,10 +48,45 @@ impl Default for FeatureConfig {
     fn default() -> Self {
         Self {
             extra_latent_scales: Vec::new(),
+            extra_scales_by_side: None,
             colour_radius_px: 1,
             spread_radius_px: 3,
             chroma: false,
         }
+    }
+}
+
+/// How the extra scales follow the image's size: an image whose longest side is above
+/// `reference_px` is encoded at each extra scale times `reference_px / side`, so that its
+/// coarse blocks see as much of the image as at the reference size, down to the factor of a
+/// side of `up_to_px` (larger images keep that factor).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExtraScalesBySide {
+    /// The longest side the extra scales are meant for.
+    pub reference_px: u32,
+    /// The longest side beyond which the scales shrink no further.
+    pub up_to_px: u32,
+}
+
+impl FeatureConfig {
+    /// The scales an image of `width` x `height` pixels is encoded at beside its own:
+    /// [`FeatureConfig::extra_latent_scales`], scaled as [`FeatureConfig::extra_scales_by_side`]
+    /// says.
+    pub fn extra_scales_for(&self, width: u32, height: u32) -> Vec<f32> {
+        let factor = match self.extra_scales_by_side {
+            Some(by) => {
+                let side = width
+                    .max(height)
+                    .clamp(by.reference_px, by.up_to_px.max(by.reference_px));
+                by.reference_px as f32 / side as f32
+            }
+            None => 1.0,
+        };
+        self.extra_latent_scales
+            .iter()
+            .map(|s| s * factor)
+            .collect()
     }
 }
 
@@ -157,7 +196,7 @@ pub(crate) fn describe(
         own.average_with(&mirrored_back(vae, image)?)?;
     }
     let mut grids = vec![(own, OWN_STRIDE_PX)];
-    for &scale in &cfg.extra_latent_scales {
+    for scale in cfg.extra_scales_for(image.width(), image.height()) {
         let w = ((image.width() as f32 * scale).round() as u32).max(LATENT_STRIDE as u32);
         let h = ((image.height() as f32 * scale).round() as u32).max(LATENT_STRIDE as u32);
         let resized = image::imageops::resize(image, w, h, image::imageops::FilterType::Triangle);
@@ -763,6 +802,26 @@ mod tests {
     }
 
     #[test]
+    fn extra_scales_shrink_with_the_side_between_the_reference_and_its_limit() {
+        let mut cfg = FeatureConfig {
+            extra_latent_scales: vec![0.5, 0.25],
+            ..FeatureConfig::default()
+        };
+        assert_eq!(cfg.extra_scales_for(1024, 544), vec![0.5, 0.25]);
+        cfg.extra_scales_by_side = Some(ExtraScalesBySide {
+            reference_px: 256,
+            up_to_px: 1024,
+        });
+        assert_eq!(cfg.extra_scales_for(192, 102), vec![0.5, 0.25]);
+        assert_eq!(cfg.extra_scales_for(256, 256), vec![0.5, 0.25]);
+        // The longest side counts, whichever it is.
+        assert_eq!(cfg.extra_scales_for(272, 512), vec![0.25, 0.125]);
+        assert_eq!(cfg.extra_scales_for(1024, 544), vec![0.125, 0.0625]);
+        // Beyond the limit the scales stay at the limit's.
+        assert_eq!(cfg.extra_scales_for(4096, 4096), vec![0.125, 0.0625]);
+    }
+
+    #[test]
     fn the_padded_mirror_puts_each_cell_over_the_pixels_of_the_cell_it_mirrors() {
         // 13 columns pad to 16: the mirror's first 3 columns are the padding (the last
         // column), then the image's columns from the last to the first.
@@ -828,10 +887,9 @@ mod tests {
         let centre = latent_centre(&grid);
         assert_eq!(centre, vec![0.5, 0.5]);
         let cfg = FeatureConfig {
-            extra_latent_scales: Vec::new(),
             colour_radius_px: 0,
             spread_radius_px: 1,
-            chroma: false,
+            ..FeatureConfig::default()
         };
         let block = LatentBlock {
             grid: &grid,

@@ -11,7 +11,7 @@ mod sample;
 mod smooth;
 
 pub use block_weights::BlockWeights;
-pub use features::{FeatureConfig, FeatureLayout, PixelFeatures};
+pub use features::{ExtraScalesBySide, FeatureConfig, FeatureLayout, PixelFeatures};
 pub use net::{
     AnchorConfig, AnchorNet, MirrorAverage, ANCHOR_CONFIG_FILE, ANCHOR_CONFIG_VERSION,
     ANCHOR_WEIGHTS_FILE,

@@ -251,6 +251,14 @@ impl AnchorConfig {
                 "anchor extra_latent_scales {scales:?}: at most 4 scales, each in (0, 4]"
             )));
         }
+        if let Some(by) = self.features.extra_scales_by_side {
+            if !(8..=65_536).contains(&by.reference_px) || by.up_to_px < by.reference_px {
+                return Err(Error::Config(format!(
+                    "anchor extra_scales_by_side {by:?}: reference_px must be in [8, 65536] \
+                     pixels and up_to_px at least reference_px"
+                )));
+            }
+        }
         if r.iter().any(|&r| r > 64) {
             return Err(Error::Config(format!(
                 "anchor radii {r:?} must be at most 64 pixels"
