@@ -1079,6 +1079,31 @@ mod tests {
     }
 
     #[test]
+    fn extra_scales_by_side_out_of_range_are_a_config_error_and_older_configs_have_none() {
+        for (reference_px, up_to_px) in [(0, 1024), (4, 1024), (70_000, 80_000), (512, 256)] {
+            let mut cfg = AnchorConfig::default();
+            cfg.features.extra_scales_by_side = Some(crate::ExtraScalesBySide {
+                reference_px,
+                up_to_px,
+            });
+            let err = cfg.validate().expect_err("out of range").to_string();
+            assert!(err.contains("extra_scales_by_side"), "{err}");
+        }
+        let mut cfg = AnchorConfig::default();
+        cfg.features.extra_scales_by_side = Some(crate::ExtraScalesBySide {
+            reference_px: 256,
+            up_to_px: 256,
+        });
+        assert!(cfg.validate().is_ok());
+        // A config written before the field reads as fixed fractions at every size, and one
+        // without it writes none.
+        let json = serde_json::to_value(AnchorConfig::default()).expect("json");
+        assert!(json["features"].get("extra_scales_by_side").is_none());
+        let old: AnchorConfig = serde_json::from_value(json).expect("an older config");
+        assert_eq!(old.features.extra_scales_by_side, None);
+    }
+
+    #[test]
     fn a_spread_power_out_of_range_is_a_config_error_and_older_configs_have_none() {
         for bad in [-0.1, 2.5, f32::NAN] {
             let cfg = AnchorConfig {
