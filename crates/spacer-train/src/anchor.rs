@@ -478,7 +478,13 @@ fn initial_metric(cfg: &AnchorTrainConfig) -> Result<AnchorNet> {
     };
     let start = AnchorNet::load(dir)?;
     let (theirs, ours) = (&start.config().features, &cfg.anchor.features);
-    if theirs != ours || start.config().latent_dim != cfg.anchor.latent_dim {
+    // How the extra scales follow an image's size is an inference setting, as the sharpness
+    // is: the metric's layout and what each of its columns reads do not depend on it.
+    let layout_of = |f: &spacer_model::FeatureConfig| spacer_model::FeatureConfig {
+        extra_scales_by_side: None,
+        ..f.clone()
+    };
+    if layout_of(theirs) != layout_of(ours) || start.config().latent_dim != cfg.anchor.latent_dim {
         return Err(Error::Config(format!(
             "init_from {}: its features ({theirs:?}, {} latent channels) are not the run's \
              ({ours:?}, {}); start from a checkpoint with the run's features",

@@ -102,6 +102,25 @@ fn a_run_from_a_checkpoint_starts_at_its_metric_and_refuses_other_features() {
     let at_zero = report.log.iter().find(|r| r.step == 0).expect("step 0");
     assert_eq!(at_zero.val, Some(norm(&start).expect("norm")));
 
+    // A checkpoint whose extra scales follow the image's size (as the shipped one's do)
+    // starts a run whose scales do not: only the metric is taken.
+    let mut sized = start.config().clone();
+    sized.features.extra_scales_by_side = Some(spacer_model::ExtraScalesBySide {
+        reference_px: 256,
+        up_to_px: 1024,
+    });
+    let sized_dir = tempfile::tempdir().expect("tmp");
+    AnchorNet::from_parts(sized, start.metric().clone())
+        .expect("parts")
+        .save(sized_dir.path())
+        .expect("save");
+    cfg.init_from = Some(sized_dir.path().to_path_buf());
+    let run = tempfile::tempdir().expect("tmp");
+    let report = spacer_train::train_anchor(&samples, &cfg, run.path(), &mut validate)
+        .expect("a run from a checkpoint with size-following scales");
+    let at_zero = report.log.iter().find(|r| r.step == 0).expect("step 0");
+    assert_eq!(at_zero.val, Some(norm(&start).expect("norm")));
+
     cfg.anchor.features.spread_radius_px += 1;
     let other = tempfile::tempdir().expect("tmp");
     let err = spacer_train::train_anchor(&samples, &cfg, other.path(), &mut validate)
