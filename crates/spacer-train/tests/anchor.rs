@@ -95,12 +95,16 @@ fn a_run_from_a_checkpoint_starts_at_its_metric_and_refuses_other_features() {
     assert_ne!(norm(&start).expect("norm"), norm(&diagonal).expect("norm"));
 
     let mut cfg = tiny_config(2);
+    // A run of `cfg` validates `start`'s metric at step 0.
+    let mut starts_at_start = |cfg: &spacer_train::AnchorTrainConfig, what: &str| {
+        let run = tempfile::tempdir().expect("tmp");
+        let report =
+            spacer_train::train_anchor(&samples, cfg, run.path(), &mut validate).expect(what);
+        let at_zero = report.log.iter().find(|r| r.step == 0).expect("step 0");
+        assert_eq!(at_zero.val, Some(norm(&start).expect("norm")), "{what}");
+    };
     cfg.init_from = Some(start_dir.clone());
-    let run = tempfile::tempdir().expect("tmp");
-    let report = spacer_train::train_anchor(&samples, &cfg, run.path(), &mut validate)
-        .expect("a run from it");
-    let at_zero = report.log.iter().find(|r| r.step == 0).expect("step 0");
-    assert_eq!(at_zero.val, Some(norm(&start).expect("norm")));
+    starts_at_start(&cfg, "a run from it");
 
     // A checkpoint whose extra scales follow the image's size (as the shipped one's do)
     // starts a run whose scales do not: only the metric is taken.
@@ -115,11 +119,7 @@ fn a_run_from_a_checkpoint_starts_at_its_metric_and_refuses_other_features() {
         .save(sized_dir.path())
         .expect("save");
     cfg.init_from = Some(sized_dir.path().to_path_buf());
-    let run = tempfile::tempdir().expect("tmp");
-    let report = spacer_train::train_anchor(&samples, &cfg, run.path(), &mut validate)
-        .expect("a run from a checkpoint with size-following scales");
-    let at_zero = report.log.iter().find(|r| r.step == 0).expect("step 0");
-    assert_eq!(at_zero.val, Some(norm(&start).expect("norm")));
+    starts_at_start(&cfg, "a run from a checkpoint with size-following scales");
 
     cfg.anchor.features.spread_radius_px += 1;
     let other = tempfile::tempdir().expect("tmp");
