@@ -200,11 +200,27 @@ fn forward_with(
         .for_each(|(t, o)| {
             let rows = o.len() / co;
             let p0 = t * TILE;
-            let acc = start_with_bias(o, bias);
             let product = |lhs: &[f32], o: &mut [f32]| {
-                gemm(rows, co, kc, o, acc, Mat::rows(lhs, kc), Mat::rows(wk, co))
+                let acc = start_with_bias(o, bias);
+                gemm(TILE, co, kc, o, acc, Mat::rows(lhs, kc), Mat::rows(wk, co))
             };
-            if g.pointwise() {
+            if rows < TILE {
+                // A partial tile is multiplied as a whole one, its missing rows zero: the
+                // product's blocking depends on its row count, and so would the bits of every
+                // row. So an output pixel's value does not depend on where the tiles fall (a
+                // strip of rows gives the whole image's bits).
+                let mut full = vec![0f32; TILE * co];
+                with_cols(TILE * kc, |cols| {
+                    if g.pointwise() {
+                        cols[..rows * kc].copy_from_slice(&x[p0 * kc..(p0 + rows) * kc]);
+                    } else {
+                        fill_cols(x, g, p0, rows, kc, 0.0, cols);
+                    }
+                    cols[rows * kc..].fill(0.0);
+                    product(cols, &mut full);
+                });
+                o.copy_from_slice(&full[..rows * co]);
+            } else if g.pointwise() {
                 product(&x[p0 * kc..(p0 + rows) * kc], o);
             } else {
                 with_cols(rows * kc, |cols| {
@@ -663,6 +679,11 @@ impl FrozenConv {
             forward_with(x, &g, wk, self.0.bias.as_deref(), act),
             g.out_dims(),
         ))
+    }
+
+    /// The kernel side, stride and zero padding.
+    pub(super) fn geometry(&self) -> (usize, usize, usize) {
+        (self.0.k, self.0.stride, self.0.pad)
     }
 
     /// Whether this thread runs the convolution in bf16, so that it can take its input already

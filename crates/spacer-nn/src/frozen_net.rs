@@ -465,12 +465,140 @@ impl FusedOp {
         Ok((y, d, tape))
     }
 
-    /// The forward without a tape.
+    /// The forward without a tape: the steps before the first halving of the resolution on
+    /// strips of rows where the input is tall enough ([`StripPlan`]), the same bits either way.
     fn forward_only(&self, x: &[f32], dims: [usize; 4]) -> Result<(Vec<f32>, [usize; 4])> {
-        with_frozen_precision(self.precision, || {
-            run(&self.net, Input::Borrowed(x), dims, None)
+        with_frozen_precision(self.precision, || match StripPlan::of(&self.net) {
+            Some(plan) => run_striped(&self.net, plan, x, dims, plan.out_rows(dims[2])),
+            None => run(&self.net, Input::Borrowed(x), dims, None),
         })
     }
+}
+
+/// Input pixels (rows times width) a strip of [`run_striped`] aims at: about 1 MiB of f32
+/// values per channel of the widest full-resolution activation, so that a 64-channel
+/// activation of a strip is 64 MiB instead of 256 MiB for a whole 1,024 px image, while the
+/// halo rows that the strips compute twice stay a few percent of the prefix's work.
+const STRIP_PIXELS: usize = 1 << 18;
+
+/// How the steps of a network before its first halving of the resolution can run on
+/// horizontal strips of their input: every step up to it is local along the rows (stride-1
+/// convolutions with `k / 2` padding, ReLUs, residuals of those), so a strip that carries
+/// `halo` rows of context above and below gives the rows it keeps exactly as the whole input
+/// would. This is where a forward without a tape needs most memory (the encoder's
+/// full-resolution activations), and where it is not needed at once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct StripPlan {
+    /// Steps in the prefix, its last the stride-2 convolution.
+    len: usize,
+    /// Receptive radius in input rows of the steps before that convolution.
+    halo: usize,
+    /// That convolution's kernel side and padding.
+    k: usize,
+    pad: usize,
+}
+
+impl StripPlan {
+    /// The plan for `steps`, or `None` where they do not start with such a prefix, or where the
+    /// step after it would change how the prefix's output is written (a ReLU fused into it, a
+    /// bf16 convolution that takes it rounded).
+    fn of(steps: &[Native]) -> Option<Self> {
+        /// Receptive radius in rows of steps that keep the resolution and are local, or `None`.
+        fn radius(steps: &[Native]) -> Option<usize> {
+            steps.iter().try_fold(0, |r, s| match s {
+                Native::Relu => Some(r),
+                Native::Conv(c) => match c.geometry() {
+                    (k, 1, pad) if k % 2 == 1 && pad == k / 2 => Some(r + pad),
+                    _ => None,
+                },
+                Native::Residual(body) => radius(body).map(|b| r + b),
+                _ => None,
+            })
+        }
+        let last = steps.iter().position(|s| match s {
+            Native::Conv(c) => c.geometry().1 != 1,
+            _ => false,
+        })?;
+        let Native::Conv(c) = &steps[last] else {
+            return None;
+        };
+        let (k, stride, pad) = c.geometry();
+        if stride != 2 || matches!(steps.get(last + 1), Some(Native::Relu | Native::Conv(_))) {
+            return None;
+        }
+        Some(Self {
+            len: last + 1,
+            halo: radius(&steps[..last])?,
+            k,
+            pad,
+        })
+    }
+
+    /// Output rows per strip for an input `width` pixels wide.
+    fn out_rows(&self, width: usize) -> usize {
+        (STRIP_PIXELS / width.max(1) / 2).max(8)
+    }
+
+    /// The prefix's output side for an input side `n`.
+    fn out_side(&self, n: usize) -> usize {
+        (n + 2 * self.pad).saturating_sub(self.k) / 2 + 1
+    }
+}
+
+/// [`run`] without a tape, with the prefix of `plan` run on strips of `out_rows` rows of its
+/// output at a time (and the rest of the steps on the whole of the prefix's output). An input
+/// whose prefix output fits in one strip runs whole.
+///
+/// A strip's input starts on an even row, so that its output rows are the whole output's, and
+/// reaches `plan.halo` rows and the last convolution's window beyond the rows it keeps; the
+/// zero padding at a strip's cut then reaches none of them. Every step of the prefix computes
+/// each output value from the same inputs in the same order whatever the rows around it, so
+/// the bits are those of the whole input.
+fn run_striped(
+    steps: &[Native],
+    plan: StripPlan,
+    x: &[f32],
+    dims: [usize; 4],
+    out_rows: usize,
+) -> Result<(Vec<f32>, [usize; 4])> {
+    let [n, h, w, c] = dims;
+    let (h_out, w_out) = (plan.out_side(h), plan.out_side(w));
+    if h_out <= out_rows || h < plan.k {
+        return run(steps, Input::Borrowed(x), dims, None);
+    }
+    let prefix = &steps[..plan.len];
+    let mut out = Vec::new();
+    let mut c_out = 0;
+    for b in 0..n {
+        let image = &x[b * h * w * c..(b + 1) * h * w * c];
+        for o0 in (0..h_out).step_by(out_rows) {
+            let o1 = (o0 + out_rows).min(h_out);
+            // Input rows that the kept outputs read, with the halo: rows `2 o - pad` to
+            // `2 o - pad + k - 1` for output row `o`.
+            let lo = (2 * o0).saturating_sub(plan.pad + plan.halo) & !1;
+            let hi = (2 * (o1 - 1) + plan.k + plan.halo)
+                .saturating_sub(plan.pad)
+                .min(h);
+            let strip = &image[lo * w * c..hi * w * c];
+            let (y, [_, hy, wy, cy]) =
+                run(prefix, Input::Borrowed(strip), [1, hi - lo, w, c], None)?;
+            let first = o0 - lo / 2;
+            if wy != w_out || first + (o1 - o0) > hy {
+                return Err(shape_error("a strip's output does not cover its rows"));
+            }
+            if out.is_empty() {
+                c_out = cy;
+                out.reserve_exact(n * h_out * w_out * cy);
+            }
+            out.extend_from_slice(&y[first * wy * cy..(first + o1 - o0) * wy * cy]);
+        }
+    }
+    run(
+        &steps[plan.len..],
+        Input::Owned(out),
+        [n, h_out, w_out, c_out],
+        None,
+    )
 }
 
 impl CustomOp1 for FusedOp {
@@ -715,5 +843,88 @@ mod tests {
                 assert_eq!(y_op, want, "{name} {p:?}: the op");
             }
         }
+    }
+
+    /// A taef2-like encoder: a convolution and a block at the input's resolution, a stride-2
+    /// convolution, then a block and a convolution at half of it.
+    fn encoder_like(c: usize) -> Vec<FrozenStep> {
+        let block = |seed| {
+            FrozenStep::Residual(vec![
+                conv(c, c, 3, 1, seed),
+                FrozenStep::Relu,
+                conv(c, c, 3, 1, seed + 2),
+                FrozenStep::Relu,
+                conv(c, c, 3, 1, seed + 4),
+            ])
+        };
+        vec![
+            conv(3, c, 3, 1, 31),
+            block(33),
+            FrozenStep::Relu,
+            conv(c, c, 3, 2, 41),
+            block(43),
+            FrozenStep::Relu,
+            conv(c, c, 3, 2, 51),
+            conv(c, 4, 3, 1, 53),
+        ]
+    }
+
+    #[test]
+    fn the_full_resolution_steps_on_strips_give_the_bits_of_the_whole_input() {
+        let net = FrozenNet::new(encoder_like(6)).expect("net");
+        let native = net.native.clone().expect("fused");
+        let plan = StripPlan::of(&native).expect("a strip plan");
+        // The first convolution and the block's three: four rows of context; the stride-2
+        // convolution is the fourth step.
+        assert_eq!((plan.len, plan.halo, plan.k, plan.pad), (4, 4, 3, 1));
+        let precisions: &[FrozenPrecision] = if crate::bf16::bf16_supported() {
+            &[FrozenPrecision::F32, FrozenPrecision::Bf16]
+        } else {
+            &[FrozenPrecision::F32]
+        };
+        // Even and odd heights, strips of one row up to one fewer than the output, a partial
+        // last strip, two images in the batch.
+        for (h, w) in [(48usize, 13usize), (45, 8), (17, 24)] {
+            let x = seeded(&[2, h, w, 3], h as u64, 2.0);
+            let xs = x.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("x");
+            let dims = [2, h, w, 3];
+            for &p in precisions {
+                with_ops_backend(OpsBackend::Fast, || {
+                    with_frozen_precision(p, || {
+                        let whole = run(&native, Input::Borrowed(&xs), dims, None).expect("run");
+                        for out_rows in [1, 2, 5, 7, plan.out_side(h) - 1] {
+                            let striped =
+                                run_striped(&native, plan, &xs, dims, out_rows).expect("striped");
+                            assert_eq!(striped.1, whole.1, "{h}x{w} {p:?} {out_rows}: shape");
+                            assert!(
+                                striped.0 == whole.0,
+                                "{h}x{w} {p:?} strips of {out_rows} rows: other values"
+                            );
+                        }
+                    })
+                });
+            }
+        }
+    }
+
+    #[test]
+    fn a_prefix_that_is_not_local_along_the_rows_runs_whole() {
+        let plan = |steps: Vec<FrozenStep>| {
+            let net = FrozenNet::new(steps).expect("net");
+            StripPlan::of(&net.native.expect("fused"))
+        };
+        // A group norm's statistics are the whole input's.
+        assert_eq!(
+            plan(vec![conv(3, 4, 1, 1, 1), norm(4), conv(4, 4, 3, 2, 2)]),
+            None
+        );
+        // No halving of the resolution, an upsampling before it, or a ReLU fused into it.
+        assert_eq!(plan(vec![conv(3, 4, 3, 1, 3), conv(4, 4, 3, 1, 4)]), None);
+        assert_eq!(
+            plan(vec![FrozenStep::Upsample2x, conv(3, 4, 3, 2, 5)]),
+            None
+        );
+        assert_eq!(plan(vec![conv(3, 4, 3, 2, 6), FrozenStep::Relu]), None);
+        assert!(plan(vec![conv(3, 4, 3, 2, 7)]).is_some());
     }
 }

@@ -421,3 +421,37 @@ fn tiled_encoding_is_whole_below_the_threshold_and_close_above_it() {
     );
     assert!(mean > 0.0, "the forced tiles were not used");
 }
+
+#[test]
+fn a_wide_image_encoded_on_strips_of_rows_gives_the_bits_of_the_whole_forward() {
+    let weights = VaeWeights::from_dir(&vae_dir(), TaesdVariant::Taef2).expect("weights");
+    let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load");
+    // 1,152 px wide: the full-resolution steps run on strips of 113 rows of their output, so
+    // a 480 px tall image is three strips, the last one partial.
+    let photo = load_photo(&textures_dir().join("test/paving_stones_02.jpg"), 1152);
+    let x = photo.narrow(1, 300, 480).expect("a band of rows");
+    let precisions: &[spacer_nn::FrozenPrecision] = if spacer_nn::bf16_supported() {
+        &[
+            spacer_nn::FrozenPrecision::F32,
+            spacer_nn::FrozenPrecision::Bf16,
+        ]
+    } else {
+        &[spacer_nn::FrozenPrecision::F32]
+    };
+    for &p in precisions {
+        let bits = |t: Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().expect("flat").to_vec1().expect("values");
+            v.into_iter().map(f32::to_bits).collect()
+        };
+        let striped = spacer_nn::with_frozen_precision(p, || vae.encode(&x)).expect("encode");
+        // An input that tracks gradients keeps a tape, and a forward with a tape runs whole.
+        let var = candle_core::Var::from_tensor(&x).expect("var");
+        let whole = spacer_nn::with_frozen_precision(p, || vae.encode(var.as_tensor()))
+            .expect("encode with a tape");
+        assert_eq!(striped.dims(), &[1, 60, 144, 32]);
+        assert!(
+            bits(striped) == bits(whole),
+            "{p:?}: the strips changed the latents"
+        );
+    }
+}
