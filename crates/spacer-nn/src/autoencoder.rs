@@ -28,13 +28,14 @@ pub struct EncodeTiles {
 }
 
 impl Default for EncodeTiles {
-    /// An image up to 1,024 pixels a side is encoded whole; a larger one in tiles whose working
-    /// set is at most 1,152 pixels a side, with a 16-cell (128 pixel) halo, so that no map
-    /// needs much more than a 1,024 px image does (`docs/KERNELS.md`, "Tiled encoding").
+    /// An image up to 2,048 pixels a side is encoded whole (its full-resolution steps on
+    /// strips of rows); a larger one in tiles whose working set is at most 1,536 pixels a
+    /// side, with a 16-cell (128 pixel) halo, so that no map needs much more than a 2,048 px
+    /// image does (`docs/KERNELS.md`, "Tiled encoding").
     fn default() -> Self {
         Self {
-            whole_cells: 128,
-            working_cells: 144,
+            whole_cells: 256,
+            working_cells: 192,
             halo_cells: 16,
         }
     }
@@ -448,13 +449,15 @@ mod tests {
                 }
             }
         }
-        // The default layout: a 2,048 px map in 2 x 2 tiles, a 4,096 px one in 5 x 5 of at
-        // most 1,024 px working sets.
-        assert_eq!(tile_spans(256, 144, 16), vec![(0, 128), (128, 256)]);
-        let big = tile_spans(512, 144, 16);
-        assert_eq!(big.len(), 5);
+        // The default layout: a 2,048 px map whole, a 4,096 px one in 3 x 3 tiles of at most
+        // 1,536 px working sets, a 2,056 px one (just above whole) in 2 x 2.
+        let d = super::EncodeTiles::default();
+        assert_eq!(d.whole_cells, 256);
+        let big = tile_spans(512, d.working_cells, d.halo_cells);
+        assert_eq!(big.len(), 3);
         assert!(big
             .iter()
-            .all(|&(s, e)| (e + 16).min(512) - s.saturating_sub(16) <= 128));
+            .all(|&(s, e)| (e + 16).min(512) - s.saturating_sub(16) <= 192));
+        assert_eq!(tile_spans(257, d.working_cells, d.halo_cells).len(), 2);
     }
 }
