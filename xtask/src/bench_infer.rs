@@ -49,6 +49,12 @@ pub(crate) struct InferArgs {
     /// venv on first use).
     #[arg(long)]
     skip_torch: bool,
+    /// Time only the default pipeline, in this many rounds that each run every side once (one
+    /// fresh process a side, in turn), and report each round's spread of seconds per
+    /// megapixel (its slowest side over its fastest): a drift of the machine's speed then
+    /// reaches every side of a round alike. 0: the full table.
+    #[arg(long, default_value_t = 0)]
+    spread_rounds: usize,
     /// Internal: run one measurement (`workload:side`) and print its JSON line.
     #[arg(long, hide = true)]
     child: Option<String>,
@@ -159,6 +165,7 @@ fn child(spec: &str, a: &InferArgs) -> Result<()> {
     let image = test_image(side)?;
     let context = test_context(side)?;
     let bt = BradleyTerry::default();
+    let cpu0 = cpu_secs();
     let t0 = Instant::now();
     let extra = match workload {
         Workload::EncoderWhole => {
@@ -181,11 +188,33 @@ fn child(spec: &str, a: &InferArgs) -> Result<()> {
         Workload::ContextChange => return context_change(&vae, &image, &context, &a.anchor),
     };
     let secs = t0.elapsed().as_secs_f64();
+    let cpu1 = cpu_secs();
     println!(
-        "{{\"secs\": {secs}, \"peak_mib\": {}{extra}}}",
-        peak_rss_mib()
+        "{{\"secs\": {secs}, \"peak_mib\": {}, \"user_secs\": {}, \"sys_secs\": {}{extra}}}",
+        peak_rss_mib(),
+        cpu1.0 - cpu0.0,
+        cpu1.1 - cpu0.1
     );
     Ok(())
+}
+
+/// CPU seconds this process has spent so far, over all its threads: in user mode and in the
+/// kernel (fields 14 and 15 of `/proc/self/stat`, in Linux's fixed user-visible tick of 1/100
+/// s); NaN where the file cannot be read.
+fn cpu_secs() -> (f64, f64) {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // The command name (field 2) is in parentheses and may hold spaces: count from after it.
+    let fields: Vec<&str> = stat
+        .rsplit_once(')')
+        .map_or(Vec::new(), |(_, rest)| rest.split_whitespace().collect());
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|f| f.parse::<f64>().ok())
+            .map_or(f64::NAN, |t| t / 100.0)
+    };
+    // After the name, field 3 (the state) comes first: utime is field 14, stime field 15.
+    (ticks(14 - 3), ticks(15 - 3))
 }
 
 /// Prepares the image for the default costmap (untimed), then times the costmap and the
@@ -266,9 +295,19 @@ fn deviation(
 
 /// Runs `workload` at `side` in `reps` fresh processes: the parsed JSON lines.
 fn measure(workload: Workload, side: usize, a: &InferArgs) -> Result<Vec<serde_json::Value>> {
+    measure_n(workload, side, a, a.reps.max(1))
+}
+
+/// Runs `workload` at `side` in `n` fresh processes: the parsed JSON lines.
+fn measure_n(
+    workload: Workload,
+    side: usize,
+    a: &InferArgs,
+    n: usize,
+) -> Result<Vec<serde_json::Value>> {
     let exe = std::env::current_exe().context("the xtask binary")?;
     let mut out = Vec::new();
-    for _ in 0..a.reps.max(1) {
+    for _ in 0..n {
         let mut cmd = Command::new(&exe);
         cmd.args(["bench", "infer", "--child"])
             .arg(format!("{}:{side}", workload.name()))
@@ -360,9 +399,14 @@ fn precision_name(p: spacer_nn::FrozenPrecision) -> &'static str {
     }
 }
 
+/// The middle value (the mean of the two middle ones for an even count); NaN when empty.
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
 }
 
 fn field(runs: &[serde_json::Value], key: &str) -> f64 {
@@ -391,6 +435,9 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
     }
     if a.sides.iter().any(|&s| s < 64 || s % 8 != 0) {
         bail!("--sides must be multiples of 8, at least 64");
+    }
+    if a.spread_rounds > 0 {
+        return spread(&a);
     }
     let threads = threads();
     let precision = precision_name(a.precision.resolve());
@@ -498,4 +545,94 @@ pub(crate) fn run(a: InferArgs) -> Result<()> {
         println!("wrote {}", out.display());
     }
     Ok(())
+}
+
+/// `--spread-rounds`: the default pipeline's seconds per megapixel at every side, round by
+/// round, with each round's spread and the spread of the per-side medians and minima. Each
+/// cell also gives the seconds the process spent in the kernel, and a last row the CPU
+/// seconds in user mode per megapixel (both threads' together): the work itself, which the
+/// kernel's first touches of fresh memory do not reach.
+fn spread(a: &InferArgs) -> Result<()> {
+    if a.sides.len() < 2 {
+        bail!("--spread-rounds compares sides: give at least two in --sides");
+    }
+    // A first process after a pause runs slow (the kernel zeroing fresh pages); it is run
+    // once and dropped, so that it falls on no side.
+    measure_n(Workload::Default, a.sides[0], a, 1)?;
+    let mut header = String::from("| round |");
+    let mut rule = String::from("|---|");
+    for side in &a.sides {
+        header.push_str(&format!(" {side}: s/MP (kernel s) |"));
+        rule.push_str("---|");
+    }
+    let head = format!("{header} spread |\n{rule}---|\n");
+    let mut md = format!(
+        "`cargo xtask bench infer --spread-rounds {}` ({} threads, frozen autoencoder in {}; \
+         the default pipeline, one fresh process per side and round, the sides in turn; \
+         s/MP = wall-clock seconds per megapixel; kernel s = the process's CPU seconds in the \
+         kernel; spread = slowest over fastest)\n\n{head}",
+        a.spread_rounds,
+        threads(),
+        precision_name(a.precision.resolve()),
+    );
+    print!("{head}");
+    let mpx = |side: usize| (side * side) as f64 / 1e6;
+    let mut per_side: Vec<Vec<f64>> = vec![Vec::new(); a.sides.len()];
+    let mut user_per_side: Vec<Vec<f64>> = vec![Vec::new(); a.sides.len()];
+    let mut spreads = Vec::new();
+    for round in 1..=a.spread_rounds {
+        let mut row = format!("| {round} |");
+        let mut this = Vec::new();
+        for (i, &side) in a.sides.iter().enumerate() {
+            let r = measure_n(Workload::Default, side, a, 1)?;
+            let per_mp = field(&r, "secs") / mpx(side);
+            per_side[i].push(per_mp);
+            user_per_side[i].push(field(&r, "user_secs") / mpx(side));
+            this.push(per_mp);
+            row.push_str(&format!(" {per_mp:.2} ({:.1}) |", field(&r, "sys_secs")));
+        }
+        let s = max_over_min(&this);
+        spreads.push(s);
+        row.push_str(&format!(" {s:.2} |\n"));
+        print!("{row}");
+        md.push_str(&row);
+    }
+    let medians = |v: &[Vec<f64>]| -> Vec<f64> { v.iter().map(|x| median(x.clone())).collect() };
+    let minima: Vec<f64> = per_side
+        .iter()
+        .map(|v| v.iter().copied().fold(f64::INFINITY, f64::min))
+        .collect();
+    for (name, v) in [
+        ("median s/MP", medians(&per_side)),
+        ("fastest s/MP", minima),
+        ("median user-mode CPU s/MP", medians(&user_per_side)),
+    ] {
+        let mut row = format!("| {name} |");
+        for x in &v {
+            row.push_str(&format!(" {x:.2} |"));
+        }
+        row.push_str(&format!(" {:.2} |\n", max_over_min(&v)));
+        print!("{row}");
+        md.push_str(&row);
+    }
+    let worst = spreads.iter().copied().fold(0.0, f64::max);
+    let summary = format!(
+        "\nSpread per round: median {:.2}, worst {worst:.2}, over {} rounds.\n",
+        median(spreads.clone()),
+        spreads.len()
+    );
+    print!("{summary}");
+    md.push_str(&summary);
+    if let Some(out) = &a.out {
+        spacer_io::write_atomic(out, md.as_bytes())?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+/// The largest value over the smallest.
+fn max_over_min(v: &[f64]) -> f64 {
+    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+    max / min
 }
