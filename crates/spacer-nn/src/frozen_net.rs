@@ -468,10 +468,23 @@ impl FusedOp {
     /// The forward without a tape: the steps before the first halving of the resolution on
     /// strips of rows where the input is tall enough ([`StripPlan`]), the same bits either way.
     fn forward_only(&self, x: &[f32], dims: [usize; 4]) -> Result<(Vec<f32>, [usize; 4])> {
-        with_frozen_precision(self.precision, || match StripPlan::of(&self.net) {
-            Some(plan) => run_striped(&self.net, plan, x, dims, plan.out_rows(dims[2])),
-            None => run(&self.net, Input::Borrowed(x), dims, None),
+        with_frozen_precision(self.precision, || {
+            run_lean(&self.net, Input::Borrowed(x), dims, STRIP_PIXELS)
         })
+    }
+}
+
+/// [`run`] without a tape, each run of steps before a halving of the resolution on strips of
+/// rows of about `strip_pixels` input pixels where it has a [`StripPlan`], the rest whole.
+fn run_lean(
+    steps: &[Native],
+    x: Input,
+    dims: [usize; 4],
+    strip_pixels: usize,
+) -> Result<(Vec<f32>, [usize; 4])> {
+    match StripPlan::of(steps) {
+        Some(plan) => run_striped(steps, plan, x, dims, strip_pixels),
+        None => run(steps, x, dims, None),
     }
 }
 
@@ -534,9 +547,9 @@ impl StripPlan {
         })
     }
 
-    /// Output rows per strip for an input `width` pixels wide.
-    fn out_rows(&self, width: usize) -> usize {
-        (STRIP_PIXELS / width.max(1) / 2).max(8)
+    /// Output rows per strip of about `strip_pixels` input pixels `width` wide (at least one).
+    fn out_rows(&self, width: usize, strip_pixels: usize) -> usize {
+        (strip_pixels / width.max(1) / 2).max(1)
     }
 
     /// The prefix's output side for an input side `n`.
@@ -545,9 +558,10 @@ impl StripPlan {
     }
 }
 
-/// [`run`] without a tape, with the prefix of `plan` run on strips of `out_rows` rows of its
-/// output at a time (and the rest of the steps on the whole of the prefix's output). An input
-/// whose prefix output fits in one strip runs whole.
+/// [`run`] without a tape, with the prefix of `plan` run on strips of about `strip_pixels`
+/// input pixels (whole rows) at a time, and the rest of the steps on the whole of the prefix's output through
+/// [`run_lean`] (so a next prefix runs on strips too, of its own rows). An input whose prefix
+/// output fits in one strip runs whole.
 ///
 /// A strip's input starts on an even row, so that its output rows are the whole output's, and
 /// reaches `plan.halo` rows and the last convolution's window beyond the rows it keeps; the
@@ -557,20 +571,21 @@ impl StripPlan {
 fn run_striped(
     steps: &[Native],
     plan: StripPlan,
-    x: &[f32],
+    x: Input,
     dims: [usize; 4],
-    out_rows: usize,
+    strip_pixels: usize,
 ) -> Result<(Vec<f32>, [usize; 4])> {
     let [n, h, w, c] = dims;
     let (h_out, w_out) = (plan.out_side(h), plan.out_side(w));
+    let out_rows = plan.out_rows(w, strip_pixels);
     if h_out <= out_rows || h < plan.k {
-        return run(steps, Input::Borrowed(x), dims, None);
+        return run(steps, x, dims, None);
     }
     let prefix = &steps[..plan.len];
     let mut out = Vec::new();
     let mut c_out = 0;
     for b in 0..n {
-        let image = &x[b * h * w * c..(b + 1) * h * w * c];
+        let image = &x.as_slice()[b * h * w * c..(b + 1) * h * w * c];
         for o0 in (0..h_out).step_by(out_rows) {
             let o1 = (o0 + out_rows).min(h_out);
             // Input rows that the kept outputs read, with the halo: rows `2 o - pad` to
@@ -593,11 +608,12 @@ fn run_striped(
             out.extend_from_slice(&y[first * wy * cy..(first + o1 - o0) * wy * cy]);
         }
     }
-    run(
+    drop(x);
+    run_lean(
         &steps[plan.len..],
         Input::Owned(out),
         [n, h_out, w_out, c_out],
-        None,
+        strip_pixels,
     )
 }
 
@@ -865,25 +881,32 @@ mod tests {
             block(43),
             FrozenStep::Relu,
             conv(c, c, 3, 2, 51),
-            conv(c, 4, 3, 1, 53),
+            block(55),
+            FrozenStep::Relu,
+            conv(c, 4, 3, 1, 61),
         ]
     }
 
     #[test]
-    fn the_full_resolution_steps_on_strips_give_the_bits_of_the_whole_input() {
+    fn the_steps_before_each_halving_on_strips_give_the_bits_of_the_whole_input() {
         let net = FrozenNet::new(encoder_like(6)).expect("net");
         let native = net.native.clone().expect("fused");
         let plan = StripPlan::of(&native).expect("a strip plan");
         // The first convolution and the block's three: four rows of context; the stride-2
-        // convolution is the fourth step.
+        // convolution is the fourth step. At half resolution a second prefix, a block and the
+        // next stride-2 convolution, runs on strips of its own.
         assert_eq!((plan.len, plan.halo, plan.k, plan.pad), (4, 4, 3, 1));
+        let second = StripPlan::of(&native[plan.len..]).expect("a second strip plan");
+        assert_eq!((second.len, second.halo), (3, 3));
+        assert_eq!(StripPlan::of(&native[plan.len + second.len..]), None);
         let precisions: &[FrozenPrecision] = if crate::bf16::bf16_supported() {
             &[FrozenPrecision::F32, FrozenPrecision::Bf16]
         } else {
             &[FrozenPrecision::F32]
         };
-        // Even and odd heights, strips of one row up to one fewer than the output, a partial
-        // last strip, two images in the batch.
+        // Even and odd heights; strips of one output row up to one fewer than the first
+        // prefix's output (the second prefix's strips about twice as many rows of its own),
+        // partial last strips, two images in the batch.
         for (h, w) in [(48usize, 13usize), (45, 8), (17, 24)] {
             let x = seeded(&[2, h, w, 3], h as u64, 2.0);
             let xs = x.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("x");
@@ -893,8 +916,10 @@ mod tests {
                     with_frozen_precision(p, || {
                         let whole = run(&native, Input::Borrowed(&xs), dims, None).expect("run");
                         for out_rows in [1, 2, 5, 7, plan.out_side(h) - 1] {
-                            let striped =
-                                run_striped(&native, plan, &xs, dims, out_rows).expect("striped");
+                            let pixels = 2 * out_rows * w;
+                            assert_eq!(plan.out_rows(w, pixels), out_rows);
+                            let striped = run_lean(&native, Input::Borrowed(&xs), dims, pixels)
+                                .expect("striped");
                             assert_eq!(striped.1, whole.1, "{h}x{w} {p:?} {out_rows}: shape");
                             assert!(
                                 striped.0 == whole.0,
