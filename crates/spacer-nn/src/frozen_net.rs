@@ -465,8 +465,8 @@ impl FusedOp {
         Ok((y, d, tape))
     }
 
-    /// The forward without a tape: the steps before the first halving of the resolution on
-    /// strips of rows where the input is tall enough ([`StripPlan`]), the same bits either way.
+    /// The forward without a tape: the steps before each halving of the resolution on strips
+    /// of rows where the input is tall enough ([`run_lean`]), the same bits either way.
     fn forward_only(&self, x: &[f32], dims: [usize; 4]) -> Result<(Vec<f32>, [usize; 4])> {
         with_frozen_precision(self.precision, || {
             run_lean(&self.net, Input::Borrowed(x), dims, STRIP_PIXELS)
@@ -495,7 +495,7 @@ fn run_lean(
 const STRIP_PIXELS: usize = 1 << 18;
 
 /// How the steps of a network before its first halving of the resolution can run on
-/// horizontal strips of their input: every step up to it is local along the rows (stride-1
+/// horizontal strips of their input (the rest of the network may have a plan of its own): every step up to it is local along the rows (stride-1
 /// convolutions with `k / 2` padding, ReLUs, residuals of those), so a strip that carries
 /// `halo` rows of context above and below gives the rows it keeps exactly as the whole input
 /// would. This is where a forward without a tape needs most memory (the encoder's
@@ -559,9 +559,9 @@ impl StripPlan {
 }
 
 /// [`run`] without a tape, with the prefix of `plan` run on strips of about `strip_pixels`
-/// input pixels (whole rows) at a time, and the rest of the steps on the whole of the prefix's output through
-/// [`run_lean`] (so a next prefix runs on strips too, of its own rows). An input whose prefix
-/// output fits in one strip runs whole.
+/// input pixels (whole rows) at a time, and the rest of the steps on the whole of the prefix's
+/// output through [`run_lean`] (so a next prefix runs on strips too, of its own rows). An
+/// input whose prefix output fits in one strip runs whole.
 ///
 /// A strip's input starts on an even row, so that its output rows are the whole output's, and
 /// reaches `plan.halo` rows and the last convolution's window beyond the rows it keeps; the
@@ -862,7 +862,8 @@ mod tests {
     }
 
     /// A taef2-like encoder: a convolution and a block at the input's resolution, a stride-2
-    /// convolution, then a block and a convolution at half of it.
+    /// convolution, a block and a stride-2 convolution at half of it, then a block and a
+    /// convolution at a quarter.
     fn encoder_like(c: usize) -> Vec<FrozenStep> {
         let block = |seed| {
             FrozenStep::Residual(vec![
