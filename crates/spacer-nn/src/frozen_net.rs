@@ -495,10 +495,10 @@ fn run_lean(
 const STRIP_PIXELS: usize = 1 << 18;
 
 /// How the steps of a network before its first halving of the resolution can run on
-/// horizontal strips of their input (the rest of the network may have a plan of its own): every step up to it is local along the rows (stride-1
-/// convolutions with `k / 2` padding, ReLUs, residuals of those), so a strip that carries
-/// `halo` rows of context above and below gives the rows it keeps exactly as the whole input
-/// would. This is where a forward without a tape needs most memory (the encoder's
+/// horizontal strips of their input (the rest of the network may have a plan of its own):
+/// every step up to it is local along the rows (stride-1 convolutions with `k / 2` padding,
+/// ReLUs, residuals of those), so a strip that carries `halo` rows of context above and below
+/// gives the rows it keeps exactly as the whole input would. This is where a forward without a tape needs most memory (the encoder's
 /// full-resolution activations), and where it is not needed at once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct StripPlan {
