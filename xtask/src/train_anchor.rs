@@ -65,6 +65,10 @@ pub(crate) struct Args {
     /// Weight of the expected-cost error in the loss.
     #[arg(long)]
     cost_weight: Option<f64>,
+    /// Weigh the loss's distances by per-patch kernel widths of this power, as inference does
+    /// with `spread_power` (0: none).
+    #[arg(long)]
+    loss_spread_power: Option<f32>,
     /// Start a fresh run from this anchored checkpoint's metric (e.g.
     /// data/checkpoints/spacer-anchored) instead of the diagonal one.
     #[arg(long)]
@@ -121,6 +125,9 @@ fn config_of(args: &Args) -> anyhow::Result<AnchorTrainConfig> {
     }
     if let Some(v) = args.steps {
         cfg.steps = v;
+    }
+    if let Some(v) = args.loss_spread_power {
+        cfg.loss_spread_power = v;
     }
     if let Some(v) = args.val_every {
         cfg.val_every = v;

@@ -79,6 +79,11 @@ pub struct AnchorTrainConfig {
     pub val_every: u64,
     /// Seed of the scenes, their degradations and the batches.
     pub seed: u64,
+    /// The per-patch kernel widths' power in the loss (`spread_power` of
+    /// [`AnchorConfig`], which inference uses): 0 trains without widths, as the metric
+    /// of a config without this field was trained.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub loss_spread_power: f32,
     /// An anchored checkpoint whose metric a fresh run starts from, instead of the diagonal
     /// one of `anchor.init_scales` (its features must be `anchor`'s).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -110,6 +115,7 @@ impl Default for AnchorTrainConfig {
             cost_weight: 4.0,
             val_every: 250,
             seed: 0,
+            loss_spread_power: 0.0,
             init_from: None,
         }
     }
@@ -135,6 +141,12 @@ impl AnchorTrainConfig {
             if v == 0 {
                 return Err(Error::Config(format!("{name} must be at least 1")));
             }
+        }
+        if !(self.loss_spread_power.is_finite() && (0.0..=2.0).contains(&self.loss_spread_power)) {
+            return Err(Error::Config(format!(
+                "loss_spread_power {} must be in [0, 2], as an anchor config's spread_power",
+                self.loss_spread_power
+            )));
         }
         if self.val_every == 0 {
             return Err(Error::Config("val_every must be at least 1".into()));
@@ -169,6 +181,12 @@ impl AnchorTrainConfig {
     }
 }
 
+/// Whether a value is 0 (so that a config without per-patch widths in its loss keeps the
+/// layout it had before the field).
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
+}
+
 /// The training scenes of a config, reduced to [`AnchorSample`]s (scenes whose context leaves
 /// too few pixels are skipped). Deterministic in the config.
 pub fn build_anchor_samples(
@@ -201,6 +219,7 @@ pub fn build_anchor_samples(
             &bt,
             &cfg.anchor.features,
             cfg.anchor.mirrors_latents(w, h),
+            cfg.loss_spread_power != 0.0,
             cfg.pixels_per_scene,
             &mut rng,
         )?;
@@ -515,7 +534,12 @@ fn anchor_step(
     let (mut ce_sum, mut cost_sum) = (0f64, 0f64);
     for _ in 0..cfg.batch_scenes {
         let s = &samples[rng.gen_range(0..samples.len())];
-        let (l, ce, c) = s.loss(var.as_tensor(), cfg.ce_weight, cfg.cost_weight)?;
+        let (l, ce, c) = s.loss(
+            var.as_tensor(),
+            cfg.ce_weight,
+            cfg.cost_weight,
+            cfg.loss_spread_power,
+        )?;
         ce_sum += f64::from(ce.to_scalar::<f32>()?);
         cost_sum += f64::from(c.to_scalar::<f32>()?);
         total = Some(match total {

@@ -716,7 +716,11 @@ impl AnchorNet {
 
 /// A patch's spreads: along each axis of the embedded space, the mean over its pixels of
 /// `(W (x - prototype))_d^2`.
-fn metric_spreads(pixels: &[f32], prototype: &[f32], metric: &Tensor) -> Result<Vec<f32>> {
+pub(crate) fn metric_spreads(
+    pixels: &[f32],
+    prototype: &[f32],
+    metric: &Tensor,
+) -> Result<Vec<f32>> {
     let dim = prototype.len();
     let n = pixels.len() / dim;
     let centred: Vec<f32> = pixels
@@ -745,6 +749,32 @@ pub(crate) fn spread_weights(spreads: &[Vec<f32>], power: f32) -> Vec<f32> {
         }
     }
     weights
+}
+
+/// Every patch's spreads under `metric` `(d, dim)` from its feature covariance `cov`
+/// `(patches, dim, dim)`: the diagonal of `W C_j W^T`, `(patches, d)`, which is
+/// [`metric_spreads`] of the patch's pixels. Differentiable in `metric`.
+pub(crate) fn metric_spreads_of(cov: &Tensor, metric: &Tensor) -> Result<Tensor> {
+    let (k, _, _) = cov.dims3()?;
+    let (d, dim) = metric.dims2()?;
+    let w = metric
+        .unsqueeze(0)?
+        .broadcast_as((k, d, dim))?
+        .contiguous()?;
+    Ok((w.matmul(cov)? * w)?.sum(2)?)
+}
+
+/// [`spread_weights`] as a differentiable tensor op on spreads `(patches, axes)`: each
+/// patch's ratio to the patches' mean spread along each axis, held within
+/// [`SPREAD_RATIO_LIMIT`] either way, to the power `-power`.
+pub(crate) fn spread_weights_of(spreads: &Tensor, power: f32) -> Result<Tensor> {
+    // The tiny offset keeps an axis along which every patch is flat at weight 1.
+    let eps = 1e-12;
+    let mean = (spreads.mean_keepdim(0)? + eps)?;
+    let ratio = (spreads + eps)?
+        .broadcast_div(&mean)?
+        .clamp(1.0 / SPREAD_RATIO_LIMIT, SPREAD_RATIO_LIMIT)?;
+    Ok((ratio.log()? * -f64::from(power))?.exp()?)
 }
 
 /// Minus the weighted squared distance of every embedded pixel `e` `(n, d)` to every embedded
