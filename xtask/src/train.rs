@@ -1,7 +1,7 @@
 //! `cargo xtask train`: train the paper's SPACER network on a synthetic set (`cargo xtask score`
 //! scores a checkpoint).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
@@ -14,6 +14,13 @@ pub(crate) struct Args {
     /// Held-out validation dataset folder (made from the test textures).
     #[arg(long)]
     val: Option<PathBuf>,
+    /// Folder of real labelled validation sets, on which every validation step's checkpoint is
+    /// scored and the best kept in `<out>/best/` (default: ../shared/val where it exists).
+    #[arg(long)]
+    val_dir: Option<PathBuf>,
+    /// Train without the real validation.
+    #[arg(long, conflicts_with = "val_dir")]
+    no_real_val: bool,
     /// Training config (JSON, `spacer_model::TrainConfig`); defaults apply to missing fields.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -42,6 +49,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     let weights = spacer_nn::VaeWeights::resolve(args.vae.as_deref())
         .context("resolving the taef2 autoencoder weights")?;
     let vae = spacer_model::load_taef2(&weights).context("loading the taef2 autoencoder")?;
+    let real_val = real_val_dir(&args)?;
     let data = args.data.context("training needs --data DIR")?;
     let out = args.out.context("training needs --out DIR")?;
     let config = match &args.config {
@@ -59,7 +67,33 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         stop_at: args.stop_at,
         progress: true,
     };
-    let report = spacer_train::train_on_datasets(&job, &vae).context("training")?;
+    let report = match &real_val {
+        Some(dir) => {
+            let started = std::time::Instant::now();
+            let selection = spacer_eval::SelectionData::load(
+                dir,
+                &vae,
+                &spacer_eval::SelectionConfig::default(),
+            )
+            .with_context(|| format!("loading the validation sets in {}", dir.display()))?;
+            let bt = spacer_prefs::BradleyTerry::default();
+            let reference = crate::train_anchor::nearest_patch_score(&selection, &vae, &bt)?;
+            println!(
+                "real validation: {} cases in {} ({:.0} s); nearest patch objective {:.4}",
+                selection.cases(),
+                dir.display(),
+                started.elapsed().as_secs_f64(),
+                reference.objective()
+            );
+            let mut select = |ck: &Path| -> spacer_train::Result<spacer_train::Validation> {
+                real_validation(&selection, &reference, &weights, ck)
+                    .map_err(|e| spacer_train::Error::Input(format!("real validation: {e:#}")))
+            };
+            spacer_train::train_on_datasets_selected(&job, &vae, Some(&mut select))
+        }
+        None => spacer_train::train_on_datasets(&job, &vae),
+    }
+    .context("training")?;
     println!(
         "trained {} steps, {} parameters, lambda {:.4}, {:.2} s/step",
         report.steps, report.n_params, report.lambda, report.secs_per_step
@@ -67,5 +101,64 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = report.final_checkpoint {
         println!("final checkpoint: {}", dir.display());
     }
+    if let Some((step, score)) = report.best {
+        println!(
+            "best real validation: step {step}, objective {score:.4}, kept in {}",
+            job.out.join(spacer_train::BEST_DIR).display()
+        );
+    }
     Ok(())
+}
+
+/// The real validation sets of a run: `--val-dir`, else ../shared/val where it exists (a
+/// checkout without it trains without, with a warning), none with `--no-real-val`.
+fn real_val_dir(args: &Args) -> anyhow::Result<Option<PathBuf>> {
+    if args.no_real_val {
+        return Ok(None);
+    }
+    if let Some(dir) = &args.val_dir {
+        anyhow::ensure!(
+            dir.is_dir(),
+            "--val-dir {}: no such folder; pass a folder of labelled sets (see docs/EVAL.md) \
+             or --no-real-val",
+            dir.display()
+        );
+        return Ok(Some(dir.clone()));
+    }
+    let default = crate::project_root().join("../shared/val");
+    if default.is_dir() {
+        Ok(Some(default))
+    } else {
+        tracing::warn!(
+            "no real validation sets at {}; training without (pass --val-dir DIR)",
+            default.display()
+        );
+        Ok(None)
+    }
+}
+
+/// The paper network's checkpoint in `dir` scored on the real validation cases: the
+/// objective it is chosen by, and each set's figures.
+fn real_validation(
+    selection: &spacer_eval::SelectionData,
+    reference: &spacer_eval::SelectionScore,
+    weights: &spacer_nn::VaeWeights,
+    dir: &Path,
+) -> anyhow::Result<spacer_train::Validation> {
+    let spacer = spacer_model::Spacer::load(dir, weights)
+        .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
+    let s = selection.score(&|image, _latents, context| {
+        spacer.costmap(image, context).map(|c| c.into_costs())
+    })?;
+    let metrics = crate::train_anchor::selection_metrics(&s, reference);
+    println!(
+        "real validation: objective {:.4} ({:.3}x nearest patch), pair accuracy {:.3}",
+        s.objective(),
+        s.objective() / reference.objective(),
+        s.pair_accuracy()
+    );
+    Ok(spacer_train::Validation {
+        score: s.objective(),
+        metrics,
+    })
 }

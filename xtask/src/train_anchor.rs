@@ -183,7 +183,8 @@ fn score(
     })?)
 }
 
-fn nearest_patch_score(
+/// Nearest patch's score on the selection cases, the reference of the ratios.
+pub(crate) fn nearest_patch_score(
     data: &SelectionData,
     vae: &TinyAutoencoder,
     bt: &BradleyTerry,
@@ -311,14 +312,7 @@ fn validation(
 ) -> spacer_train::Result<spacer_train::Validation> {
     let s = score(selection, vae, net, bt)
         .map_err(|e| spacer_train::Error::Input(format!("validation: {e:#}")))?;
-    let mut metrics = std::collections::BTreeMap::new();
-    metrics.insert("val_mae".to_string(), s.objective());
-    metrics.insert("val_worst_ratio".to_string(), s.worst_ratio(reference));
-    metrics.insert("val_pair_accuracy".to_string(), s.pair_accuracy());
-    for set in &s.sets {
-        metrics.insert(format!("val_{}_own", set.name), set.fixed_mae);
-        metrics.insert(format!("val_{}_random", set.name), set.random_mae);
-    }
+    let mut metrics = selection_metrics(&s, reference);
     if let (Some(dir), n) = (&args.synth_val, args.synth_every) {
         if n > 0 {
             let m = spacer_train::evaluate_anchor(net, vae, dir, n)?;
@@ -384,4 +378,21 @@ fn synth_report(args: &Args, net: &AnchorNet, vae: &TinyAutoencoder) -> anyhow::
         m.spearman_raw
     );
     Ok(())
+}
+
+/// The figures a real validation logs: the objective (`val_mae`), the worst ratio to
+/// `reference`, the pair accuracy and each set's own- and random-ordering MAE.
+pub(crate) fn selection_metrics(
+    s: &SelectionScore,
+    reference: &SelectionScore,
+) -> std::collections::BTreeMap<String, f64> {
+    let mut metrics = std::collections::BTreeMap::new();
+    metrics.insert("val_mae".to_string(), s.objective());
+    metrics.insert("val_worst_ratio".to_string(), s.worst_ratio(reference));
+    metrics.insert("val_pair_accuracy".to_string(), s.pair_accuracy());
+    for set in &s.sets {
+        metrics.insert(format!("val_{}_own", set.name), set.fixed_mae);
+        metrics.insert(format!("val_{}_random", set.name), set.random_mae);
+    }
+    metrics
 }

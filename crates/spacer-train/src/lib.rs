@@ -35,7 +35,7 @@ pub use latent_cache::{
     attach_target_latents, costmap_as_grey, dataset_key, load_or_build, CachedPair, LatentSet,
     SceneRecord,
 };
-pub use log::LogRecord;
+pub use log::{LogRecord, REAL_VAL_KIND};
 pub use loss::{huber, normalised_mae, spacer_loss, LossConfig, LossPair, LossParts, SceneTarget};
 pub use optim::{AdamW, AdamWParams, GradAccumulator};
 pub use plot::write_loss_curve;
@@ -44,6 +44,7 @@ pub use scoring::{
     nearest_patch_reference, CheckpointEval,
 };
 pub use train::{
-    batch_loss, evaluate, init_network, latest_checkpoint, train, train_on_datasets, TrainJob,
-    TrainOptions, TrainReport, CURVE_FILE, LOG_FILE,
+    batch_loss, evaluate, init_network, latest_checkpoint, train, train_on_datasets,
+    train_on_datasets_selected, train_selected, CheckpointValidation, TrainJob, TrainOptions,
+    TrainReport, BEST_DIR, CURVE_FILE, LOG_FILE,
 };

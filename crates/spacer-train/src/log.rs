@@ -13,7 +13,8 @@ use crate::{Error, Result};
 /// One line of `log.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LogRecord {
-    /// `"train"` or `"val"`.
+    /// `"train"`, `"val"` (held-out synthetic scenes) or `"real_val"` (real labelled
+    /// images; `loss` is then the selection score, `l1` and `l2` are 0).
     pub kind: String,
     /// Optimiser steps done when the record was written.
     pub step: u64,
@@ -41,6 +42,37 @@ pub struct LogRecord {
     /// Validation metrics (val records).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub metrics: Option<EvalMetrics>,
+    /// The real validation's figures by name (real_val records).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub real: std::collections::BTreeMap<String, f64>,
+}
+
+/// The log kind of a validation on real labelled images.
+pub const REAL_VAL_KIND: &str = "real_val";
+
+impl LogRecord {
+    /// The record of a real validation at `step` that scored `score` and `real` and took `secs`.
+    pub(crate) fn real_validation(
+        step: u64,
+        score: f64,
+        real: std::collections::BTreeMap<String, f64>,
+        secs: f64,
+    ) -> Self {
+        Self {
+            kind: REAL_VAL_KIND.into(),
+            step,
+            lr: None,
+            loss: score,
+            l1: 0.0,
+            l2: 0.0,
+            latent: None,
+            normalised: None,
+            grad_norm: None,
+            secs,
+            metrics: None,
+            real,
+        }
+    }
 }
 
 /// Reads every record of a JSON-lines log (an absent file is an empty log).

@@ -11,7 +11,7 @@ use spacer_prefs::BradleyTerry;
 
 use crate::checkpoint::{read_train_state, write_checkpoint, CheckpointContents, TrainState};
 use crate::latent_cache::LatentSet;
-use crate::log::{append_jsonl, read_jsonl, write_jsonl, LogRecord};
+use crate::log::{append_jsonl, read_jsonl, write_jsonl, LogRecord, REAL_VAL_KIND};
 use crate::loss::{spacer_loss, LossConfig, LossParts, SceneTarget};
 use crate::optim::{AdamW, AdamWParams, GradAccumulator};
 use crate::{Error, Result};
@@ -30,6 +30,8 @@ use spacer_nn::TinyAutoencoder;
 pub const LOG_FILE: &str = "log.jsonl";
 /// The loss-curve plot of a run.
 pub const CURVE_FILE: &str = "loss_curve.png";
+/// The folder of a run's checkpoint with the best real validation.
+pub const BEST_DIR: &str = "best";
 /// Scenes decoded at once during validation.
 pub(crate) const EVAL_BATCH: usize = 8;
 /// Micro-batches used to calibrate lambda at initialisation.
@@ -66,7 +68,14 @@ pub struct TrainReport {
     pub log: Vec<LogRecord>,
     /// The final checkpoint directory (`None` when stopped early).
     pub final_checkpoint: Option<PathBuf>,
+    /// The step and score of the best real validation so far, kept in `<out>/best/` (`None`
+    /// without a real validation).
+    pub best: Option<(u64, f64)>,
 }
+
+/// A validation of a saved checkpoint on real labelled images, called with its folder: the
+/// score it is chosen by (lower is better) and figures logged beside it.
+pub type CheckpointValidation<'a> = dyn FnMut(&Path) -> Result<crate::Validation> + 'a;
 
 fn splitmix(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
@@ -526,9 +535,24 @@ pub fn train(
     vae: Option<&TinyAutoencoder>,
     opts: &TrainOptions,
 ) -> Result<TrainReport> {
+    train_selected(cfg, train_set, val_set, vae, opts, None)
+}
+
+/// [`train`], with `select` scoring the checkpoint of every validation step (saved first), and
+/// of step 0 in a fresh run, on real labelled images: each score is logged as a [`REAL_VAL_KIND`] record (its `loss` the
+/// score, its `real` the figures), and the checkpoint of the lowest so far is kept in
+/// `<out>/best/`. A resumed run takes the best so far from its log.
+pub fn train_selected(
+    cfg: &TrainConfig,
+    train_set: &LatentSet,
+    val_set: Option<&LatentSet>,
+    vae: Option<&TinyAutoencoder>,
+    opts: &TrainOptions,
+    select: Option<&mut CheckpointValidation<'_>>,
+) -> Result<TrainReport> {
     // The frozen layers dispatch on the calling thread, so this covers the whole run.
     spacer_nn::with_frozen_precision(cfg.frozen_precision, || {
-        train_with_precision_set(cfg, train_set, val_set, vae, opts)
+        train_with_precision_set(cfg, train_set, val_set, vae, opts, select)
     })
 }
 
@@ -538,6 +562,7 @@ fn train_with_precision_set(
     val_set: Option<&LatentSet>,
     vae: Option<&TinyAutoencoder>,
     opts: &TrainOptions,
+    select: Option<&mut CheckpointValidation<'_>>,
 ) -> Result<TrainReport> {
     check_train_inputs(cfg, train_set, vae)?;
     let device = train_set.image_latents.device().clone();
@@ -547,15 +572,7 @@ fn train_with_precision_set(
     let n_params = store.n_params();
     tracing::info!(n_params, "SPACER network built");
     let vars = store.named();
-    let mut opt = AdamW::new(
-        vars.clone(),
-        AdamWParams {
-            beta1: cfg.adam_beta1,
-            beta2: cfg.adam_beta2,
-            eps: 1e-8,
-            weight_decay: cfg.weight_decay,
-        },
-    )?;
+    let mut opt = optimiser(cfg, &vars)?;
     let log_path = out.join(LOG_FILE);
     let beta = training_beta(cfg, train_set);
     let (mut step, lambda, mut log) =
@@ -597,6 +614,19 @@ fn train_with_precision_set(
         loss_cfg: &loss_cfg,
     };
     let mut order = BatchOrder::new(cfg.seed, train_set.scenes.len());
+    let mut selection = select.map(|select| RealSelection {
+        select,
+        best: best_real_validation(&log),
+    });
+    let mut real_validation = |step: u64, opt: &AdamW, log: &mut Vec<LogRecord>| {
+        selection.as_mut().map_or(Ok(()), |s| {
+            s.validate(step, out, &|dir: &Path| save(dir, step, opt), log)
+        })
+    };
+    if step == 0 {
+        // The starting weights (a warm start's checkpoint) are a candidate too.
+        real_validation(0, &opt, &mut log)?;
+    }
     let started = Instant::now();
     let first_step = step;
     while step < end {
@@ -610,12 +640,14 @@ fn train_with_precision_set(
         bar.inc(1);
         log.push(rec);
         let is_last = step == cfg.steps;
-        if let Some(val) = val_set {
-            if (cfg.val_every > 0 && step % cfg.val_every == 0) || is_last {
-                let rec = inputs.validation(val, step)?;
-                append_jsonl(&log_path, &rec)?;
-                log.push(rec);
-            }
+        let validates = (cfg.val_every > 0 && step % cfg.val_every == 0) || is_last;
+        if let (Some(val), true) = (val_set, validates) {
+            let rec = inputs.validation(val, step)?;
+            append_jsonl(&log_path, &rec)?;
+            log.push(rec);
+        }
+        if validates {
+            real_validation(step, &opt, &mut log)?;
         }
         if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == end {
             save(&checkpoint_dir(out, step), step, &opt)?;
@@ -623,12 +655,7 @@ fn train_with_precision_set(
         }
     }
     bar.finish_and_clear();
-    let done = step - first_step;
-    let secs_per_step = if done > 0 {
-        started.elapsed().as_secs_f64() / done as f64
-    } else {
-        0.0
-    };
+    let secs_per_step = started.elapsed().as_secs_f64() / (step - first_step).max(1) as f64;
     let final_checkpoint = if step == cfg.steps {
         let dir = out.join("final");
         save(&dir, step, &opt)?;
@@ -644,7 +671,66 @@ fn train_with_precision_set(
         secs_per_step,
         log,
         final_checkpoint,
+        best: selection.and_then(|s| s.best),
     })
+}
+
+/// The real validation of a run (see [`train_selected`]): the caller's scorer and the best
+/// step and score so far.
+struct RealSelection<'s, 'a> {
+    select: &'s mut CheckpointValidation<'a>,
+    best: Option<(u64, f64)>,
+}
+
+impl RealSelection<'_, '_> {
+    /// Writes the checkpoint of `step` with `save`, scores it, logs the score in `out`'s log and
+    /// writes the checkpoint again into `out/best/` when it is the lowest so far.
+    fn validate(
+        &mut self,
+        step: u64,
+        out: &Path,
+        save: &dyn Fn(&Path) -> Result<()>,
+        log: &mut Vec<LogRecord>,
+    ) -> Result<()> {
+        let dir = checkpoint_dir(out, step);
+        save(&dir)?;
+        let t = Instant::now();
+        let v = (self.select)(&dir)?;
+        let score = v.score;
+        let rec = LogRecord::real_validation(step, score, v.metrics, t.elapsed().as_secs_f64());
+        tracing::info!(step, score, "real validation");
+        append_jsonl(&out.join(LOG_FILE), &rec)?;
+        log.push(rec);
+        if self.best.is_none_or(|(_, b)| score < b) {
+            save(&out.join(BEST_DIR))?;
+            self.best = Some((step, score));
+        }
+        Ok(())
+    }
+}
+
+/// The run's AdamW over `vars`, with the config's moments and weight decay.
+fn optimiser(cfg: &TrainConfig, vars: &[(String, candle_core::Var)]) -> Result<AdamW> {
+    AdamW::new(
+        vars.to_vec(),
+        AdamWParams {
+            beta1: cfg.adam_beta1,
+            beta2: cfg.adam_beta2,
+            eps: 1e-8,
+            weight_decay: cfg.weight_decay,
+        },
+    )
+}
+
+/// The step and score of the lowest real validation in a run's log.
+fn best_real_validation(log: &[LogRecord]) -> Option<(u64, f64)> {
+    log.iter()
+        .filter(|r| r.kind == REAL_VAL_KIND)
+        .map(|r| (r.step, r.loss))
+        .fold(None, |best, (step, score)| match best {
+            Some((_, b)) if b <= score => best,
+            _ => Some((step, score)),
+        })
 }
 
 /// Checks what a training run needs before it starts: a valid config, the autoencoder for the
@@ -814,6 +900,7 @@ impl StepInputs<'_> {
             grad_norm: Some(grad_norm),
             secs: t0.elapsed().as_secs_f64(),
             metrics: None,
+            real: Default::default(),
         };
         if !rec.loss.is_finite() {
             return Err(Error::Diverged {
@@ -842,6 +929,7 @@ impl StepInputs<'_> {
             grad_norm: None,
             secs: t.elapsed().as_secs_f64(),
             metrics: Some(metrics),
+            real: Default::default(),
         };
         tracing::info!(
             step,
@@ -880,6 +968,16 @@ pub struct TrainJob {
 
 /// Opens the datasets, builds or loads their latents, and trains.
 pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainReport> {
+    train_on_datasets_selected(job, vae, None)
+}
+
+/// [`train_on_datasets`] with a real validation of each validation step's checkpoint (see
+/// [`train_selected`]).
+pub fn train_on_datasets_selected(
+    job: &TrainJob,
+    vae: &TinyAutoencoder,
+    select: Option<&mut CheckpointValidation<'_>>,
+) -> Result<TrainReport> {
     job.config.validate()?;
     let device = Device::Cpu;
     let cache = job.cache.clone().unwrap_or_else(|| job.out.join("cache"));
@@ -942,5 +1040,12 @@ pub fn train_on_datasets(job: &TrainJob, vae: &TinyAutoencoder) -> Result<TrainR
         progress: job.progress,
         data_key: key,
     };
-    train(&job.config, &train_set, val_set.as_ref(), Some(vae), &opts)
+    train_selected(
+        &job.config,
+        &train_set,
+        val_set.as_ref(),
+        Some(vae),
+        &opts,
+        select,
+    )
 }

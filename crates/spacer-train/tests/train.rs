@@ -390,3 +390,76 @@ fn the_normalised_term_is_logged_and_falls() {
     let text = std::fs::read_to_string(tmp.path().join("run/log.jsonl")).expect("log");
     assert!(text.contains("\"normalised\""));
 }
+
+/// The `step` in a checkpoint folder's `state.json`.
+fn state_step(dir: &std::path::Path) -> u64 {
+    let text = std::fs::read_to_string(dir.join("state.json")).expect("state.json");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("state json");
+    v["step"].as_u64().expect("step")
+}
+
+#[test]
+fn a_real_validation_keeps_the_best_checkpoint_across_a_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    tiny_dataset(&data, 6, 32, 5);
+    let vae = vae();
+    let out = tmp.path().join("run");
+    let with_every_step = |stop_at, resume| {
+        let mut j = job(&data, &out, 4, stop_at, resume);
+        j.config.val_every = 1;
+        j
+    };
+
+    let scores = [0.6, 0.5, 0.3, 0.4];
+    let mut seen = Vec::new();
+    let mut select = |dir: &std::path::Path| -> spacer_train::Result<spacer_train::Validation> {
+        // Each call sees the checkpoint of the step it scores, already written.
+        let step = state_step(dir);
+        seen.push(step);
+        let mut v = spacer_train::Validation::from(scores[seen.len() - 1]);
+        v.metrics.insert("val_mae".into(), v.score);
+        Ok(v)
+    };
+    let first = spacer_train::train_on_datasets_selected(
+        &with_every_step(Some(3), false),
+        &vae,
+        Some(&mut select),
+    )
+    .expect("first part");
+    assert_eq!(seen, vec![0, 1, 2, 3]);
+    assert_eq!(first.best, Some((2, 0.3)));
+    assert_eq!(state_step(&out.join(spacer_train::BEST_DIR)), 2);
+
+    // Resumed: the best so far comes from the log, and a worse score leaves best/ alone.
+    let mut calls = 0;
+    let mut worse = |_: &std::path::Path| -> spacer_train::Result<spacer_train::Validation> {
+        calls += 1;
+        Ok(spacer_train::Validation::from(0.35))
+    };
+    let resumed = spacer_train::train_on_datasets_selected(
+        &with_every_step(None, true),
+        &vae,
+        Some(&mut worse),
+    )
+    .expect("resumed run");
+    assert_eq!(calls, 1);
+    assert_eq!(resumed.best, Some((2, 0.3)));
+    assert_eq!(state_step(&out.join(spacer_train::BEST_DIR)), 2);
+    let real: Vec<(u64, f64)> = resumed
+        .log
+        .iter()
+        .filter(|r| r.kind == spacer_train::REAL_VAL_KIND)
+        .map(|r| (r.step, r.loss))
+        .collect();
+    assert_eq!(
+        real,
+        vec![(0, 0.6), (1, 0.5), (2, 0.3), (3, 0.4), (4, 0.35)]
+    );
+    let logged = resumed
+        .log
+        .iter()
+        .find(|r| r.kind == spacer_train::REAL_VAL_KIND)
+        .expect("a real validation record");
+    assert_eq!(logged.real.get("val_mae"), Some(&0.6));
+}
