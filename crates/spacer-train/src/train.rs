@@ -539,9 +539,10 @@ pub fn train(
 }
 
 /// [`train`], with `select` scoring the checkpoint of every validation step (saved first), and
-/// of step 0 in a fresh run, on real labelled images: each score is logged as a [`REAL_VAL_KIND`] record (its `loss` the
-/// score, its `real` the figures), and the checkpoint of the lowest so far is kept in
-/// `<out>/best/`. A resumed run takes the best so far from its log.
+/// of step 0 in a fresh run, on real labelled images: each score is logged as a
+/// [`REAL_VAL_KIND`] record (its `loss` the score, its `real` the figures), and the checkpoint
+/// of the lowest so far is kept in `<out>/best/`. A resumed run takes the best so far from its
+/// log.
 pub fn train_selected(
     cfg: &TrainConfig,
     train_set: &LatentSet,
@@ -618,9 +619,11 @@ fn train_with_precision_set(
         select,
         best: best_real_validation(&log),
     });
+    // Whether it ran, and so wrote the checkpoint of `step`.
     let mut real_validation = |step: u64, opt: &AdamW, log: &mut Vec<LogRecord>| {
-        selection.as_mut().map_or(Ok(()), |s| {
+        selection.as_mut().map_or(Ok(false), |s| {
             s.validate(step, out, &|dir: &Path| save(dir, step, opt), log)
+                .map(|()| true)
         })
     };
     if step == 0 {
@@ -646,11 +649,11 @@ fn train_with_precision_set(
             append_jsonl(&log_path, &rec)?;
             log.push(rec);
         }
-        if validates {
-            real_validation(step, &opt, &mut log)?;
-        }
+        let saved = validates && real_validation(step, &opt, &mut log)?;
         if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == end {
-            save(&checkpoint_dir(out, step), step, &opt)?;
+            if !saved {
+                save(&checkpoint_dir(out, step), step, &opt)?;
+            }
             prune_checkpoints(out, 2);
         }
     }
