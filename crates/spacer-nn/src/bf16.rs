@@ -350,9 +350,9 @@ pub(super) fn gemm_bf16_words(
 }
 
 /// Whether the products may read some of their left operand straight from memory
-/// ([`gemm_bf16_direct`]): only the AMX kernel can.
+/// ([`gemm_bf16_direct`]): both kernels can (AMX tiles and AVX-512 BF16).
 pub(super) fn direct_operands() -> bool {
-    bf16_supported() && amx_enabled()
+    bf16_supported()
 }
 
 /// Left-operand blocks read in place: `(at, stride)`, where `at(r0, q)` is `Some(first row)`
@@ -406,7 +406,24 @@ pub(super) unsafe fn gemm_bf16_direct(
                         ),
                     });
                 }
-                Some(_) => panic!("gemm_bf16_direct: in-place operands need AMX"),
+                Some((at, stride)) => {
+                    // Each 8-row group's chunk of 16 pairs: in place (the rows of its 32-row
+                    // block from the group's first, `stride / 4` words apart) or from `a`.
+                    let chunks = pairs / PAIR_PAD;
+                    let mut rows_at = Vec::with_capacity(rows_pad / MR * chunks);
+                    for r in (0..rows_pad).step_by(MR) {
+                        let r0 = r - r % ROW_PAD;
+                        for q in 0..chunks {
+                            rows_at.push(match at(r0, q) {
+                                // SAFETY: the block's 32 rows are readable (the caller's
+                                // contract), and `r - r0 + MR <= 32` of them are read here.
+                                Some(p) => (p.add((r - r0) * (stride / 4)), stride / 4),
+                                None => (a[r * pairs + PAIR_PAD * q..].as_ptr(), pairs),
+                            });
+                        }
+                    }
+                    avx512::panels_at(&rows_at, chunks, rows_pad, b, c)
+                }
                 None if amx_enabled() => amx::panels(a, pairs, rows_pad, b, c),
                 None => avx512::panels(a, pairs, rows_pad, b, c),
             }
@@ -421,7 +438,7 @@ pub(super) unsafe fn gemm_bf16_direct(
 mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{PackedBf16, MR, PANEL};
+    use super::{PackedBf16, MR, PAIR_PAD, PANEL};
 
     /// Rounds `src` into bf16 pairs, 32 floats per conversion.
     #[target_feature(enable = "avx512f,avx512bf16")]
@@ -454,23 +471,52 @@ mod avx512 {
         b: &PackedBf16,
         c: &mut [f32],
     ) {
-        debug_assert!(a.len() >= rows_pad * pairs && c.len() >= rows_pad * b.n_pad);
+        debug_assert!(a.len() >= rows_pad * pairs && pairs.is_multiple_of(PAIR_PAD));
+        let chunks = pairs / PAIR_PAD;
+        let rows_at: Vec<(*const u32, usize)> = (0..rows_pad / MR)
+            .flat_map(|g| (0..chunks).map(move |q| (g, q)))
+            .map(|(g, q)| (a[g * MR * pairs + PAIR_PAD * q..].as_ptr(), pairs))
+            .collect();
+        // SAFETY: every group's chunk lies inside `a` (MR rows of `pairs` words from row
+        // `g * MR`); the rest is forwarded.
+        unsafe { panels_at(&rows_at, chunks, rows_pad, b, c) }
+    }
+
+    /// [`panels`] with the left operand wherever `rows_at` says: entry `g * chunks + q` is
+    /// the first word of pairs `16 q ..+ 16` of row `g * MR` and the words between
+    /// consecutive rows (`pairs` for a row-major matrix; a convolution reading its input in
+    /// place passes its pixels' `c_in / 2`).
+    ///
+    /// # Safety
+    /// AVX-512F and BF16; `rows_at` holds `rows_pad / MR * chunks` entries, each valid for
+    /// MR rows of 16 words its stride apart, `chunks == b.pairs / 16`, `rows_pad % MR == 0`
+    /// and `c.len() >= rows_pad * b.n_pad`.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn panels_at(
+        rows_at: &[(*const u32, usize)],
+        chunks: usize,
+        rows_pad: usize,
+        b: &PackedBf16,
+        c: &mut [f32],
+    ) {
+        let pairs = chunks * PAIR_PAD;
+        debug_assert!(pairs == b.pairs && rows_at.len() == rows_pad / MR * chunks);
+        debug_assert!(c.len() >= rows_pad * b.n_pad);
         let mut c0 = 0;
         let mut off = 0;
         while c0 < b.n_pad {
             let width = PANEL.min(b.n_pad - c0);
             let panel = &b.words[off..off + pairs * width];
-            for r0 in (0..rows_pad).step_by(MR) {
-                let a_rows = &a[r0 * pairs..(r0 + MR) * pairs];
-                let c_at = r0 * b.n_pad + c0;
-                // SAFETY: `a_rows` holds MR rows of `pairs` words, `panel` `pairs` rows of
-                // `width` words, and rows `r0..r0 + MR` of `c` have columns `c0..c0 + width`
-                // inside `n_pad`; the features are enabled on this function.
+            for (g, group) in rows_at.chunks_exact(chunks).enumerate() {
+                let c_at = g * MR * b.n_pad + c0;
+                // SAFETY: `group` holds this group's chunks (valid by the contract), `panel`
+                // `pairs` rows of `width` words, and rows `g MR ..+ MR` of `c` have columns
+                // `c0..c0 + width` inside `n_pad`; the features are enabled on this function.
                 unsafe {
                     if width == PANEL {
-                        tile::<2>(a_rows, pairs, panel, c.as_mut_ptr().add(c_at), b.n_pad);
+                        tile::<2>(group, panel, c.as_mut_ptr().add(c_at), b.n_pad);
                     } else {
-                        tile::<1>(a_rows, pairs, panel, c.as_mut_ptr().add(c_at), b.n_pad);
+                        tile::<1>(group, panel, c.as_mut_ptr().add(c_at), b.n_pad);
                     }
                 }
             }
@@ -479,39 +525,44 @@ mod avx512 {
         }
     }
 
-    /// One `MR x 16V` tile: `c[r][..] = sum_j a[r][j] . panel[j][..]`.
+    /// One `MR x 16V` tile: `c[r][..] = sum_j a[r][j] . panel[j][..]`, row `r`'s pairs
+    /// `16 q ..+ 16` at `group[q].0 + r * group[q].1`.
     ///
     /// # Safety
-    /// AVX-512F and BF16; `a` holds `MR * pairs` words, `panel` `pairs * 16V`, and `c` points at
-    /// `MR` rows of at least `16V` writable floats, `ldc` apart.
+    /// AVX-512F and BF16; each entry of `group` valid for MR rows of 16 words its stride
+    /// apart, `panel` holding `16 * group.len() * 16V` words, and `c` pointing at `MR` rows
+    /// of at least `16V` writable floats, `ldc` apart.
     #[target_feature(enable = "avx512f,avx512bf16")]
     #[inline]
     unsafe fn tile<const V: usize>(
-        a: &[u32],
-        pairs: usize,
+        group: &[(*const u32, usize)],
         panel: &[u32],
         c: *mut f32,
         ldc: usize,
     ) {
         let mut acc = [[_mm512_setzero_ps(); V]; MR];
-        let (ap, bp) = (a.as_ptr(), panel.as_ptr());
-        for j in 0..pairs {
-            // SAFETY: `j < pairs`, so `bp + j*16V + 16v` and `ap + r*pairs + j` are in bounds.
-            unsafe {
-                let mut bv = [_mm512_setzero_si512(); V];
-                for (v, slot) in bv.iter_mut().enumerate() {
-                    *slot = _mm512_loadu_si512(bp.add(j * 16 * V + 16 * v).cast());
-                }
-                for (r, row) in acc.iter_mut().enumerate() {
-                    let av = _mm512_set1_epi32(*ap.add(r * pairs + j) as i32);
-                    for (v, slot) in row.iter_mut().enumerate() {
-                        // The bf16 vector types are plain 512-bit vectors: a transmute only
-                        // reinterprets the bits.
-                        *slot = _mm512_dpbf16_ps(
-                            *slot,
-                            std::mem::transmute::<__m512i, __m512bh>(av),
-                            std::mem::transmute::<__m512i, __m512bh>(bv[v]),
-                        );
+        let bp = panel.as_ptr();
+        for (q, &(ap, lda)) in group.iter().enumerate() {
+            for jj in 0..PAIR_PAD {
+                let j = PAIR_PAD * q + jj;
+                // SAFETY: `j < pairs`, so `bp + j*16V + 16v` is inside the panel, and
+                // `ap + r*lda + jj` inside the chunk's rows by the contract.
+                unsafe {
+                    let mut bv = [_mm512_setzero_si512(); V];
+                    for (v, slot) in bv.iter_mut().enumerate() {
+                        *slot = _mm512_loadu_si512(bp.add(j * 16 * V + 16 * v).cast());
+                    }
+                    for (r, row) in acc.iter_mut().enumerate() {
+                        let av = _mm512_set1_epi32(*ap.add(r * lda + jj) as i32);
+                        for (v, slot) in row.iter_mut().enumerate() {
+                            // The bf16 vector types are plain 512-bit vectors: a transmute
+                            // only reinterprets the bits.
+                            *slot = _mm512_dpbf16_ps(
+                                *slot,
+                                std::mem::transmute::<__m512i, __m512bh>(av),
+                                std::mem::transmute::<__m512i, __m512bh>(bv[v]),
+                            );
+                        }
                     }
                 }
             }

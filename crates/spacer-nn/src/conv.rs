@@ -872,7 +872,7 @@ mod tests {
     #[test]
     fn blocks_read_in_place_give_the_bits_of_im2col() {
         if !direct_operands() {
-            eprintln!("no AMX tiles: the in-place path does not run here");
+            eprintln!("no AVX-512 BF16: the in-place path does not run here");
             return;
         }
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
