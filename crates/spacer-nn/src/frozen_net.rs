@@ -469,30 +469,42 @@ impl FusedOp {
     /// of rows where the input is tall enough ([`run_lean`]), the same bits either way.
     fn forward_only(&self, x: &[f32], dims: [usize; 4]) -> Result<(Vec<f32>, [usize; 4])> {
         with_frozen_precision(self.precision, || {
-            run_lean(&self.net, Input::Borrowed(x), dims, STRIP_PIXELS)
+            run_lean(&self.net, Input::Borrowed(x), dims, STRIPS)
         })
     }
 }
 
 /// [`run`] without a tape, each run of steps before a halving of the resolution on strips of
-/// rows of about `strip_pixels` input pixels where it has a [`StripPlan`], the rest whole.
+/// rows sized by `strips` where it has a [`StripPlan`], the rest whole.
 fn run_lean(
     steps: &[Native],
     x: Input,
     dims: [usize; 4],
-    strip_pixels: usize,
+    strips: StripSize,
 ) -> Result<(Vec<f32>, [usize; 4])> {
     match StripPlan::of(steps) {
-        Some(plan) => run_striped(steps, plan, x, dims, strip_pixels),
+        Some(plan) => run_striped(steps, plan, x, dims, strips),
         None => run(steps, x, dims, None),
     }
 }
 
-/// Input pixels (rows times width) a strip of [`run_striped`] aims at: about 1 MiB of f32
-/// values per channel of the widest full-resolution activation, so that a 64-channel
-/// activation of a strip is 64 MiB instead of 256 MiB for a whole 1,024 px image, while the
-/// halo rows that the strips compute twice stay a few percent of the prefix's work.
-const STRIP_PIXELS: usize = 1 << 18;
+/// How tall the strips of [`run_striped`] are: about `pixels` input pixels (rows times
+/// width), and at least `rows_per_halo` output rows per row of the prefix's halo, so that the
+/// rows a strip computes twice stay a bounded share of the prefix's work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct StripSize {
+    pixels: usize,
+    rows_per_halo: usize,
+}
+
+/// The strips of a forward without a tape: about half a MiB of f32 values per channel of the
+/// widest full-resolution activation (a 64-channel activation of a strip is 32 MiB, against
+/// 256 MiB for a whole 1,024 px image), and at least 16 output rows per halo row, so that the
+/// rows computed twice are at most about 1/16 of a prefix's work.
+const STRIPS: StripSize = StripSize {
+    pixels: 1 << 17,
+    rows_per_halo: 16,
+};
 
 /// How the steps of a network before its first halving of the resolution can run on
 /// horizontal strips of their input (the rest of the network may have a plan of its own):
@@ -547,9 +559,12 @@ impl StripPlan {
         })
     }
 
-    /// Output rows per strip of about `strip_pixels` input pixels `width` wide (at least one).
-    fn out_rows(&self, width: usize, strip_pixels: usize) -> usize {
-        (strip_pixels / width.max(1) / 2).max(1)
+    /// Output rows per strip of about `strips.pixels` input pixels `width` wide, at least
+    /// `strips.rows_per_halo` per halo row and at least one.
+    fn out_rows(&self, width: usize, strips: StripSize) -> usize {
+        (strips.pixels / width.max(1) / 2)
+            .max(strips.rows_per_halo * self.halo)
+            .max(1)
     }
 
     /// The prefix's output side for an input side `n`.
@@ -558,8 +573,8 @@ impl StripPlan {
     }
 }
 
-/// [`run`] without a tape, with the prefix of `plan` run on strips of about `strip_pixels`
-/// input pixels (whole rows) at a time, and the rest of the steps on the whole of the prefix's
+/// [`run`] without a tape, with the prefix of `plan` run on strips of whole rows sized by
+/// `strips`, and the rest of the steps on the whole of the prefix's
 /// output through [`run_lean`] (so a next prefix runs on strips too, of its own rows). An
 /// input whose prefix output fits in one strip runs whole.
 ///
@@ -573,11 +588,11 @@ fn run_striped(
     plan: StripPlan,
     x: Input,
     dims: [usize; 4],
-    strip_pixels: usize,
+    strips: StripSize,
 ) -> Result<(Vec<f32>, [usize; 4])> {
     let [n, h, w, c] = dims;
     let (h_out, w_out) = (plan.out_side(h), plan.out_side(w));
-    let out_rows = plan.out_rows(w, strip_pixels);
+    let out_rows = plan.out_rows(w, strips);
     if h_out <= out_rows || h < plan.k {
         return run(steps, x, dims, None);
     }
@@ -613,7 +628,7 @@ fn run_striped(
         &steps[plan.len..],
         Input::Owned(out),
         [n, h_out, w_out, c_out],
-        strip_pixels,
+        strips,
     )
 }
 
@@ -897,6 +912,10 @@ mod tests {
         // convolution is the fourth step. At half resolution a second prefix, a block and the
         // next stride-2 convolution, runs on strips of its own.
         assert_eq!((plan.len, plan.halo, plan.k, plan.pad), (4, 4, 3, 1));
+        // A wide image's strips keep 16 output rows per halo row; a narrow one's follow the
+        // pixel budget.
+        assert_eq!(plan.out_rows(1 << 20, STRIPS), 16 * plan.halo);
+        assert_eq!(plan.out_rows(256, STRIPS), 256);
         let second = StripPlan::of(&native[plan.len..]).expect("a second strip plan");
         assert_eq!((second.len, second.halo), (3, 3));
         assert_eq!(StripPlan::of(&native[plan.len + second.len..]), None);
@@ -917,9 +936,12 @@ mod tests {
                     with_frozen_precision(p, || {
                         let whole = run(&native, Input::Borrowed(&xs), dims, None).expect("run");
                         for out_rows in [1, 2, 5, 7, plan.out_side(h) - 1] {
-                            let pixels = 2 * out_rows * w;
-                            assert_eq!(plan.out_rows(w, pixels), out_rows);
-                            let striped = run_lean(&native, Input::Borrowed(&xs), dims, pixels)
+                            let strips = StripSize {
+                                pixels: 2 * out_rows * w,
+                                rows_per_halo: 0,
+                            };
+                            assert_eq!(plan.out_rows(w, strips), out_rows);
+                            let striped = run_lean(&native, Input::Borrowed(&xs), dims, strips)
                                 .expect("striped");
                             assert_eq!(striped.1, whole.1, "{h}x{w} {p:?} {out_rows}: shape");
                             assert!(
