@@ -426,9 +426,10 @@ fn tiled_encoding_is_whole_below_the_threshold_and_close_above_it() {
 fn a_wide_image_encoded_on_strips_of_rows_gives_the_bits_of_the_whole_forward() {
     let weights = VaeWeights::from_dir(&vae_dir(), TaesdVariant::Taef2).expect("weights");
     let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load");
-    // 1,152 px wide: the full-resolution steps run on strips of 113 rows of their output, so
-    // a 480 px tall image is three strips, the last one partial. (The half-resolution steps
-    // would need more than a megapixel to run on strips; `nn::frozen_net`'s tests cover them.)
+    // 1,152 px wide: the full-resolution steps run on strips of 64 rows of their output (16
+    // per row of their 4-row radius), so a 480 px tall image is four strips, the last one
+    // partial. (The half-resolution steps run whole: their 120 rows are fewer than a strip's
+    // 144; `nn::frozen_net`'s tests cover strips there.)
     let photo = load_photo(&textures_dir().join("test/paving_stones_02.jpg"), 1152);
     let x = photo.narrow(1, 300, 480).expect("a band of rows");
     let precisions: &[spacer_nn::FrozenPrecision] = if spacer_nn::bf16_supported() {
