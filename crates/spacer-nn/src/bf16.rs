@@ -409,17 +409,22 @@ pub(super) unsafe fn gemm_bf16_direct(
                 Some((at, stride)) => {
                     // Each 8-row group's chunk of 16 pairs: in place (the rows of its 32-row
                     // block from the group's first, `stride / 4` words apart) or from `a`.
+                    // (`at` is asked once per block and chunk.)
                     let chunks = pairs / PAIR_PAD;
-                    let mut rows_at = Vec::with_capacity(rows_pad / MR * chunks);
-                    for r in (0..rows_pad).step_by(MR) {
-                        let r0 = r - r % ROW_PAD;
+                    let groups = ROW_PAD / MR;
+                    let mut rows_at = vec![(std::ptr::null(), 0); rows_pad / MR * chunks];
+                    for r0 in (0..rows_pad).step_by(ROW_PAD) {
                         for q in 0..chunks {
-                            rows_at.push(match at(r0, q) {
-                                // SAFETY: the block's 32 rows are readable (the caller's
-                                // contract), and `r - r0 + MR <= 32` of them are read here.
-                                Some(p) => (p.add((r - r0) * (stride / 4)), stride / 4),
-                                None => (a[r * pairs + PAIR_PAD * q..].as_ptr(), pairs),
-                            });
+                            let block = at(r0, q);
+                            for m in 0..groups {
+                                let r = r0 + m * MR;
+                                rows_at[(r / MR) * chunks + q] = match block {
+                                    // SAFETY: the block's 32 rows are readable (the caller's
+                                    // contract), and rows `r - r0 ..+ MR` of them are read.
+                                    Some(p) => (p.add((r - r0) * (stride / 4)), stride / 4),
+                                    None => (a[r * pairs + PAIR_PAD * q..].as_ptr(), pairs),
+                                };
+                            }
                         }
                     }
                     avx512::panels_at(&rows_at, chunks, rows_pad, b, c)
