@@ -1,9 +1,13 @@
 //! `cargo xtask train`: train the paper's SPACER network on a synthetic set (`cargo xtask score`
 //! scores a checkpoint).
 
+use std::cell::RefCell;
+use std::collections::hash_map::{Entry, HashMap};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use image::RgbImage;
+use spacer_model::SpacerPrepared;
 
 /// Arguments of this task.
 #[derive(clap::Args)]
@@ -147,8 +151,19 @@ fn real_validation(
 ) -> anyhow::Result<spacer_train::Validation> {
     let spacer = spacer_model::Spacer::load(dir, weights)
         .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
+    // Each image is encoded once for all its cases (its own orderings and the random ones):
+    // a prepared image gives the bits of `Spacer::costmap`. The images live in `selection`,
+    // so their addresses name them for the length of the scoring.
+    let prepared = RefCell::new(HashMap::<*const RgbImage, SpacerPrepared>::new());
     let s = selection.score(&|image, _latents, context| {
-        spacer.costmap(image, context).map(|c| c.into_costs())
+        let mut prepared = prepared.borrow_mut();
+        let entry = match prepared.entry(std::ptr::from_ref(image)) {
+            Entry::Occupied(e) => e.into_mut(),
+            Entry::Vacant(e) => e.insert(spacer.prepare(image)?),
+        };
+        spacer
+            .costmap_prepared(image, entry, context)
+            .map(|c| c.into_costs())
     })?;
     let metrics = crate::train_anchor::selection_metrics(&s, reference);
     println!(
