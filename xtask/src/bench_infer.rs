@@ -396,6 +396,7 @@ fn precision_name(p: spacer_nn::FrozenPrecision) -> &'static str {
     match p {
         spacer_nn::FrozenPrecision::F32 => "f32",
         spacer_nn::FrozenPrecision::Bf16 => "bf16",
+        spacer_nn::FrozenPrecision::Int8 => "int8",
     }
 }
 

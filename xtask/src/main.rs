@@ -4,6 +4,7 @@
 mod bench;
 mod bench_infer;
 mod bench_train_step;
+mod calibrate_int8;
 mod demo;
 mod eval;
 mod fetch_weights;
@@ -40,6 +41,8 @@ enum Task {
     Plan(plan::Args),
     /// Benchmarks that print tables (synthesis, planning, training step against PyTorch).
     Bench(bench::Args),
+    /// Measure the frozen encoder's input ranges on the training textures for its int8 forward.
+    CalibrateInt8(calibrate_int8::Args),
     /// Resolve the frozen autoencoder weights (flag, env, cache, then download) and verify them.
     FetchWeights(fetch_weights::Args),
     /// The README's main job: costmap and planned path for the shipped example.
@@ -75,6 +78,7 @@ fn run() -> anyhow::Result<()> {
         Task::Eval(args) => eval::run(args),
         Task::Plan(args) => plan::run(args),
         Task::Bench(args) => bench::run(args),
+        Task::CalibrateInt8(args) => calibrate_int8::run(args),
         Task::FetchWeights(args) => fetch_weights::run(args),
         Task::Demo(args) => demo::run(args),
     }

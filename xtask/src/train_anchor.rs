@@ -87,6 +87,11 @@ pub(crate) struct Args {
     /// Only score this anchored checkpoint (on `--val-dir` and `--synth-val`); trains nothing.
     #[arg(long)]
     score_only: Option<PathBuf>,
+    /// With `--score-only`: the precision of the frozen encoder while scoring, as `spacer
+    /// --precision` takes it (without it: f32, or bf16 with `SPACER_FROZEN_BF16=1`, as in
+    /// training).
+    #[arg(long, value_enum, requires = "score_only")]
+    precision: Option<spacer_cli::PrecisionChoice>,
     /// What the checkpoint is chosen by: `mean` (the mean MAE over the sets, which chose the
     /// shipped checkpoint) or `worst-ratio` (the largest ratio to nearest patch over the sets and
     /// both kinds of ordering).
@@ -226,6 +231,10 @@ pub(crate) fn run(args: Args) -> anyhow::Result<()> {
         .context("resolving the taef2 autoencoder weights")?;
     let vae = spacer_model::load_taef2(&weights).context("loading the taef2 autoencoder")?;
     let bt = BradleyTerry::default();
+    if let Some(precision) = args.precision {
+        let p = spacer_cli::PrecisionFlag { precision }.apply();
+        tracing::info!(?p, "frozen layers' precision");
+    }
 
     let started = std::time::Instant::now();
     let selection = SelectionData::load(&val_dir, &vae, &SelectionConfig::default())

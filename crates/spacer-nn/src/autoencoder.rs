@@ -242,6 +242,49 @@ fn build_decoder(vb: VarBuilder, variant: TaesdVariant) -> candle_core::Result<H
     s.finish("decoder")
 }
 
+/// The taef2 encoder's int8 input ranges as shipped (`cargo xtask calibrate-int8` writes the
+/// file; `docs/KERNELS.md`, "int8 at inference").
+const TAEF2_INT8_RANGES: &str = include_str!("taef2_int8_ranges.json");
+
+/// The input ranges of an encoder's convolutions for its int8 forward, and what they were
+/// measured on.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Int8Ranges {
+    /// Format version (1).
+    pub version: u32,
+    /// The sha256 of the encoder file the ranges belong to.
+    pub encoder_sha256: String,
+    /// The images the ranges were measured on.
+    pub measured_on: String,
+    /// How much each measured range was widened (`1.0`: as measured).
+    pub margin: f32,
+    /// `(least, greatest)` input value of each convolution, in the order they run.
+    pub ranges: Vec<(f32, f32)>,
+}
+
+impl Int8Ranges {
+    /// The built-in ranges, where `weights` holds the known taef2 encoder (its checksum is
+    /// verified when the weights are found); `None` for any other encoder.
+    fn built_in(weights: &VaeWeights, variant: TaesdVariant) -> Option<Self> {
+        if variant != TaesdVariant::Taef2 {
+            return None;
+        }
+        let known = weights
+            .encoder()
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(crate::weights::known_sha256)?;
+        let table: Self = match serde_json::from_str(TAEF2_INT8_RANGES) {
+            Ok(t) => t,
+            Err(e) => {
+                tracing::warn!("the built-in int8 ranges do not parse ({e}); int8 is off");
+                return None;
+            }
+        };
+        (table.encoder_sha256 == known).then_some(table)
+    }
+}
+
 /// A frozen TAESD-family autoencoder on NHWC `f32` tensors.
 #[derive(Debug, Clone)]
 pub struct TinyAutoencoder {
@@ -258,7 +301,7 @@ impl TinyAutoencoder {
         let dec = load_tensors(weights.decoder(), device)?;
         let enc_vb = VarBuilder::from_tensors(enc, DType::F32, device);
         let dec_vb = VarBuilder::from_tensors(dec, DType::F32, device);
-        Self::new(enc_vb, dec_vb, variant).map_err(|source| Error::WeightsLoad {
+        let vae = Self::new(enc_vb, dec_vb, variant).map_err(|source| Error::WeightsLoad {
             path: weights
                 .encoder()
                 .parent()
@@ -269,6 +312,40 @@ impl TinyAutoencoder {
                 variant
             ),
             source: Box::new(source),
+        })?;
+        match Int8Ranges::built_in(weights, variant) {
+            Some(r) => vae
+                .with_int8_encoder(&r.ranges)
+                .map_err(|source| Error::WeightsLoad {
+                    path: weights.encoder().to_path_buf(),
+                    reason: "the built-in int8 input ranges do not fit the encoder".into(),
+                    source: Box::new(source),
+                }),
+            None => Ok(vae),
+        }
+    }
+
+    /// This autoencoder with the encoder's convolutions given int8 forwards for the input
+    /// `ranges` (one per convolution, in the order they run: [`Self::encoder_input_ranges`]),
+    /// used where the thread asks for [`crate::FrozenPrecision::Int8`] and the CPU has AVX-512
+    /// VNNI. [`Self::load`] does this with the built-in ranges when the encoder file is the
+    /// known taef2 one.
+    pub fn with_int8_encoder(&self, ranges: &[(f32, f32)]) -> candle_core::Result<Self> {
+        let mut out = self.clone();
+        out.encoder.net = self.encoder.net.with_int8_inputs(ranges)?;
+        Ok(out)
+    }
+
+    /// The least and greatest input value of each of the encoder's convolutions over the f32
+    /// encodings of `images` (each as [`Self::encode`] takes it), in the order they run: the
+    /// calibration [`Self::with_int8_encoder`] takes. No other encoding may run in the process
+    /// meanwhile.
+    pub fn encoder_input_ranges(&self, images: &[Tensor]) -> candle_core::Result<Vec<(f32, f32)>> {
+        self.encoder.net.conv_input_ranges(|| {
+            for im in images {
+                self.encode(im)?;
+            }
+            Ok(())
         })
     }
 

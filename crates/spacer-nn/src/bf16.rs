@@ -31,11 +31,16 @@ pub enum FrozenPrecision {
     F32,
     /// bf16 products with f32 accumulation on CPUs with AVX-512 BF16; f32 elsewhere.
     Bf16,
+    /// int8 products (exact 32-bit sums, `crate::int8`) for the convolutions that have an
+    /// input range and a depth that is a multiple of four, on CPUs with AVX-512 VNNI; every
+    /// other frozen convolution as [`Self::Bf16`].
+    Int8,
 }
 
 const UNSET: u8 = 0;
 const F32: u8 = 1;
 const BF16: u8 = 2;
+const INT8: u8 = 3;
 
 static PRECISION: AtomicU8 = AtomicU8::new(UNSET);
 
@@ -51,6 +56,7 @@ fn code(p: FrozenPrecision) -> u8 {
     match p {
         FrozenPrecision::F32 => F32,
         FrozenPrecision::Bf16 => BF16,
+        FrozenPrecision::Int8 => INT8,
     }
 }
 
@@ -61,6 +67,7 @@ pub fn frozen_precision() -> FrozenPrecision {
     let from = |c: u8| match c {
         F32 => Some(FrozenPrecision::F32),
         BF16 => Some(FrozenPrecision::Bf16),
+        INT8 => Some(FrozenPrecision::Int8),
         _ => None,
     };
     if let Some(p) = from(OVERRIDE.with(Cell::get)) {
@@ -76,10 +83,12 @@ pub fn frozen_precision() -> FrozenPrecision {
 }
 
 /// The precision inference runs the frozen layers in: `choice` when given, else
-/// `SPACER_FROZEN_BF16` (`1`: bf16, `0`: f32), else bf16 where the CPU has the AVX-512 BF16 dot
-/// product (the taef2 encoder runs about 4x faster, and the costmaps move by well under the
-/// evaluation's resolution: `docs/KERNELS.md`, "bf16 at inference"), else f32. Training does not
-/// use this: its config's `frozen_precision` (default f32) decides.
+/// `SPACER_FROZEN_BF16` (`1`: bf16, `0`: f32), else int8 where the CPU has AVX-512 VNNI (the
+/// encoder's convolutions in int8, about 1.4x faster than bf16 for the whole costmap, with the
+/// validation costmaps within 0.0005 MAE: `docs/KERNELS.md`, "int8 at inference"), else bf16
+/// where it has the AVX-512 BF16 dot product (the taef2 encoder about 4x faster than f32, and
+/// the costmaps move by well under the evaluation's resolution: "bf16 at inference"), else
+/// f32. Training does not use this: its config's `frozen_precision` (default f32) decides.
 pub fn inference_precision(choice: Option<FrozenPrecision>) -> FrozenPrecision {
     if let Some(p) = choice {
         return p;
@@ -87,6 +96,7 @@ pub fn inference_precision(choice: Option<FrozenPrecision>) -> FrozenPrecision {
     match std::env::var(FROZEN_BF16_ENV).as_deref() {
         Ok("1") => FrozenPrecision::Bf16,
         Ok("0") => FrozenPrecision::F32,
+        _ if crate::int8::int8_supported() => FrozenPrecision::Int8,
         _ if bf16_supported() => FrozenPrecision::Bf16,
         _ => FrozenPrecision::F32,
     }

@@ -19,6 +19,7 @@ use crate::bf16::{
     PackedBf16,
 };
 use crate::cpu::{gemm, storage_slice, tensor, to_vec, with_slice, Mat};
+use crate::int8::{gemm_i8, int8_supported, padded_rows, InputQuant, PackedI8};
 
 /// Output pixels per tile: keeps a 3x3x64 column tile (256 x 576 floats, 590 kB) in L2.
 const TILE: usize = 256;
@@ -26,6 +27,8 @@ const TILE: usize = 256;
 thread_local! {
     /// Per-thread im2col tile buffer, reused across tiles and calls.
     static COLS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// Per-thread im2col tile of quantised inputs (the int8 path).
+    static COLS_U8: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Runs `f` on this thread's column buffer, at least `len` long. `f` must not re-enter rayon
@@ -582,12 +585,15 @@ pub(super) fn weight_matrix(weight_oihw: &Tensor) -> Result<Tensor> {
 }
 
 /// The constant data of a frozen convolution.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 struct FrozenData {
     wk: Vec<f32>,
     w_flip: Vec<f32>,
     /// `wk` and `w_flip` packed for bf16 products, on CPUs that have them.
     bf16: Option<(PackedBf16, PackedBf16)>,
+    /// The int8 forward, once an input range was given ([`FrozenConv::with_input_range`]) on a
+    /// CPU that has the products.
+    int8: Option<Int8Form>,
     bias: Option<Vec<f32>>,
     c_in: usize,
     c_out: usize,
@@ -622,6 +628,7 @@ impl FrozenConv {
             wk,
             w_flip,
             bf16,
+            int8: None,
             bias,
             c_in,
             c_out,
@@ -644,12 +651,218 @@ impl FrozenConv {
         Ok(g)
     }
 
-    /// The packed bf16 matrices when this thread asks for bf16 and the CPU has it.
+    /// The packed bf16 matrices when this thread asks for bf16 (or for int8, where this
+    /// convolution has no int8 form) and the CPU has them.
     fn bf16(&self) -> Option<&(PackedBf16, PackedBf16)> {
         match frozen_precision() {
             FrozenPrecision::Bf16 => self.0.bf16.as_ref(),
-            FrozenPrecision::F32 => None,
+            FrozenPrecision::Int8 if self.0.int8.is_none() => self.0.bf16.as_ref(),
+            FrozenPrecision::Int8 | FrozenPrecision::F32 => None,
         }
+    }
+
+    /// The int8 form when this thread asks for int8 and the convolution has one.
+    fn int8(&self) -> Option<&Int8Form> {
+        match frozen_precision() {
+            FrozenPrecision::Int8 => self.0.int8.as_ref(),
+            FrozenPrecision::Bf16 | FrozenPrecision::F32 => None,
+        }
+    }
+
+    /// The quantisation of this convolution's input, when this thread runs it in int8.
+    pub(super) fn int8_input(&self) -> Option<InputQuant> {
+        self.int8().map(|f| f.quant)
+    }
+
+    /// The int8 forward of an input already quantised with [`Self::int8_input`] (`q`, the
+    /// NHWC levels of shape `x_dims`), its output quantised with `out` when given (see
+    /// [`Int8Out`]). An error where this thread does not run the convolution in int8.
+    pub(super) fn forward_int8_slice(
+        &self,
+        q: &[u8],
+        x_dims: &[usize],
+        act: ConvOutput,
+        out: Option<InputQuant>,
+    ) -> Result<(Int8Out, [usize; 4])> {
+        let g = self.geom(x_dims)?;
+        let Some(f) = self.int8() else {
+            candle_core::bail!("conv2d: quantised input reached a convolution that is not int8")
+        };
+        if q.len() != g.n * g.h * g.w * g.c_in {
+            candle_core::bail!(
+                "conv2d: {} levels for an input of shape {x_dims:?}",
+                q.len()
+            )
+        }
+        let y = forward_int8(q, &g, f, self.0.bias.as_deref(), act, out);
+        Ok((y, g.out_dims()))
+    }
+
+    /// This convolution with an int8 forward for inputs in `[lo, hi]` (values outside are
+    /// clamped to it), used when the thread asks for [`FrozenPrecision::Int8`]; itself where
+    /// the CPU has no int8 products. An error unless `lo <= 0 <= hi` and `lo < hi`.
+    pub(super) fn with_input_range(&self, lo: f32, hi: f32) -> Result<Self> {
+        let Some(quant) = InputQuant::new(lo, hi) else {
+            candle_core::bail!(
+                "conv2d: an int8 input range must hold zero and be finite, got [{lo}, {hi}]"
+            )
+        };
+        if !int8_supported() {
+            return Ok(self.clone());
+        }
+        let d = &self.0;
+        let packed = PackedI8::new(&d.wk, d.k * d.k * d.c_in, d.c_out);
+        let mut data = FrozenData::clone(d);
+        data.int8 = Some(Int8Form { quant, packed });
+        Ok(Self(Arc::new(data)))
+    }
+}
+
+/// A frozen convolution's int8 forward: how its input is quantised and its packed weights.
+#[derive(Debug, Clone)]
+struct Int8Form {
+    quant: InputQuant,
+    packed: PackedI8,
+}
+
+/// An int8 convolution's output: f32, or quantised as it is written with the range of the
+/// int8 convolution that reads it next (the levels that one would compute from the f32 values).
+pub(super) enum Int8Out {
+    F32(Vec<f32>),
+    Levels(Vec<u8>),
+}
+
+/// The int8 forward of an input already quantised (`q`, the levels of `f.quant`): each tile's
+/// im2col rows copied as bytes (the zero point for padding), the exact integer product, and
+/// each output row written once as `act(s t_c (sum - z sum_c) + bias)` ([`crate::int8`]), as
+/// f32 or, with `out`, quantised with it.
+fn forward_int8(
+    q: &[u8],
+    g: &ConvGeom,
+    f: &Int8Form,
+    bias: Option<&[f32]>,
+    act: ConvOutput,
+    out: Option<InputQuant>,
+) -> Int8Out {
+    let (co, rb, zero) = (g.c_out, f.packed.row_bytes(), f.quant.zero());
+    assert_eq!(
+        f.packed.depth(),
+        g.kc(),
+        "int8 conv: packed weights for another geometry"
+    );
+    let scale: Vec<f32> = f
+        .packed
+        .scales()
+        .iter()
+        .map(|t| t * f.quant.scale())
+        .collect();
+    let offset: Vec<i32> = f
+        .packed
+        .sums()
+        .iter()
+        .map(|s| i32::from(zero) * s)
+        .collect();
+    let row = Int8Row {
+        scale: &scale,
+        offset: &offset,
+        bias,
+        act,
+    };
+    // One tile: its im2col rows, the product, each row written by `put(row, sums)`.
+    let tile = |t: usize, rows: usize, put: &mut dyn FnMut(usize, &[i32])| {
+        let p0 = t * TILE;
+        let need = padded_rows(rows) * rb;
+        COLS_U8.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            if buf.len() < need {
+                buf.resize(need, 0);
+            }
+            let a = &mut buf[..need];
+            fill_cols(q, g, p0, rows, rb, zero, a);
+            a[rows * rb..].fill(zero);
+            gemm_i8(rows, a, &f.packed, |r, sums| put(r, sums));
+        });
+    };
+    let len = g.pixels() * co;
+    if let Some(next) = out {
+        let mut levels = vec![0u8; len];
+        levels
+            .par_chunks_mut(TILE * co)
+            .enumerate()
+            .for_each(|(t, o)| {
+                let rows = o.len() / co;
+                let mut v: Vec<f32> = Vec::with_capacity(rows * co);
+                tile(t, rows, &mut |r, sums| {
+                    row.store(&mut v.spare_capacity_mut()[r * co..(r + 1) * co], sums)
+                });
+                // SAFETY: `tile` handed every one of the `rows` rows to the closure above,
+                // which wrote all `co` values of each.
+                unsafe { v.set_len(rows * co) };
+                next.quantize_into(&v, o);
+            });
+        return Int8Out::Levels(levels);
+    }
+    let mut y: Vec<f32> = Vec::with_capacity(len);
+    y.spare_capacity_mut()[..len]
+        .par_chunks_mut(TILE * co)
+        .enumerate()
+        .for_each(|(t, o)| {
+            tile(t, o.len() / co, &mut |r, sums| {
+                row.store(&mut o[r * co..(r + 1) * co], sums)
+            });
+        });
+    // SAFETY: the tiles cover the first `len` values, and `tile` hands every one of a tile's
+    // rows to the closure above, which writes all `co` values of each.
+    unsafe { y.set_len(len) };
+    Int8Out::F32(y)
+}
+
+/// How [`forward_int8`] turns one row of integer sums into outputs.
+struct Int8Row<'a> {
+    /// `s t_c` of each column.
+    scale: &'a [f32],
+    /// `z sum_c` of each column.
+    offset: &'a [i32],
+    bias: Option<&'a [f32]>,
+    act: ConvOutput,
+}
+
+impl Int8Row<'_> {
+    /// Writes `act(scale (sum - offset) + bias)` of each column. Compiled for AVX-512 where
+    /// the CPU has it.
+    fn store(&self, dst: &mut [MaybeUninit<f32>], sums: &[i32]) {
+        #[inline(always)]
+        fn body(r: &Int8Row, dst: &mut [MaybeUninit<f32>], sums: &[i32]) {
+            let values = sums
+                .iter()
+                .zip(r.offset)
+                .zip(r.scale)
+                .map(|((s, o), t)| (s - o) as f32 * t);
+            match r.bias {
+                Some(b) => {
+                    for ((d, v), b) in dst.iter_mut().zip(values).zip(b) {
+                        d.write(r.act.apply(v + b));
+                    }
+                }
+                None => {
+                    for (d, v) in dst.iter_mut().zip(values) {
+                        d.write(r.act.apply(v));
+                    }
+                }
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        fn wide(r: &Int8Row, dst: &mut [MaybeUninit<f32>], sums: &[i32]) {
+            body(r, dst, sums)
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F (checked just above).
+            unsafe { wide(self, dst, sums) };
+            return;
+        }
+        body(self, dst, sums)
     }
 }
 
@@ -671,6 +884,13 @@ impl FrozenConv {
         act: ConvOutput,
     ) -> Result<(Vec<f32>, [usize; 4])> {
         let g = self.geom(x_dims)?;
+        if let Some(f) = self.int8() {
+            let levels = f.quant.quantize(x);
+            return match forward_int8(&levels, &g, f, self.0.bias.as_deref(), act, None) {
+                Int8Out::F32(y) => Ok((y, g.out_dims())),
+                Int8Out::Levels(_) => unreachable!("an f32 output was asked for"),
+            };
+        }
         let wk = match self.bf16() {
             Some((packed, _)) => Weights::Bf16(packed),
             None => Weights::F32(&self.0.wk),
@@ -679,6 +899,11 @@ impl FrozenConv {
             forward_with(x, &g, wk, self.0.bias.as_deref(), act),
             g.out_dims(),
         ))
+    }
+
+    /// An identity of this convolution's constants, the same for every clone of it.
+    pub(super) fn id(&self) -> usize {
+        Arc::as_ptr(&self.0) as usize
     }
 
     /// The kernel side, stride and zero padding.

@@ -14,6 +14,8 @@
 //! On the stock backend, or when a convolution has no frozen fast kernel, the same steps run as
 //! ordinary candle ops one by one.
 
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Module, Result, Shape, Tensor};
@@ -23,7 +25,7 @@ use crate::backend::{ops_backend, OpsBackend};
 use crate::bf16::{
     as_halves, frozen_precision, round_to_words, with_frozen_precision, FrozenPrecision,
 };
-use crate::conv::{Bf16Out, ConvOutput, FrozenConv};
+use crate::conv::{Bf16Out, ConvOutput, FrozenConv, Int8Out};
 use crate::cpu::{storage_slice, tensor, with_slice};
 use crate::layers::{relu, upsample_nearest2x, Conv2d, GroupNorm};
 use crate::norm::GroupNormOp;
@@ -134,6 +136,76 @@ impl FrozenNet {
         self.native.is_some()
     }
 
+    /// The number of convolutions, in the order [`Self::with_int8_inputs`] and
+    /// [`Self::conv_input_ranges`] count them (the order they run in).
+    pub fn conv_count(&self) -> usize {
+        fn count(steps: &[FrozenStep]) -> usize {
+            steps
+                .iter()
+                .map(|s| match s {
+                    FrozenStep::Conv(_) => 1,
+                    FrozenStep::Residual(body) => count(body),
+                    _ => 0,
+                })
+                .sum()
+        }
+        count(&self.steps)
+    }
+
+    /// The least and greatest value each convolution's input takes while `run` runs (its
+    /// frozen forwards in f32), in the order the convolutions run: the ranges
+    /// [`Self::with_int8_inputs`] quantises with. Counts only the fused forward (the fast
+    /// backend and a frozen kernel for every convolution). While it runs, no other fused
+    /// forward may run in the process (their inputs would be counted too).
+    pub fn conv_input_ranges(&self, run: impl FnOnce() -> Result<()>) -> Result<Vec<(f32, f32)>> {
+        let Some(native) = self
+            .native
+            .as_deref()
+            .filter(|_| ops_backend() == OpsBackend::Fast)
+        else {
+            candle_core::bail!(
+                "frozen net: input ranges are measured on the fused forward (the fast backend)"
+            )
+        };
+        {
+            let _recording = Recording::start();
+            with_frozen_precision(FrozenPrecision::F32, run)?;
+        }
+        let seen = RANGES
+            .lock()
+            .map_err(|_| shape_error("the range record was poisoned"))?;
+        let mut out = Vec::new();
+        walk_convs(native, &mut |c| {
+            let range = seen.as_ref().and_then(|m| m.get(&c.id()).copied());
+            out.push(range.unwrap_or((0.0, 0.0)));
+        });
+        Ok(out)
+    }
+
+    /// This network with every convolution given an int8 forward for inputs in its range of
+    /// `ranges` (one per convolution, in the order they run; see [`Self::conv_input_ranges`]),
+    /// used where the thread asks for [`FrozenPrecision::Int8`] and the CPU has the products.
+    /// A range that does not hold zero is widened to it. An error if the count is wrong or a
+    /// range is not finite.
+    pub fn with_int8_inputs(&self, ranges: &[(f32, f32)]) -> Result<Self> {
+        if ranges.len() != self.conv_count() {
+            candle_core::bail!(
+                "frozen net: {} int8 input ranges for {} convolutions",
+                ranges.len(),
+                self.conv_count()
+            )
+        }
+        let Some(native) = &self.native else {
+            return Ok(self.clone());
+        };
+        let mut next = ranges.iter();
+        let native = int8_convs(native, &mut next)?;
+        Ok(Self {
+            steps: self.steps.clone(),
+            native: Some(Arc::from(native)),
+        })
+    }
+
     /// The steps one by one as candle ops, whatever the backend (the reference the fused op is
     /// tested against).
     pub fn forward_layered(&self, xs: &Tensor) -> Result<Tensor> {
@@ -156,6 +228,87 @@ impl Module for FrozenNet {
                 })
             }
             _ => self.forward_layered(xs),
+        }
+    }
+}
+
+/// Calls `f` on every convolution of `steps`, in the order they run.
+fn walk_convs(steps: &[Native], f: &mut dyn FnMut(&FrozenConv)) {
+    for s in steps {
+        match s {
+            Native::Conv(c) => f(c),
+            Native::Residual(body) => walk_convs(body, f),
+            _ => {}
+        }
+    }
+}
+
+/// `steps` with each convolution given the int8 form of the next range of `ranges`.
+fn int8_convs<'a>(
+    steps: &[Native],
+    ranges: &mut impl Iterator<Item = &'a (f32, f32)>,
+) -> Result<Vec<Native>> {
+    steps
+        .iter()
+        .map(|s| {
+            Ok(match s {
+                Native::Conv(c) => {
+                    let &(lo, hi) = ranges
+                        .next()
+                        .ok_or_else(|| shape_error("too few int8 input ranges"))?;
+                    Native::Conv(c.with_input_range(lo.min(0.0), hi.max(0.0))?)
+                }
+                Native::Relu => Native::Relu,
+                Native::SoftClamp3 => Native::SoftClamp3,
+                Native::Upsample2x => Native::Upsample2x,
+                Native::GroupNorm { op, gamma, beta } => Native::GroupNorm {
+                    op: *op,
+                    gamma: gamma.clone(),
+                    beta: beta.clone(),
+                },
+                Native::Residual(body) => Native::Residual(int8_convs(body, ranges)?),
+            })
+        })
+        .collect()
+}
+
+/// Whether convolutions record their input ranges ([`FrozenNet::conv_input_ranges`]).
+static RECORDING: AtomicBool = AtomicBool::new(false);
+/// The least and greatest input value of each convolution seen while recording, by its id.
+static RANGES: Mutex<Option<HashMap<usize, (f32, f32)>>> = Mutex::new(None);
+
+/// Records convolution inputs from its start to its drop, from an empty record.
+struct Recording;
+
+impl Recording {
+    fn start() -> Self {
+        if let Ok(mut r) = RANGES.lock() {
+            *r = Some(HashMap::new());
+        }
+        RECORDING.store(true, Ordering::SeqCst);
+        Self
+    }
+}
+
+impl Drop for Recording {
+    fn drop(&mut self) {
+        RECORDING.store(false, Ordering::SeqCst);
+    }
+}
+
+/// Widens the record of `c`'s input range by `x`.
+fn record_range(c: &FrozenConv, x: &[f32]) {
+    let (lo, hi) = x
+        .par_chunks(CHUNK)
+        .map(|ch| {
+            ch.iter()
+                .fold((0f32, 0f32), |(a, b), v| (a.min(*v), b.max(*v)))
+        })
+        .reduce(|| (0.0, 0.0), |(a, b), (c, d)| (a.min(c), b.max(d)));
+    if let Ok(mut r) = RANGES.lock() {
+        if let Some(map) = r.as_mut() {
+            let e = map.entry(c.id()).or_insert((0.0, 0.0));
+            *e = (e.0.min(lo), e.1.max(hi));
         }
     }
 }
@@ -251,7 +404,8 @@ fn shape_error(what: &str) -> candle_core::Error {
 /// - a ReLU right after a convolution or a residual is fused into it: the convolution writes its
 ///   output through the ReLU, the residual adds and clamps in one pass, and no mask is kept;
 /// - in bf16, a convolution whose output only a bf16 convolution reads writes it rounded to
-///   bf16 (half the memory, and no separate rounding pass).
+///   bf16 (half the memory, and no separate rounding pass); in int8, quantised for the int8
+///   convolution that reads it.
 ///
 /// The bits are those of the steps one by one.
 fn run(
@@ -265,9 +419,12 @@ fn run(
     // The last convolution's output, rounded to bf16 for the convolution that comes next (`cur`
     // is then empty).
     let mut rounded: Option<Vec<u32>> = None;
+    // The last convolution's output, quantised for the int8 convolution that comes next (`cur`
+    // is then empty).
+    let mut levels: Option<Vec<u8>> = None;
     let mut i = 0;
     while i < steps.len() {
-        if rounded.is_some() && !matches!(steps[i], Native::Conv(_)) {
+        if (rounded.is_some() || levels.is_some()) && !matches!(steps[i], Native::Conv(_)) {
             return Err(shape_error(
                 "a rounded activation reached a step that is not a convolution",
             ));
@@ -286,18 +443,12 @@ fn run(
                 } else {
                     ConvOutput::Plain
                 };
-                // Rounded where only a bf16 convolution reads the output: it would round it.
                 let next = steps.get(i + if fused { 2 } else { 1 });
-                let round_out = tape.is_none()
-                    && c.runs_bf16()
-                    && matches!(next, Some(Native::Conv(n)) if n.runs_bf16());
-                match conv_step(c, &cur, rounded.take(), &dims, act, round_out)? {
-                    (Bf16Out::F32(y), d) => (y, d),
-                    (Bf16Out::Rounded(w), d) => {
-                        rounded = Some(w);
-                        (Vec::new(), d)
-                    }
-                }
+                let hand_over = HandOver {
+                    rounded: &mut rounded,
+                    levels: &mut levels,
+                };
+                conv_in_run(c, next, tape.is_none(), &cur, hand_over, &dims, act)?
             }
             Native::Relu => {
                 let mut v = cur.into_owned();
@@ -356,10 +507,66 @@ fn run(
         dims = d;
         i += if fused { 2 } else { 1 };
     }
-    if rounded.is_some() {
+    if rounded.is_some() || levels.is_some() {
         return Err(shape_error("the network ends in a rounded activation"));
     }
     Ok((cur.into_owned(), dims))
+}
+
+/// What one convolution of [`run`] hands the next one instead of an f32 activation: rounded
+/// to bf16, or quantised for int8 (`cur` is then empty). Each takes what it is given and leaves
+/// what it writes.
+struct HandOver<'a> {
+    rounded: &'a mut Option<Vec<u32>>,
+    levels: &'a mut Option<Vec<u8>>,
+}
+
+/// The convolution step of [`run`], `next` the step that reads its output. Without a tape
+/// (`lean`), the output is rounded to bf16 where only a bf16 convolution reads it (it would
+/// round it), or quantised where only an int8 convolution reads it, with that one's range (the
+/// levels it would compute).
+fn conv_in_run(
+    c: &FrozenConv,
+    next: Option<&Native>,
+    lean: bool,
+    cur: &Input,
+    hand_over: HandOver,
+    dims: &[usize; 4],
+    act: ConvOutput,
+) -> Result<(Vec<f32>, [usize; 4])> {
+    let HandOver { rounded, levels } = hand_over;
+    if let Some(quant) = c.int8_input() {
+        let out = match next {
+            Some(Native::Conv(n)) if lean => n.int8_input(),
+            _ => None,
+        };
+        let q = match levels.take() {
+            Some(q) => q,
+            None => quant.quantize(cur.as_slice()),
+        };
+        return Ok(match c.forward_int8_slice(&q, dims, act, out)? {
+            (Int8Out::F32(y), d) => (y, d),
+            (Int8Out::Levels(l), d) => {
+                *levels = Some(l);
+                (Vec::new(), d)
+            }
+        });
+    }
+    if levels.is_some() {
+        return Err(shape_error(
+            "a quantised activation reached a convolution that is not int8",
+        ));
+    }
+    let round_out = lean && c.runs_bf16() && matches!(next, Some(Native::Conv(n)) if n.runs_bf16());
+    Ok(
+        match conv_step(c, cur, rounded.take(), dims, act, round_out)? {
+            (Bf16Out::F32(y), d) => (y, d),
+            (Bf16Out::Rounded(w), d) => {
+                *rounded = Some(w);
+                (Vec::new(), d)
+            }
+        },
+    )
 }
 
 /// One convolution of [`run`]: from the rounded output of the one before when there is one,
@@ -373,6 +580,9 @@ fn conv_step(
     round_out: bool,
 ) -> Result<(Bf16Out, [usize; 4])> {
     let len: usize = dims.iter().product();
+    if RECORDING.load(Ordering::Relaxed) && rounded.is_none() {
+        record_range(c, cur.as_slice());
+    }
     if let Some(w) = rounded {
         return c.forward_rounded_slice(&as_halves(&w)[..len], dims, act, round_out);
     }

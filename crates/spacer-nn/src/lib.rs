@@ -3,8 +3,8 @@
 //! All tensors are NHWC `(batch, height, width, channels)`, `f32`, on the CPU. Weights keep
 //! PyTorch's layout and names (`weight` OIHW, `bias`), so checkpoints load unchanged. Each
 //! layer has a stock-candle and a fast implementation behind one API ([`OpsBackend`]); the
-//! frozen autoencoder can run its convolutions in bf16 where the CPU has AMX or AVX-512 BF16
-//! ([`FrozenPrecision`]).
+//! frozen autoencoder can run its convolutions in bf16 where the CPU has AMX or AVX-512 BF16,
+//! and its encoder's in int8 where it has AVX-512 VNNI ([`FrozenPrecision`]).
 #![deny(missing_docs)]
 
 mod autoencoder;
@@ -14,6 +14,7 @@ mod conv;
 mod cpu;
 mod error;
 mod frozen_net;
+mod int8;
 mod layers;
 mod norm;
 mod pointwise;
@@ -21,7 +22,7 @@ mod stock;
 mod threads;
 mod weights;
 
-pub use autoencoder::{EncodeTiles, TinyAutoencoder, LATENT_SCALE};
+pub use autoencoder::{EncodeTiles, Int8Ranges, TinyAutoencoder, LATENT_SCALE};
 pub use backend::{ops_backend, set_ops_backend, with_ops_backend, OpsBackend, STOCK_OPS_ENV};
 pub use bf16::{
     bf16_supported, frozen_precision, inference_precision, set_frozen_precision,
@@ -29,6 +30,7 @@ pub use bf16::{
 };
 pub use error::{Error, Result};
 pub use frozen_net::{FrozenNet, FrozenStep};
+pub use int8::int8_supported;
 pub use layers::{relu, silu, upsample_nearest2x, Conv2d, Conv2dConfig, Grad, GroupNorm};
 pub use threads::{flush_to_zero_enabled, init_threads, set_flush_to_zero};
 pub use weights::{

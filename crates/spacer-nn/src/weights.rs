@@ -277,7 +277,7 @@ fn missing(dir: &Path, variant: TaesdVariant) -> Error {
     }
 }
 
-fn known_sha256(file_name: &str) -> Option<&'static str> {
+pub(crate) fn known_sha256(file_name: &str) -> Option<&'static str> {
     KNOWN_SHA256
         .iter()
         .find(|(n, _)| *n == file_name)

@@ -457,3 +457,47 @@ fn a_wide_image_encoded_on_strips_of_rows_gives_the_bits_of_the_whole_forward() 
         );
     }
 }
+
+#[test]
+fn the_int8_encoder_stays_close_to_f32_and_keeps_the_bits_of_whole_forwards_on_strips() {
+    if !spacer_nn::int8_supported() {
+        eprintln!("skipped: this CPU has no AVX-512 VNNI");
+        return;
+    }
+    let weights = VaeWeights::from_dir(&vae_dir(), TaesdVariant::Taef2).expect("weights");
+    let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load");
+    // A test photo (never calibrated on), 1,152 px wide so that the full-resolution steps run
+    // on strips.
+    let photo = load_photo(&textures_dir().join("test/paving_stones_02.jpg"), 1152);
+    let x = photo.narrow(1, 300, 480).expect("a band of rows");
+    let run = |p| spacer_nn::with_frozen_precision(p, || vae.encode(&x)).expect("encode");
+    let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().expect("flat").to_vec1().expect("v") };
+    let f32_latents = values(&run(spacer_nn::FrozenPrecision::F32));
+    let int8_latents = values(&run(spacer_nn::FrozenPrecision::Int8));
+    let n = f32_latents.len() as f32;
+    let spread = f32_latents.iter().map(|v| v.abs()).sum::<f32>() / n;
+    let mean = f32_latents
+        .iter()
+        .zip(&int8_latents)
+        .map(|(a, b)| (a - b).abs())
+        .sum::<f32>()
+        / n;
+    // With the built-in ranges int8 moves this photo's latents by about 9 % of their mean
+    // size (the costmaps on the validation sets by at most 0.0005 MAE: docs/KERNELS.md).
+    assert!(mean > 0.0, "the int8 forward did not run");
+    assert!(
+        mean < 0.12 * spread,
+        "int8 latents differ by {mean} on average (latents average {spread})"
+    );
+    // The integer products are exact, so strips give the whole forward's bits.
+    let var = candle_core::Var::from_tensor(&x).expect("var");
+    let whole = spacer_nn::with_frozen_precision(spacer_nn::FrozenPrecision::Int8, || {
+        vae.encode(var.as_tensor())
+    })
+    .expect("encode with a tape");
+    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+    assert!(
+        bits(&values(&whole)) == bits(&int8_latents),
+        "the strips changed the int8 latents"
+    );
+}
