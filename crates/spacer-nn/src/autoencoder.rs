@@ -338,8 +338,8 @@ impl TinyAutoencoder {
 
     /// The least and greatest input value of each of the encoder's convolutions over the f32
     /// encodings of `images` (each as [`Self::encode`] takes it), in the order they run: the
-    /// calibration [`Self::with_int8_encoder`] takes. No other encoding may run in the process
-    /// meanwhile.
+    /// calibration [`Self::with_int8_encoder`] takes. This autoencoder (or a clone of it) must
+    /// not encode anywhere else in the process meanwhile.
     pub fn encoder_input_ranges(&self, images: &[Tensor]) -> candle_core::Result<Vec<(f32, f32)>> {
         self.encoder.net.conv_input_ranges(|| {
             for im in images {

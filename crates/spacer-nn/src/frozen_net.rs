@@ -155,8 +155,9 @@ impl FrozenNet {
     /// The least and greatest value each convolution's input takes while `run` runs (its
     /// frozen forwards in f32), in the order the convolutions run: the ranges
     /// [`Self::with_int8_inputs`] quantises with. Counts only the fused forward (the fast
-    /// backend and a frozen kernel for every convolution). While it runs, no other fused
-    /// forward may run in the process (their inputs would be counted too).
+    /// backend and a frozen kernel for every convolution). While it runs, this network (or a
+    /// clone of it) must not run anywhere else in the process (those inputs would be counted
+    /// too), and no other measurement may start.
     pub fn conv_input_ranges(&self, run: impl FnOnce() -> Result<()>) -> Result<Vec<(f32, f32)>> {
         let Some(native) = self
             .native

@@ -501,3 +501,38 @@ fn the_int8_encoder_stays_close_to_f32_and_keeps_the_bits_of_whole_forwards_on_s
         "the strips changed the int8 latents"
     );
 }
+
+#[test]
+fn the_built_in_int8_ranges_fit_the_taef2_encoder_and_calibration_measures_each_input() {
+    let weights = VaeWeights::from_dir(&vae_dir(), TaesdVariant::Taef2).expect("weights");
+    let vae = TinyAutoencoder::load(&weights, TaesdVariant::Taef2, &Device::Cpu).expect("load");
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("src/taef2_int8_ranges.json"),
+    )
+    .expect("the built-in table");
+    let table: spacer_nn::Int8Ranges = serde_json::from_str(&text).expect("it parses");
+    let convs = vae.encoder_net().conv_count();
+    assert_eq!(table.ranges.len(), convs);
+    assert_eq!(
+        table.encoder_sha256,
+        spacer_nn::sha256_file(weights.encoder()).expect("checksum")
+    );
+    // Calibration on one photo: a range per convolution, each holding zero; the first one's
+    // input is the image itself, in [0, 1].
+    let photo = load_photo(&textures_dir().join("test/paving_stones_02.jpg"), 128);
+    let ranges = vae.encoder_input_ranges(&[photo]).expect("ranges");
+    assert_eq!(ranges.len(), convs);
+    assert!(ranges.iter().all(|&(lo, hi)| lo <= 0.0 && 0.0 < hi));
+    assert!(ranges[0].0 == 0.0 && ranges[0].1 <= 1.0);
+    // Every input of this photo lies inside the built-in ranges.
+    for (i, (m, b)) in ranges.iter().zip(&table.ranges).enumerate() {
+        assert!(
+            m.0 >= b.0 && m.1 <= b.1,
+            "convolution {i}: {m:?} outside {b:?}"
+        );
+    }
+    assert!(
+        vae.with_int8_encoder(&ranges[1..]).is_err(),
+        "one range short"
+    );
+}
