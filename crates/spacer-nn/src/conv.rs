@@ -713,7 +713,7 @@ impl FrozenConv {
         let d = &self.0;
         let packed = PackedI8::new(&d.wk, d.k * d.k * d.c_in, d.c_out);
         let mut data = FrozenData::clone(d);
-        data.int8 = Some(Int8Form { quant, packed });
+        data.int8 = Some(Int8Form::new(quant, packed));
         Ok(Self(Arc::new(data)))
     }
 }
@@ -723,6 +723,24 @@ impl FrozenConv {
 struct Int8Form {
     quant: InputQuant,
     packed: PackedI8,
+    /// `s t_c` of each output column: the input's step times the column's.
+    scale: Vec<f32>,
+    /// `z sum_k v_kc` of each output column: what the zero point adds to its integer sum.
+    offset: Vec<i32>,
+}
+
+impl Int8Form {
+    fn new(quant: InputQuant, packed: PackedI8) -> Self {
+        let scale = packed.scales().iter().map(|t| t * quant.scale()).collect();
+        let zero = i32::from(quant.zero());
+        let offset = packed.sums().iter().map(|s| zero * s).collect();
+        Self {
+            quant,
+            packed,
+            scale,
+            offset,
+        }
+    }
 }
 
 /// An int8 convolution's output: f32, or quantised as it is written with the range of the
@@ -750,21 +768,9 @@ fn forward_int8(
         g.kc(),
         "int8 conv: packed weights for another geometry"
     );
-    let scale: Vec<f32> = f
-        .packed
-        .scales()
-        .iter()
-        .map(|t| t * f.quant.scale())
-        .collect();
-    let offset: Vec<i32> = f
-        .packed
-        .sums()
-        .iter()
-        .map(|s| i32::from(zero) * s)
-        .collect();
     let row = Int8Row {
-        scale: &scale,
-        offset: &offset,
+        scale: &f.scale,
+        offset: &f.offset,
         bias,
         act,
     };
